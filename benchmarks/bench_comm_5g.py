@@ -258,7 +258,7 @@ def run_config(relay: str, n: int, args: argparse.Namespace) -> dict[str, Any]:
     port = free_port()
     url = f"ws://127.0.0.1:{port}/v1/vehicles"
     env = {k: v for k, v in os.environ.items() if not k.startswith("CIC_")}
-    hermes = subprocess.Popen([PY, "-m", "services.cli", "hermes", "--host", "127.0.0.1", "--port", str(port),
+    hermes = subprocess.Popen([PY, "-m", "tools.cli", "hermes", "--host", "127.0.0.1", "--port", str(port),
                                "--relay", relay], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)  # fmt: skip
     procs: list[subprocess.Popen[str]] = []

@@ -26,7 +26,12 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from services.controller import law, sim  # noqa: E402
+from services.common.scenario import Scenario  # noqa: E402
+from services.controller import law  # noqa: E402
+from services.controller.law import LawConfig  # noqa: E402
+from tools.analysis.metrics import compute_metrics, summarise_monte_carlo  # noqa: E402
+from tools.sim.ideal import simulate  # noqa: E402
+from tools.sim.montecarlo import monte_carlo  # noqa: E402
 
 SCENARIO = REPO / "scenarios" / "astazero.yaml"
 EPS_P, EPS_V = 1.0, 0.5  # boundary layer widths used for the "BL" variants (m, m/s)
@@ -45,16 +50,16 @@ def best_of(fn: Any, n: int) -> tuple[float, Any]:
     return best, out
 
 
-def bench_paper(sc: sim.Scenario) -> dict[str, Any]:
+def bench_paper(sc: Scenario) -> dict[str, Any]:
     out: dict[str, Any] = {}
     print("\n== 1. paper scenario, 60 s at 100 Hz (goal < 0.5 s) ==")
     for topo in ("complete", "chain"):
         for label, cfg in (
-            ("exact", replace(sc.law, topology=topo)),
-            ("pred+BL", replace(sc.law, topology=topo, predict=True, eps_p=EPS_P, eps_v=EPS_V)),
+            ("exact", replace(LawConfig.from_mapping(sc.law), topology=topo)),
+            ("pred+BL", replace(LawConfig.from_mapping(sc.law), topology=topo, predict=True, eps_p=EPS_P, eps_v=EPS_V)),
         ):
-            wall, res = best_of(lambda cfg=cfg: sim.simulate(sc, law_cfg=cfg), 3)
-            m = sim.compute_metrics(res)[0]
+            wall, res = best_of(lambda cfg=cfg: simulate(sc, law_cfg=cfg), 3)
+            m = compute_metrics(res)[0]
             out[f"{topo}/{label}"] = {"wall_s": wall, **m}
             print(
                 f"{topo:8s} {label:8s} wall {wall:6.3f} s | settling {m['settling_time_s']} s, first CA entry "
@@ -65,10 +70,10 @@ def bench_paper(sc: sim.Scenario) -> dict[str, Any]:
     return out
 
 
-def bench_mc(sc: sim.Scenario, runs: int, workers: int) -> dict[str, Any]:
+def bench_mc(sc: Scenario, runs: int, workers: int) -> dict[str, Any]:
     print(f"\n== 2. Monte Carlo, {runs} runs, {workers} workers (goal < 60 s) ==")
     t0 = time.perf_counter()
-    s = sim.summarise_monte_carlo(sim.monte_carlo(sc, runs, seed=1, workers=workers))
+    s = summarise_monte_carlo(monte_carlo(sc, runs, seed=1, workers=workers))
     wall = time.perf_counter() - t0
     print(f"wall {wall:.2f} s ({1000 * wall / runs:.2f} ms per run): {s}")
     return {"wall_s": wall, **s}
@@ -122,7 +127,7 @@ VARIANTS = {
 }
 
 
-def bench_rates(sc: sim.Scenario, runs: int, workers: int, jitter_ms: float, topology: str) -> list[dict[str, Any]]:
+def bench_rates(sc: Scenario, runs: int, workers: int, jitter_ms: float, topology: str) -> list[dict[str, Any]]:
     print(
         f"\n== 4. conflict rates, {runs} runs per cell, topology {topology}, jitter +-{jitter_ms} ms "
         f"(BL: eps_p {EPS_P} m, eps_v {EPS_V} m/s) =="
@@ -137,10 +142,10 @@ def bench_rates(sc: sim.Scenario, runs: int, workers: int, jitter_ms: float, top
         for loss in (0.0, 0.05):
             comm = replace(sc.comm, delay_ms=delay, loss=loss, jitter_ms=jitter_ms)
             for name, over in VARIANTS.items():
-                cfg = replace(sc.law, topology=topology, **over)  # type: ignore[arg-type]
+                cfg = replace(LawConfig.from_mapping(sc.law), topology=topology, **over)  # type: ignore[arg-type]
                 t0 = time.perf_counter()
-                s = sim.summarise_monte_carlo(
-                    sim.monte_carlo(sc, runs, seed=11, law_cfg=cfg, comm=comm, workers=workers)
+                s = summarise_monte_carlo(
+                    monte_carlo(sc, runs, seed=11, law_cfg=cfg, comm=comm, workers=workers)
                 )
                 wall = time.perf_counter() - t0
                 row = {"delay_ms": delay, "loss": loss, "variant": name, "wall_s": wall, **s}
@@ -176,14 +181,14 @@ def bench_rates(sc: sim.Scenario, runs: int, workers: int, jitter_ms: float, top
     return rows
 
 
-def bench_sweep_r(sc: sim.Scenario, runs: int, workers: int) -> list[dict[str, Any]]:
+def bench_sweep_r(sc: Scenario, runs: int, workers: int) -> list[dict[str, Any]]:
     print(f"\n== 5. exact law (no prediction) at 200 ms + 5 % loss: standstill distance r, {runs} runs ==")
     comm = replace(sc.comm, delay_ms=200.0, loss=0.05)
     rows = []
     for r in (10.0, 15.0, 20.0, 25.0, 30.0):
         for name in ("exact", "BL"):
-            cfg = replace(sc.law, r=r, **VARIANTS[name])  # type: ignore[arg-type]
-            s = sim.summarise_monte_carlo(sim.monte_carlo(sc, runs, seed=11, law_cfg=cfg, comm=comm, workers=workers))
+            cfg = replace(LawConfig.from_mapping(sc.law), r=r, **VARIANTS[name])  # type: ignore[arg-type]
+            s = summarise_monte_carlo(monte_carlo(sc, runs, seed=11, law_cfg=cfg, comm=comm, workers=workers))
             rows.append({"r": r, "variant": name, **s})
             print(
                 f"r {r:4.0f} m {name:5s}: conflict rate {s['conflict_rate']:.3f}, "
@@ -203,7 +208,7 @@ def main() -> int:
     ap.add_argument("--skip-rates", action="store_true")
     ap.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
     args = ap.parse_args()
-    sc = sim.Scenario.load(SCENARIO)
+    sc = Scenario.load(SCENARIO)
     print(f"cic controller benchmark on {os.cpu_count()} CPUs, numpy {np.__version__}")
     out: dict[str, Any] = {"paper": bench_paper(sc), "monte_carlo": bench_mc(sc, args.runs, args.workers)}
     out["step"] = bench_step()

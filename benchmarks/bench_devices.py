@@ -87,7 +87,7 @@ def bench_nmea(seconds: float) -> dict[str, float]:
 def bench_can(seconds: float) -> dict[str, float]:
     from services.actuation.core import ActuationCore
     from services.can_proxy.core import CanDecoder
-    from services.common.canbus import CanMapping
+    from services.common.canbus.mapping import CanMapping
 
     m = CanMapping.load()
     frames = m.encode_readings({"ground_speed": 10.0, "acceleration": -1.0, "accelerator_pedal": 0.1,
@@ -117,7 +117,7 @@ def bench_can(seconds: float) -> dict[str, float]:
 
 
 def bench_sim(seconds: float) -> dict[str, float]:
-    from services.common.canbus import CanMapping
+    from services.common.canbus.mapping import CanMapping
     from services.vehicle_sim.service import load_vehicle
 
     model = load_vehicle(REPO / "scenarios" / "astazero.yaml", "XC90")
@@ -138,7 +138,7 @@ def bench_sim(seconds: float) -> dict[str, float]:
 
 
 async def _bench_port(seconds: float) -> dict[str, float]:
-    from services.common.canbus import CanBusConfig, CanPort
+    from services.common.canbus.port import CanBusConfig, CanPort
 
     got = 0
 

@@ -63,7 +63,7 @@ def start_hermes(relay: str, rate: float, profile: str | None) -> tuple[subproce
     cmd = [sys.executable]
     if profile:
         cmd += ["-m", "cProfile", "-o", profile]
-    cmd += ["-m", "services.cli", "hermes", "--host", "127.0.0.1", "--port", "0", "--rate", str(rate),
+    cmd += ["-m", "tools.cli", "hermes", "--host", "127.0.0.1", "--port", "0", "--rate", str(rate),
             "--relay", relay, "--max-clients", "20000"]  # fmt: skip
     p = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True)
     assert p.stderr is not None

@@ -8,12 +8,12 @@
 # CIC_FLEET_OUT (cic fleet up: out/fleet), else the volume cic-fleet-data.
 # Each vehicle's services are on its own bridge network (its LAN); Hermes and the comm_5g containers share
 # the internal network g5.  Settings (environment): CIC_IMAGE, CIC_HERMES_PORT, CIC_FLEET_OUT,
-# CIC_SCENARIO_DIR, CIC_FLEET_START_FILE, CIC_SIM_START_DELAY, CIC_TIME_WARP (services/deploy/fleet.py).
+# CIC_SCENARIO_DIR, CIC_FLEET_START_FILE, CIC_SIM_START_DELAY, CIC_TIME_WARP (tools/deploy/fleet.py).
 name: cic-fleet
 services:
   hermes:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [hermes, --host, 0.0.0.0, --port, '8080', --intersection, /etc/cic/scenario/astazero-intersection.yaml,
       --log, /var/lib/cic/hermes.log]
     init: true
@@ -43,7 +43,7 @@ services:
     ports: ['127.0.0.1:${CIC_HERMES_PORT:-8080}:8080']
   fh16-vehicle_sim:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [vehicle-sim, --scenario, /etc/cic/scenario/astazero.yaml, --vehicle, FH16, --intersection, /etc/cic/scenario/astazero-intersection.yaml,
       --nmea-host, 0.0.0.0, --nmea-tcp-port, '5000', --can-interface, udp_multicast, --can-channel, 239.74.163.2,
       --start-delay, '${CIC_SIM_START_DELAY:-6}']
@@ -56,7 +56,7 @@ services:
     environment:
       CIC_TIME_WARP: ${CIC_TIME_WARP:-}
       CIC_START_FILE: ${CIC_FLEET_START_FILE:-}
-      CIC_PREIMPORT: services.controller.sim,services.common.geometry,services.common.can_loopback,cantools,yaml
+      CIC_PREIMPORT: services.common.scenario,services.common.geometry,services.common.canbus.loopback,cantools,yaml
     volumes: ['${CIC_SCENARIO_DIR:-../scenarios}:/etc/cic/scenario:ro', '${CIC_FLEET_OUT:-cic-fleet-data}:/var/lib/cic']
     networks:
       lan_fh16:
@@ -75,7 +75,7 @@ services:
         max-file: '3'
   fh16-gnss_proxy:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [gnss-proxy, --cid, '221', --id, '0', --nmea-tcp, 'vehicle-sim:5000']
     init: true
     restart: unless-stopped
@@ -102,7 +102,7 @@ services:
         max-file: '3'
   fh16-can_proxy:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [can-proxy, --cid, '221', --id, '1', --can-interface, udp_multicast, --can-channel, 239.74.163.2]
     init: true
     restart: unless-stopped
@@ -128,7 +128,7 @@ services:
         max-file: '3'
   fh16-actuation:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [actuation, --cid, '221', --id, '2', --can-interface, udp_multicast, --can-channel, 239.74.163.2, --request-sender,
       '3', --dry-run]
     init: true
@@ -155,7 +155,7 @@ services:
         max-file: '3'
   fh16-controller:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [controller, --cid, '221', --id, '3', --scenario, /etc/cic/scenario/astazero.yaml, --intersection,
       /etc/cic/scenario/astazero-intersection.yaml, --whoami, FH16, --gnss-id, '0', --can-id, '1', --predict, --eps-p,
       '1', --eps-v, '0.5', --jerk-max, '10']
@@ -183,7 +183,7 @@ services:
         max-file: '3'
   fh16-comm_5g:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [comm-5g, --cid, '221', --id, '4', --hermes, 'ws://hermes:8080/v1/vehicles', --whoami, FH16, --vehicle-type,
       truck, --automation, human, --length, '7.8', --intersection, /etc/cic/scenario/astazero-intersection.yaml,
       --path, south_north, --gnss-id, '0', --controller-id, '3']
@@ -214,7 +214,7 @@ services:
     depends_on: [hermes]
   fh16-recorder:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [od4, record, --cid, '221', -o, /var/lib/cic/FH16.rec]
     init: true
     restart: unless-stopped
@@ -239,7 +239,7 @@ services:
         max-file: '3'
   xc90-vehicle_sim:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [vehicle-sim, --scenario, /etc/cic/scenario/astazero.yaml, --vehicle, XC90, --intersection, /etc/cic/scenario/astazero-intersection.yaml,
       --nmea-host, 0.0.0.0, --nmea-tcp-port, '5000', --can-interface, udp_multicast, --can-channel, 239.74.163.2,
       --start-delay, '${CIC_SIM_START_DELAY:-6}']
@@ -252,7 +252,7 @@ services:
     environment:
       CIC_TIME_WARP: ${CIC_TIME_WARP:-}
       CIC_START_FILE: ${CIC_FLEET_START_FILE:-}
-      CIC_PREIMPORT: services.controller.sim,services.common.geometry,services.common.can_loopback,cantools,yaml
+      CIC_PREIMPORT: services.common.scenario,services.common.geometry,services.common.canbus.loopback,cantools,yaml
     volumes: ['${CIC_SCENARIO_DIR:-../scenarios}:/etc/cic/scenario:ro', '${CIC_FLEET_OUT:-cic-fleet-data}:/var/lib/cic']
     networks:
       lan_xc90:
@@ -271,7 +271,7 @@ services:
         max-file: '3'
   xc90-gnss_proxy:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [gnss-proxy, --cid, '222', --id, '0', --nmea-tcp, 'vehicle-sim:5000']
     init: true
     restart: unless-stopped
@@ -298,7 +298,7 @@ services:
         max-file: '3'
   xc90-can_proxy:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [can-proxy, --cid, '222', --id, '1', --can-interface, udp_multicast, --can-channel, 239.74.163.2]
     init: true
     restart: unless-stopped
@@ -324,7 +324,7 @@ services:
         max-file: '3'
   xc90-actuation:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [actuation, --cid, '222', --id, '2', --can-interface, udp_multicast, --can-channel, 239.74.163.2, --request-sender,
       '3']
     init: true
@@ -351,7 +351,7 @@ services:
         max-file: '3'
   xc90-controller:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [controller, --cid, '222', --id, '3', --scenario, /etc/cic/scenario/astazero.yaml, --intersection,
       /etc/cic/scenario/astazero-intersection.yaml, --whoami, XC90, --gnss-id, '0', --can-id, '1', --predict, --eps-p,
       '1', --eps-v, '0.5', --jerk-max, '10']
@@ -379,7 +379,7 @@ services:
         max-file: '3'
   xc90-comm_5g:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [comm-5g, --cid, '222', --id, '4', --hermes, 'ws://hermes:8080/v1/vehicles', --whoami, XC90, --vehicle-type,
       car, --automation, autonomous, --length, '4.6', --intersection, /etc/cic/scenario/astazero-intersection.yaml,
       --path, west_east, --gnss-id, '0', --controller-id, '3']
@@ -410,7 +410,7 @@ services:
     depends_on: [hermes]
   xc90-recorder:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [od4, record, --cid, '222', -o, /var/lib/cic/XC90.rec]
     init: true
     restart: unless-stopped
@@ -435,7 +435,7 @@ services:
         max-file: '3'
   s90-vehicle_sim:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [vehicle-sim, --scenario, /etc/cic/scenario/astazero.yaml, --vehicle, S90, --intersection, /etc/cic/scenario/astazero-intersection.yaml,
       --nmea-host, 0.0.0.0, --nmea-tcp-port, '5000', --can-interface, udp_multicast, --can-channel, 239.74.163.2,
       --start-delay, '${CIC_SIM_START_DELAY:-6}']
@@ -448,7 +448,7 @@ services:
     environment:
       CIC_TIME_WARP: ${CIC_TIME_WARP:-}
       CIC_START_FILE: ${CIC_FLEET_START_FILE:-}
-      CIC_PREIMPORT: services.controller.sim,services.common.geometry,services.common.can_loopback,cantools,yaml
+      CIC_PREIMPORT: services.common.scenario,services.common.geometry,services.common.canbus.loopback,cantools,yaml
     volumes: ['${CIC_SCENARIO_DIR:-../scenarios}:/etc/cic/scenario:ro', '${CIC_FLEET_OUT:-cic-fleet-data}:/var/lib/cic']
     networks:
       lan_s90:
@@ -467,7 +467,7 @@ services:
         max-file: '3'
   s90-gnss_proxy:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [gnss-proxy, --cid, '223', --id, '0', --nmea-tcp, 'vehicle-sim:5000']
     init: true
     restart: unless-stopped
@@ -494,7 +494,7 @@ services:
         max-file: '3'
   s90-can_proxy:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [can-proxy, --cid, '223', --id, '1', --can-interface, udp_multicast, --can-channel, 239.74.163.2]
     init: true
     restart: unless-stopped
@@ -520,7 +520,7 @@ services:
         max-file: '3'
   s90-actuation:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [actuation, --cid, '223', --id, '2', --can-interface, udp_multicast, --can-channel, 239.74.163.2, --request-sender,
       '3']
     init: true
@@ -547,7 +547,7 @@ services:
         max-file: '3'
   s90-controller:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [controller, --cid, '223', --id, '3', --scenario, /etc/cic/scenario/astazero.yaml, --intersection,
       /etc/cic/scenario/astazero-intersection.yaml, --whoami, S90, --gnss-id, '0', --can-id, '1', --predict, --eps-p,
       '1', --eps-v, '0.5', --jerk-max, '10']
@@ -575,7 +575,7 @@ services:
         max-file: '3'
   s90-comm_5g:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [comm-5g, --cid, '223', --id, '4', --hermes, 'ws://hermes:8080/v1/vehicles', --whoami, S90, --vehicle-type,
       car, --automation, autonomous, --length, '4.6', --intersection, /etc/cic/scenario/astazero-intersection.yaml,
       --path, north_south, --gnss-id, '0', --controller-id, '3']
@@ -606,7 +606,7 @@ services:
     depends_on: [hermes]
   s90-recorder:
     image: ${CIC_IMAGE:-cic:latest}
-    entrypoint: [python, -m, services.demo.timewarp]
+    entrypoint: [python, -m, tools.demo.timewarp]
     command: [od4, record, --cid, '223', -o, /var/lib/cic/S90.rec]
     init: true
     restart: unless-stopped

@@ -69,4 +69,4 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 @pytest.fixture(scope="session")
 def cic() -> list[str]:
     """The command line that runs the project's ``cic`` console script with this interpreter."""
-    return [sys.executable, "-m", "services.cli"]
+    return [sys.executable, "-m", "tools.cli"]

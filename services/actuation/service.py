@@ -19,8 +19,10 @@ from typing import TYPE_CHECKING, Any
 
 from odvd.session import OD4Session
 from services.actuation.core import ActuationCore, ActuationLimits, ActuationOutput, ActuationState
-from services.can_proxy.service import add_can_args, can_config_from_args, mapping_from_args
-from services.common.canbus import CanBusConfig, CanConfigError, CanMapping, CanPort, DecodeFailure, MappingError
+from services.common import lan
+from services.common.canbus.flags import add_can_args, can_config_from_args, mapping_from_args
+from services.common.canbus.mapping import CanMapping, DecodeFailure, MappingError
+from services.common.canbus.port import CanBusConfig, CanConfigError, CanPort
 from services.common.runtime import Component, ConfigError, Health, add_od4_args, run_service, service_parser
 
 if TYPE_CHECKING:
@@ -220,7 +222,7 @@ class Actuation(Component):
 def build_parser() -> argparse.ArgumentParser:
     p = service_parser("cic actuation", "longitudinal acceleration requests (OD4) to the vehicle's CAN bus")
     add_od4_args(p, freq=50.0)
-    p.set_defaults(id=2)
+    p.set_defaults(id=lan.ACTUATION)
     add_can_args(p)
     g = p.add_argument_group("limits and safety")
     g.add_argument("--watchdog-ms", type=float, default=200.0,

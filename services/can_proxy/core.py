@@ -24,7 +24,7 @@ import logging
 from dataclasses import dataclass
 from typing import Any
 
-from services.common.canbus import CanMapping, DecodeFailure
+from services.common.canbus.mapping import CanMapping, DecodeFailure
 
 __all__ = ["CanDecoder", "DecoderCounters", "Publication", "publication_for"]
 

@@ -18,14 +18,10 @@ from typing import TYPE_CHECKING, Any
 from odvd import TimeStamp
 from odvd.session import OD4Session
 from services.can_proxy.core import CanDecoder, Publication
-from services.common.canbus import (
-    CanBusConfig,
-    CanConfigError,
-    CanMapping,
-    CanPort,
-    MappingError,
-    parse_can_options,
-)
+from services.common import lan
+from services.common.canbus.flags import add_can_args, can_config_from_args, mapping_from_args
+from services.common.canbus.mapping import CanMapping, MappingError
+from services.common.canbus.port import CanBusConfig, CanConfigError, CanPort
 from services.common.runtime import Component, ConfigError, Health, add_od4_args, run_service, service_parser
 
 if TYPE_CHECKING:
@@ -137,44 +133,10 @@ class CanProxy(Component):
         return True, "receiving"
 
 
-def add_can_args(p: argparse.ArgumentParser, *, default_interface: str = "socketcan",
-                 default_channel: str = "can0") -> None:  # fmt: skip
-    g = p.add_argument_group("CAN bus")
-    g.add_argument("--can-interface", default=default_interface,
-                   help=f"python-can interface: socketcan, udp_multicast, virtual, pcan, ... "
-                        f"(default {default_interface})")  # fmt: skip
-    g.add_argument("--can-channel", default=default_channel,
-                   help=f"channel: can0 / vcan0 for socketcan, a multicast group for udp_multicast "
-                        f"(default {default_channel})")  # fmt: skip
-    g.add_argument("--bitrate", type=int, default=None, help="bit rate, for interfaces that set it")
-    g.add_argument("--can-option", action="append", default=[], metavar="KEY=VALUE",
-                   help="other keyword argument of the python-can interface (repeatable), e.g. port=43114")  # fmt: skip
-    g.add_argument("--can-mapping", default=None,
-                   help="signal mapping YAML (default: the packaged services/common/dbc/cic-mapping.yaml)")  # fmt: skip
-    g.add_argument("--dbc", default=None, help="DBC file (default: the one the mapping names)")
-
-
-def can_config_from_args(args: argparse.Namespace) -> CanBusConfig:
-    try:
-        options = parse_can_options(args.can_option)
-    except CanConfigError as exc:
-        raise ConfigError(str(exc)) from exc
-    if args.bitrate is not None and args.bitrate <= 0:
-        raise ConfigError(f"--bitrate must be positive, got {args.bitrate}")
-    return CanBusConfig(interface=args.can_interface, channel=args.can_channel, bitrate=args.bitrate, options=options)
-
-
-def mapping_from_args(args: argparse.Namespace) -> CanMapping:
-    try:
-        return CanMapping.load(args.can_mapping, dbc=args.dbc)
-    except MappingError as exc:
-        raise ConfigError(str(exc)) from exc
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = service_parser("cic can-proxy", "vehicle CAN bus (python-can + DBC) to OD4")
     add_od4_args(p)
-    p.set_defaults(id=1)
+    p.set_defaults(id=lan.CAN)
     add_can_args(p)
     return p
 

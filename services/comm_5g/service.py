@@ -14,6 +14,7 @@ from typing import Any
 
 from services.comm_5g.core import AUTOMATION, VEHICLE_TYPES
 from services.comm_5g.link import Comm5G, Comm5GConfig, Comm5GError
+from services.common import lan
 from services.common.geometry import Intersection, IntersectionError
 from services.common.runtime import ConfigError, Health, add_od4_args, positive_float, run_service, service_parser
 
@@ -48,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--path", default=None, help="the vehicle's path in the intersection file (default: nearest)")
     p.add_argument("--token", default="", help="the vehicle's Hermes token")
     p.add_argument("--tls-ca", default=None, metavar="FILE", help="CA certificates to verify a wss:// Hermes")
-    p.add_argument("--gnss-id", type=_stamp, default=0,
+    p.add_argument("--gnss-id", type=_stamp, default=lan.GNSS,
                    help="senderStamp of GeodeticWgs84Reading/GeodeticHeadingReading (default 0; 'any')")  # fmt: skip
     p.add_argument("--speed-id", type=_stamp, default=None,
                    help="senderStamp of the GroundSpeedReading to use (default: any)")  # fmt: skip

@@ -42,8 +42,9 @@ Robustness add-ons (all off by default, giving the exact law):
 from __future__ import annotations
 
 import logging
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
@@ -117,6 +118,21 @@ class LawConfig:
                 raise LawError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.j_max is not None and self.j_max <= 0:
             raise LawError(f"j_max must be > 0 or None, got {self.j_max}")
+
+    @classmethod
+    def from_mapping(cls, d: Mapping[str, Any], *, source: str = "<law>") -> LawConfig:
+        """The law of a scenario's ``law`` section (:attr:`services.common.scenario.Scenario.law`).
+
+        Raises LawError naming the file and the key for an unknown key or a bad value.
+        """
+        known = set(cls.__dataclass_fields__)
+        for key in d:
+            if key not in known:
+                raise LawError(f"{source}: law.{key}: unknown (known: {sorted(known)})")
+        try:
+            return cls(**dict(d))
+        except (TypeError, ValueError) as exc:
+            raise LawError(f"{source}: law: {exc}") from exc
 
     @property
     def beta_p(self) -> float:

@@ -26,6 +26,7 @@ import math
 from dataclasses import fields, replace
 from typing import Any
 
+from services.common import lan
 from services.common.geometry import Intersection, IntersectionError
 from services.common.runtime import ConfigError, Health, add_od4_args, run_service, service_parser
 from services.controller.law import LawConfig, LawError
@@ -80,8 +81,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--cooperation-zone-radius", type=_finite, default=None, metavar="M",
                    help="override the intersection's (or scenario's) cooperation-zone radius")  # fmt: skip
     i = p.add_argument_group("inputs")
-    i.add_argument("--gnss-id", type=int, default=0, help="senderStamp of gnss_proxy's readings (default 0)")
-    i.add_argument("--can-id", type=int, default=1, help="senderStamp of can_proxy's readings (default 1)")
+    i.add_argument("--gnss-id", type=int, default=lan.GNSS, help="senderStamp of gnss_proxy's readings (default 0)")
+    i.add_argument("--can-id", type=int, default=lan.CAN, help="senderStamp of can_proxy's readings (default 1)")
     i.add_argument("--speed-source", choices=("auto", "can", "gnss"), default="auto",
                    help="own speed: auto = CAN wheel speed if fresh, else GNSS (default)")  # fmt: skip
     i.add_argument("--age-from", choices=("sample", "receipt"), default="sample",
@@ -145,14 +146,14 @@ def resolve_config(args: argparse.Namespace) -> tuple[ControllerConfig, Intersec
     vehicle: dict[str, Any] = {}
     r_cz = None
     if args.scenario:
-        from services.controller.sim import Scenario, ScenarioError
+        from services.common.scenario import Scenario, ScenarioError
 
         try:
             sc = Scenario.load(args.scenario)
-        except (ScenarioError, IntersectionError) as exc:
+            law_cfg = LawConfig.from_mapping(sc.law, source=sc.source)
+        except (ScenarioError, IntersectionError, LawError) as exc:
             raise ConfigError(str(exc)) from exc
         inter = sc.intersection
-        law_cfg = sc.law
         r_cz = sc.r_cz
         for vs in sc.vehicles:
             if vs.whoami == args.whoami:

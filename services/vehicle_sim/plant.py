@@ -27,7 +27,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from services.common.canbus import CommandFrame
+from services.common.canbus.mapping import CommandFrame
 from services.common.nmea import Fix, receiver_sentences
 
 __all__ = [

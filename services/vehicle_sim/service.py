@@ -28,8 +28,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from services.can_proxy.service import add_can_args, can_config_from_args, mapping_from_args
-from services.common.canbus import CanBusConfig, CanConfigError, CanMapping, CanPort, DecodeFailure, MappingError
+from services.common.canbus.flags import add_can_args, can_config_from_args, mapping_from_args
+from services.common.canbus.mapping import CanMapping, DecodeFailure, MappingError
+from services.common.canbus.port import CanBusConfig, CanConfigError, CanPort
 from services.common.runtime import ConfigError, Health, run_service, service_parser
 from services.vehicle_sim.control import ControlError, ControlServer, parse_control
 from services.vehicle_sim.plant import FaultWindow, SpeedProfile, VehicleModel, parse_fault_spec
@@ -54,7 +55,7 @@ def load_vehicle(
 ) -> VehicleModel:
     """The :class:`VehicleModel` of vehicle ``whoami`` in a scenario file (see scenarios/astazero.yaml)."""
     from services.common.geometry import Intersection, IntersectionError
-    from services.controller.sim import Scenario, ScenarioError
+    from services.common.scenario import Scenario, ScenarioError
 
     try:
         sc = Scenario.load(scenario)

@@ -19,7 +19,7 @@ import pytest
 
 from odvd import default_message_set
 from services.comm_5g.link import Comm5G
-from services.common.linkemu import LinkEmulator
+from tools.linkemu import LinkEmulator
 from services.hermes.server import HermesServer
 
 from .helpers import (

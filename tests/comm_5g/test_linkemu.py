@@ -10,7 +10,7 @@ from collections.abc import AsyncIterator
 
 import pytest
 
-from services.common.linkemu import LinkEmulator
+from tools.linkemu import LinkEmulator
 
 
 @contextlib.asynccontextmanager

@@ -25,7 +25,7 @@ from services.common.runtime import ConfigError, parse_args
 from .helpers import INTERSECTION, INTERSECTION_FILE, ROOT, Lan, comm_config, fleet, hermes, vehicles_url, wait_until
 
 ms = default_message_set()
-CIC = [sys.executable, "-m", "services.cli"]
+CIC = [sys.executable, "-m", "tools.cli"]
 ENV = {k: v for k, v in os.environ.items() if not k.startswith("CIC_")}
 
 

@@ -1,6 +1,6 @@
 """``cic controller`` as a process: flags, the scenario file, the health record, signals, bad configuration.
 
-The controller runs as ``python -m services.cli controller ...`` on loopback (CIDs 140-159); a
+The controller runs as ``python -m tools.cli controller ...`` on loopback (CIDs 140-159); a
 :class:`LanStandIn` on the same CID stands in for gnss_proxy, can_proxy and comm_5g (it publishes their
 messages; the controller process is the real one).
 """
@@ -24,7 +24,7 @@ from services.controller.safety import Mode
 from services.controller.service import build_parser, resolve_config
 from tests.controller_service.lan import INTERSECTION_FILE, REPO, SCENARIO_FILE, LanStandIn, paper_vehicles
 
-CLI = [sys.executable, "-m", "services.cli", "controller"]
+CLI = [sys.executable, "-m", "tools.cli", "controller"]
 
 
 def test_main_runs_publishes_and_fills_the_health_record(cid: int, run: Any, tmp_path: Path) -> None:

@@ -10,8 +10,10 @@ import pytest
 
 from odvd import TimeStamp, default_message_set
 from odvd.rec import RecordingWriter
-from services.controller.sim import Scenario, SimResult, compute_metrics, simulate
-from services.demo.analysis import crossing_metrics, load_track
+from services.common.scenario import Scenario
+from tools.analysis.metrics import SimResult, compute_metrics
+from tools.analysis.recordings import crossing_metrics, load_track
+from tools.sim.ideal import simulate
 
 MS = default_message_set()
 
@@ -105,7 +107,7 @@ def test_a_cut_off_recording_still_reads_and_a_missing_vehicle_is_an_error(tmp_p
 
 
 def test_the_demo_verdict_needs_every_vehicle_across_in_order_alone() -> None:
-    from services.demo.main import verdict
+    from tools.demo.main import verdict
 
     occ = [
         {"vehicle": w, "enter_s": t, "exit_s": t + 2.0}

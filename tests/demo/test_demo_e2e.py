@@ -20,8 +20,10 @@ from pathlib import Path
 
 import pytest
 
-from services.controller.sim import Scenario, compute_metrics, simulate
-from services.demo.analysis import crossing_metrics, load_track
+from services.common.scenario import Scenario
+from tools.analysis.metrics import compute_metrics
+from tools.analysis.recordings import crossing_metrics, load_track
+from tools.sim.ideal import simulate
 
 REPO = Path(__file__).resolve().parents[2]
 SCENARIO = Scenario.load(REPO / "scenarios" / "astazero.yaml")
@@ -46,7 +48,7 @@ def _processes_naming(text: str) -> list[str]:
 
 
 def _demo(out: Path, cid_base: int, *extra: str) -> subprocess.Popen[str]:
-    cmd = [sys.executable, "-m", "services.cli", "demo", "--out", str(out), "--port", "0",
+    cmd = [sys.executable, "-m", "tools.cli", "demo", "--out", str(out), "--port", "0",
            "--cid-base", str(cid_base), "--time-scale", "2", *extra]  # fmt: skip
     return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env=dict(os.environ, PYTHONPATH=str(REPO)))  # fmt: skip

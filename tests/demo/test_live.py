@@ -12,7 +12,7 @@ import pytest
 from odvd import default_message_set
 from odvd.session import OD4Session
 from services.common.geometry import Intersection
-from services.demo.live import LiveView, VehicleView, phase_of, render
+from tools.demo.live import LiveView, VehicleView, phase_of, render
 
 INTER = Intersection.load(Path(__file__).resolve().parents[2] / "scenarios" / "astazero-intersection.yaml")
 CID = 208  # deploy/demo test range 190-230

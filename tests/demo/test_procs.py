@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from services.demo.procs import ProcessGroup
+from tools.demo.procs import ProcessGroup
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -68,7 +68,7 @@ def test_a_child_that_exits_is_reported(tmp_path: Path) -> None:
 def test_children_die_with_a_killed_parent(tmp_path: Path) -> None:
     """A demo killed with SIGKILL cannot stop its children: PR_SET_PDEATHSIG does."""
     script = (
-        "import sys, time; from pathlib import Path; from services.demo.procs import ProcessGroup; "
+        "import sys, time; from pathlib import Path; from tools.demo.procs import ProcessGroup; "
         f"g = ProcessGroup(Path({str(tmp_path)!r}), launcher=['-c']); "
         "c = g.start('orphan', ['import time; time.sleep(60)']); print(c.pid, flush=True); time.sleep(60)"
     )

@@ -11,14 +11,14 @@ from pathlib import Path
 
 import pytest
 
-from services.demo.timewarp import ENV, START_FILE_ENV, WarpSpec, parse_spec, release
+from tools.demo.timewarp import ENV, START_FILE_ENV, WarpSpec, parse_spec, release
 
 REPO = Path(__file__).resolve().parents[2]
 
 PROBE = """
 import asyncio, json, os, sys, time
 real_time, real_mono = time.time, time.monotonic
-from services.demo.timewarp import install, parse_spec
+from tools.demo.timewarp import install, parse_spec
 install(parse_spec(os.environ["CIC_TIME_WARP"]))
 w0, m0, r0 = time.time(), time.monotonic(), real_mono()
 async def main():
@@ -62,7 +62,7 @@ def test_children_wait_at_the_start_file_and_start_together(tmp_path: Path) -> N
     """Two launchers of `cic health` (a quick subcommand) wait for the start file, then run at its time."""
     start = tmp_path / "start-at"
     env = _env(**{START_FILE_ENV: str(start)})
-    cmd = [sys.executable, "-m", "services.demo.timewarp", "health", "--file", str(tmp_path / "none.json")]
+    cmd = [sys.executable, "-m", "tools.demo.timewarp", "health", "--file", str(tmp_path / "none.json")]
     procs = [subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE) for _ in range(2)]
     try:
         deadline = time.monotonic() + 20

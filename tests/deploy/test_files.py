@@ -107,7 +107,7 @@ def test_the_simulated_hardware_override(tmp_path: Path) -> None:
 
 def test_the_fleet_file_is_what_the_scenario_generates(tmp_path: Path) -> None:
     out = tmp_path / "fleet.yml"
-    subprocess.run([sys.executable, "-m", "services.cli", "fleet", "compose", "scenarios/astazero.yaml", "-o",
+    subprocess.run([sys.executable, "-m", "tools.cli", "fleet", "compose", "scenarios/astazero.yaml", "-o",
                     str(out)], cwd=REPO, check=True)  # fmt: skip
     assert (
         out.read_text().replace(str(out), "deploy/fleet.yml") == (REPO / "deploy" / "fleet.yml").read_text()

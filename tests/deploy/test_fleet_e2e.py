@@ -24,9 +24,9 @@ from typing import Any
 
 import pytest
 
-from services.controller.sim import Scenario
-from services.demo.analysis import crossing_metrics, load_track
-from services.deploy.engine import find_containers, health_of, read_health_record
+from services.common.scenario import Scenario
+from tools.analysis.recordings import crossing_metrics, load_track
+from tools.deploy.engine import find_containers, health_of, read_health_record
 
 from .conftest import REPO
 from .monitor import watch
@@ -44,7 +44,7 @@ BOUNDS = {
     for v in SCENARIO.vehicles
 }
 PROJECT = "cic-fleet-test"
-CIC = [sys.executable, "-m", "services.cli"]
+CIC = [sys.executable, "-m", "tools.cli"]
 
 
 @dataclass

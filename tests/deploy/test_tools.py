@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from services.deploy.engine import DeployError
-from services.deploy.fleet import FleetPlan, fleet_compose, project_name
-from services.deploy.swap import LABEL_SWAPPED_FROM, replacement_config
-from services.deploy.vehicle import od4_rates
+from tools.deploy.engine import DeployError
+from tools.deploy.fleet import FleetPlan, fleet_compose, project_name
+from tools.deploy.swap import LABEL_SWAPPED_FROM, replacement_config
+from tools.deploy.vehicle import od4_rates
 
 from .conftest import REPO
 
@@ -126,7 +126,7 @@ def test_the_fleet_plan_of_the_paper_scenario() -> None:
 
 def test_without_an_engine_the_tools_say_so(tmp_path: Path) -> None:
     env = dict(os.environ, DOCKER_HOST=f"unix://{tmp_path}/no-such.sock", PYTHONPATH=str(REPO))
-    cic = [sys.executable, "-m", "services.cli"]
+    cic = [sys.executable, "-m", "tools.cli"]
     r = subprocess.run([*cic, "vehicle", "status"], env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "no Docker engine" in r.stderr
     r = subprocess.run([*cic, "fleet", "up", str(tmp_path / "none.yaml")], env=env, capture_output=True,
@@ -140,7 +140,7 @@ def test_status_listen_counts_the_lan_traffic_per_sender() -> None:
 
     from odvd import default_message_set
     from odvd.session import OD4Session
-    from services.deploy.vehicle import _listen
+    from tools.deploy.vehicle import _listen
 
     ms = default_message_set()
 

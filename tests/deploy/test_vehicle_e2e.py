@@ -19,7 +19,7 @@ from typing import Any
 
 import pytest
 
-from services.deploy.engine import find_containers, health_of, read_health_record
+from tools.deploy.engine import find_containers, health_of, read_health_record
 
 from .conftest import REPO
 from .monitor import watch
@@ -82,7 +82,7 @@ def test_one_simulated_vehicle_with_docker_compose_up(
         time.sleep(2.0)
         b = asyncio.run(watch(url, {}, seconds=1.0, timeout=30)).seen["XC90"]
         assert a["active"] and not b["inputsStale"] and b["pathPosition"] > a["pathPosition"] + 5.0
-        r = subprocess.run([sys.executable, "-m", "services.cli", "vehicle", "--project", PROJECT, "status"],
+        r = subprocess.run([sys.executable, "-m", "tools.cli", "vehicle", "--project", PROJECT, "status"],
                            cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip
         assert r.returncode == 0 and "XC90" in r.stdout, r.stdout + r.stderr
     finally:

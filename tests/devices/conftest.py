@@ -26,7 +26,7 @@ import pytest
 
 from odvd import Envelope
 from odvd.session import OD4Session
-from services.common.canbus import CanBusConfig
+from services.common.canbus.port import CanBusConfig
 
 IN_NETNS = os.environ.get("CIC_DEVICES_NETNS") == "1"
 # The CI VM runs without KVM (emulated CPUs, sharing the host's 2 cores): its event loops were seen late by up
@@ -167,7 +167,7 @@ class Peer:
 async def peer_factory() -> AsyncIterator[Any]:
     import time
 
-    from services.common.canbus import CanPort
+    from services.common.canbus.port import CanPort
 
     made: list[Any] = []
 

@@ -19,7 +19,8 @@ from odvd.session import OD4Session
 from services.actuation.core import ActuationLimits
 from services.actuation.service import Actuation
 from services.can_proxy.service import CanProxy
-from services.common.canbus import CAN_ERR_BUSOFF, CAN_ERR_CRTL, CanBusConfig, CanMapping, CanPort
+from services.common.canbus.mapping import CanMapping
+from services.common.canbus.port import CAN_ERR_BUSOFF, CAN_ERR_CRTL, CanBusConfig, CanPort
 
 from .conftest import IN_EMULATED_VM, TIMING_SLACK, Collected, wait_for
 

@@ -11,16 +11,15 @@ import yaml
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.common.canbus import (
+from services.common.canbus.mapping import (
     DEFAULT_MAPPING,
-    CanConfigError,
     CanMapping,
     DecodeFailure,
     MappingError,
     checksum8,
     crc8_sae_j1850,
-    parse_can_options,
 )
+from services.common.canbus.port import CanConfigError, parse_can_options
 
 M = CanMapping.load()
 

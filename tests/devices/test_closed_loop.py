@@ -26,7 +26,7 @@ from odvd.session import OD4Session
 from .conftest import NETNS_CAN_GROUP, Collected, wait_for
 
 REPO = Path(__file__).resolve().parents[2]
-CIC = [sys.executable, "-c", "import sys; from services.cli import main; sys.exit(main())"]
+CIC = [sys.executable, "-c", "import sys; from tools.cli import main; sys.exit(main())"]
 LO = "127.0.0.1"
 SPEED = "opendlv.proxy.GroundSpeedReading"
 

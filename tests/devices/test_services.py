@@ -13,7 +13,8 @@ import pytest
 
 from services.actuation.service import main as actuation_main
 from services.can_proxy.service import main as can_proxy_main
-from services.common.canbus import CanBusConfig, CanMapping
+from services.common.canbus.mapping import CanMapping
+from services.common.canbus.port import CanBusConfig
 from services.gnss_proxy.service import main as gnss_main
 from services.vehicle_sim.control import MAX_LINE, ControlError, parse_control
 from services.vehicle_sim.service import VehicleSim, load_vehicle

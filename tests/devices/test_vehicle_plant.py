@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from services.common.canbus import CanMapping, CommandFrame
+from services.common.canbus.mapping import CanMapping, CommandFrame
 from services.gnss_proxy.core import NmeaDecoder, Position
 from services.vehicle_sim.plant import (
     LongitudinalPlant,

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def start(args: list[str], env: dict[str, str] | None = None) -> tuple[subprocess.Popen[str], str]:
-    p = subprocess.Popen([sys.executable, "-m", "services.cli", "hermes", "--host", "127.0.0.1", "--port", "0", *args],
+    p = subprocess.Popen([sys.executable, "-m", "tools.cli", "hermes", "--host", "127.0.0.1", "--port", "0", *args],
                          cwd=ROOT, env={**os.environ, **(env or {})}, stderr=subprocess.PIPE, text=True)  # fmt: skip
     assert p.stderr is not None
     lines = []
@@ -65,10 +65,10 @@ def test_cli_config_errors_exit_2(tmp_path: Path) -> None:
     bad = tmp_path / "auth.yaml"
     bad.write_text("tokens: [{token: x, role: nobody}]")
     for args in (["--auth", str(bad)], ["--tls-cert", str(bad)], ["--intersection", str(tmp_path / "none.yaml")]):
-        r = subprocess.run([sys.executable, "-m", "services.cli", "hermes", "--port", "0", *args], cwd=ROOT,
+        r = subprocess.run([sys.executable, "-m", "tools.cli", "hermes", "--port", "0", *args], cwd=ROOT,
                            capture_output=True, text=True, timeout=30)  # fmt: skip
         assert r.returncode == 2, (args, r.stderr)
         assert "configuration error" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "services.cli", "hermes", "--relay", "sometimes"], cwd=ROOT,
+    r = subprocess.run([sys.executable, "-m", "tools.cli", "hermes", "--relay", "sometimes"], cwd=ROOT,
                        capture_output=True, text=True, timeout=30)  # fmt: skip
     assert r.returncode == 2 and "invalid choice" in r.stderr

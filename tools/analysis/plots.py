@@ -23,11 +23,11 @@ from services.controller import law
 from services.controller.law import LawConfig
 
 if TYPE_CHECKING:
-    from services.controller.sim import SimResult
+    from tools.analysis.metrics import SimResult
 
 __all__ = ["ca_occupancy_intervals", "plot_crossing", "plot_sim_result"]
 
-log = logging.getLogger("cic.controller.plots")
+log = logging.getLogger(__name__)
 
 
 def ca_occupancy_intervals(

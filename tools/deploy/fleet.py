@@ -13,7 +13,7 @@ goes -- is its LAN.  Multicast therefore never leaves a vehicle's bridge, and no
 
 ``cic fleet up`` writes that file into the output folder and starts it in two steps: everything but the
 simulators, then -- when those are running -- the simulators, released together at one instant (a start
-file in the output folder, see :mod:`services.demo.timewarp`), so the vehicles start from the scenario's
+file in the output folder, see :mod:`tools.demo.timewarp`), so the vehicles start from the scenario's
 initial conditions at the same moment.  ``--time-scale`` runs the fleet faster through the same clock warp as
 ``cic demo``.  ``cic fleet compose SCENARIO -o deploy/fleet.yml`` writes the file without starting it
 (``deploy/fleet.yml`` is the paper's scenario; ``docker compose -f deploy/fleet.yml up -d`` also runs it,
@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, Any
 import yaml
 
 from odvd.flags import normalise_flags
-from services.deploy.engine import (
+from tools.deploy.engine import (
     LABEL_SERVICE,
     DeployError,
     connect,
@@ -60,7 +60,7 @@ CAN_GROUP = "239.74.163.2"
 SIM_START_DELAY_S = 6.0  # real s between the simulators' release and their start: gnss_proxy (re)connects
 SIM_RELEASE_S = 0.5  # real s from the simulators' readiness (their imports done) to their release
 START_FILE = "start-at"  # in the output folder: the simulators' start barrier
-LAUNCHER = ["python", "-m", "services.demo.timewarp"]
+LAUNCHER = ["python", "-m", "tools.demo.timewarp"]
 DATA_DIR = "/var/lib/cic"  # in the image, owned by the service user
 # the output folder (cic fleet up: a host folder), else a named volume
 DATA_VOLUME = "${CIC_FLEET_OUT:-cic-fleet-data}:" + DATA_DIR
@@ -76,7 +76,7 @@ HEADER = """\
 # CIC_FLEET_OUT (cic fleet up: out/fleet), else the volume cic-fleet-data.
 # Each vehicle's services are on its own bridge network (its LAN); Hermes and the comm_5g containers share
 # the internal network g5.  Settings (environment): CIC_IMAGE, CIC_HERMES_PORT, CIC_FLEET_OUT,
-# CIC_SCENARIO_DIR, CIC_FLEET_START_FILE, CIC_SIM_START_DELAY, CIC_TIME_WARP (services/deploy/fleet.py).
+# CIC_SCENARIO_DIR, CIC_FLEET_START_FILE, CIC_SIM_START_DELAY, CIC_TIME_WARP (tools/deploy/fleet.py).
 """
 
 
@@ -113,7 +113,7 @@ class FleetPlan:
     @classmethod
     def from_scenario(cls, scenario_file: Path, *, cid_base: int = DEFAULT_CID_BASE) -> FleetPlan:
         from services.common.geometry import IntersectionError
-        from services.controller.sim import Scenario, ScenarioError
+        from services.common.scenario import Scenario, ScenarioError
 
         try:
             sc = Scenario.load(scenario_file)
@@ -172,7 +172,8 @@ def _base(
 
 def fleet_compose(plan: FleetPlan, *, law_flags: Sequence[str] = ()) -> dict[str, Any]:
     """The compose document of a fleet (see the module doc)."""
-    from services.demo.main import ID_ACTUATION, ID_CAN, ID_COMM, ID_CONTROLLER, ID_GNSS, SIM_PREIMPORT
+    from services.common import lan as stamps
+    from tools.demo.main import SIM_PREIMPORT
 
     scen = f"/etc/cic/scenario/{plan.scenario_file}"
     inter = f"/etc/cic/scenario/{plan.intersection_file}"
@@ -211,20 +212,20 @@ def fleet_compose(plan: FleetPlan, *, law_flags: Sequence[str] = ()) -> dict[str
         barrier = {"CIC_START_FILE": "${CIC_FLEET_START_FILE:-}", "CIC_PREIMPORT": SIM_PREIMPORT}
         add("vehicle_sim", sim, {lan: {"aliases": ["vehicle-sim"]}}, barrier)
         services[f"{v.slug}-vehicle_sim"]["volumes"].append(DATA_VOLUME)  # the start file
-        add("gnss_proxy", od4("gnss-proxy", "--nmea-tcp", f"vehicle-sim:{NMEA_PORT}", sender=ID_GNSS), on_lan)
-        add("can_proxy", od4("can-proxy", *can, sender=ID_CAN), on_lan)
-        act = ["actuation", *can, "--request-sender", str(ID_CONTROLLER)]
+        add("gnss_proxy", od4("gnss-proxy", "--nmea-tcp", f"vehicle-sim:{NMEA_PORT}", sender=stamps.GNSS), on_lan)
+        add("can_proxy", od4("can-proxy", *can, sender=stamps.CAN), on_lan)
+        act = ["actuation", *can, "--request-sender", str(stamps.CONTROLLER)]
         if v.automation == "human":
             act.append("--dry-run")  # nothing may command a human-driven vehicle
-        add("actuation", od4(*act, sender=ID_ACTUATION), on_lan)
+        add("actuation", od4(*act, sender=stamps.ACTUATION), on_lan)
         ctl = ["controller", "--scenario", scen, "--intersection", inter, "--whoami", v.whoami,
-               "--gnss-id", str(ID_GNSS), "--can-id", str(ID_CAN), *law_flags]  # fmt: skip
-        add("controller", od4(*ctl, sender=ID_CONTROLLER), on_lan)
+               "--gnss-id", str(stamps.GNSS), "--can-id", str(stamps.CAN), *law_flags]  # fmt: skip
+        add("controller", od4(*ctl, sender=stamps.CONTROLLER), on_lan)
         link = ["comm-5g", "--hermes", f"ws://hermes:{HERMES_PORT_IN_CONTAINER}/v1/vehicles",
                 "--whoami", v.whoami, "--vehicle-type", v.vehicle_type, "--automation", v.automation,
                 "--length", f"{v.length:g}", "--intersection", inter, "--path", v.path,
-                "--gnss-id", str(ID_GNSS), "--controller-id", str(ID_CONTROLLER)]  # fmt: skip
-        add("comm_5g", od4(*link, sender=ID_COMM), {lan: {}, "g5": {}})
+                "--gnss-id", str(stamps.GNSS), "--controller-id", str(stamps.CONTROLLER)]  # fmt: skip
+        add("comm_5g", od4(*link, sender=stamps.COMM_5G), {lan: {}, "g5": {}})
         services[f"{v.slug}-comm_5g"]["depends_on"] = ["hermes"]
         rec = f"{DATA_DIR}/{v.whoami}.rec"
         add("recorder", ["od4", "record", "--cid", cid, "-o", rec], on_lan)
@@ -290,7 +291,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _law_flags(which: str) -> list[str]:
-    from services.demo.main import ROBUST_LAW, law_flags
+    from tools.demo.main import ROBUST_LAW, law_flags
 
     return list(law_flags(ROBUST_LAW)) if which == "robust" else []
 
@@ -324,7 +325,7 @@ class FleetFiles:
 
 def prepare(args: argparse.Namespace, plan: FleetPlan) -> FleetFiles:
     """Write the compose file into the output folder; the environment ``docker compose`` needs for it."""
-    from services.demo.timewarp import WarpSpec
+    from tools.demo.timewarp import WarpSpec
 
     out = Path(getattr(args, "out", Path("out") / "fleet")).resolve()
     out.mkdir(parents=True, exist_ok=True)
@@ -374,7 +375,7 @@ def _wait(cl: DockerClient, project: str, names: Sequence[str], timeout: float, 
 
 
 def up(args: argparse.Namespace) -> int:
-    from services.demo.timewarp import release
+    from tools.demo.timewarp import release
 
     plan = FleetPlan.from_scenario(args.scenario, cid_base=args.cid_base)
     if not 0.1 <= args.time_scale <= 10.0:

@@ -18,7 +18,7 @@ Exit code: 0 only if every vehicle crossed, in the scenario's expected order (it
 with no conflict-area overlap; 1 if not; 2 for a configuration error; 130 when stopped by Ctrl-C.
 
 ``--time-scale S`` runs the whole fleet S times faster than real time (every child process's clocks are
-warped together, see :mod:`services.demo.timewarp`); metrics and figures are in scenario seconds.
+warped together, see :mod:`tools.demo.timewarp`); metrics and figures are in scenario seconds.
 """
 
 from __future__ import annotations
@@ -41,22 +41,21 @@ from pathlib import Path
 from typing import Any
 
 from odvd.flags import normalise_flags
-from services.demo.procs import ProcessGroup
-from services.demo.timewarp import ENV as WARP_ENV
-from services.demo.timewarp import PREIMPORT_ENV, START_ENV, START_FILE_ENV, WarpSpec
-from services.demo.timewarp import release as release_start
+from services.common import lan
+from tools.demo.procs import ProcessGroup
+from tools.demo.timewarp import ENV as WARP_ENV
+from tools.demo.timewarp import PREIMPORT_ENV, START_ENV, START_FILE_ENV, WarpSpec
+from tools.demo.timewarp import release as release_start
 
 __all__ = ["DemoPlan", "VehiclePlan", "build_parser", "main", "plan_demo"]
 
-log = logging.getLogger("services.demo")
+log = logging.getLogger("tools.demo")
 
 REPO_SCENARIO = Path("scenarios") / "astazero.yaml"
 # The controller engineer's settings for sampled, delayed 5G data (scenarios/astazero.yaml, law notes):
 # predict neighbour states to the present, with boundary layers against chatter; commands jerk-limited
 # (10 m/s^3: with the boundary layers this costs neither conflicts nor settling, see the controller notes).
 ROBUST_LAW: dict[str, Any] = {"predict": True, "eps_p": 1.0, "eps_v": 0.5, "j_max": 10.0}
-# senderStamps on each vehicle's LAN (OpenDLV: one per microservice)
-ID_GNSS, ID_CAN, ID_ACTUATION, ID_CONTROLLER, ID_COMM = 0, 1, 2, 3, 4
 CAN_GROUP = "239.74.163.2"
 CAN_PORT_BASE = 43100  # + CID: each vehicle its own CAN bus
 STARTUP_TIMEOUT_S = 60.0  # real seconds for every child to come up
@@ -65,7 +64,7 @@ SIM_START_DELAY_S = 3.0  # real seconds from then to the vehicles' start (gnss_p
 CROSSED_MARGIN_S = 3.0  # scenario seconds recorded after the last vehicle has crossed
 MONITOR_DEFAULT_PORT = 8080
 # what vehicle-sim imports only when it runs: imported before the start barrier
-SIM_PREIMPORT = "services.controller.sim,services.common.geometry,services.common.can_loopback,cantools,yaml"
+SIM_PREIMPORT = "services.common.scenario,services.common.geometry,services.common.canbus.loopback,cantools,yaml"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -223,25 +222,25 @@ def child_commands(plan: DemoPlan, hermes_url: str, *, verbose: bool = False) ->
 
         rec = ["od4", "record", "--cid", cid, "--mcast-if", "127.0.0.1", "-o", str(plan.rec_file(v))]
         out.append((f"{w}-recorder", rec))
-        out.append(service("gnss_proxy", "gnss-proxy", ID_GNSS, "--nmea-tcp", f"127.0.0.1:{v.nmea_port}"))
-        out.append(service("can_proxy", "can-proxy", ID_CAN, *can))
+        out.append(service("gnss_proxy", "gnss-proxy", lan.GNSS, "--nmea-tcp", f"127.0.0.1:{v.nmea_port}"))
+        out.append(service("can_proxy", "can-proxy", lan.CAN, *can))
         # a human-driven vehicle: the actuation only logs (--dry-run), nothing may command it
         dry = ["--dry-run"] if v.human else []
         out.append(
             service(
-                "actuation", "actuation", ID_ACTUATION, *can, "--request-sender", str(ID_CONTROLLER), *dry
+                "actuation", "actuation", lan.ACTUATION, *can, "--request-sender", str(lan.CONTROLLER), *dry
             )
         )
-        ids = ["--gnss-id", str(ID_GNSS), "--can-id", str(ID_CAN)]
+        ids = ["--gnss-id", str(lan.GNSS), "--can-id", str(lan.CAN)]
         out.append(
-            service("controller", "controller", ID_CONTROLLER, "--scenario", sc, "--intersection", inter,
+            service("controller", "controller", lan.CONTROLLER, "--scenario", sc, "--intersection", inter,
                     "--whoami", w, *ids, *plan.law_flags)
         )  # fmt: skip
         vehicle = ["--whoami", w, "--vehicle-type", v.vehicle_type, "--automation", v.automation,
                    "--length", f"{v.length:g}", "--path", v.path]  # fmt: skip
-        link = ["--hermes", f"{hermes_url}/v1/vehicles", "--intersection", inter, "--gnss-id", str(ID_GNSS),
-                "--controller-id", str(ID_CONTROLLER)]  # fmt: skip
-        out.append(service("comm_5g", "comm-5g", ID_COMM, *vehicle, *link))
+        link = ["--hermes", f"{hermes_url}/v1/vehicles", "--intersection", inter, "--gnss-id", str(lan.GNSS),
+                "--controller-id", str(lan.CONTROLLER)]  # fmt: skip
+        out.append(service("comm_5g", "comm-5g", lan.COMM_5G, *vehicle, *link))
         delay = f"{SIM_START_DELAY_S * plan.time_scale:g}"  # warped seconds
         sim = ["vehicle-sim", "--scenario", sc, "--vehicle", w, "--intersection", inter,
                "--nmea-host", "127.0.0.1", "--nmea-tcp-port", str(v.nmea_port), *can, "--start-delay", delay,
@@ -284,7 +283,7 @@ class Demo:
         if plan.time_scale != 1.0:
             self.warp = WarpSpec.now(plan.time_scale)
             env[WARP_ENV] = str(self.warp)
-        launcher = ("-m", "services.demo.timewarp")
+        launcher = ("-m", "tools.demo.timewarp")
         # children import the project from where this process does (a checkout or an installed wheel)
         root = str(Path(__file__).resolve().parents[2])
         env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -396,11 +395,11 @@ class Demo:
 
     async def run_live(self) -> dict[str, Any]:
         from odvd.session import OD4Session
-        from services.demo.live import LiveView, VehicleView, render
+        from tools.demo.live import LiveView, VehicleView, render
 
         sc = self.scenario
         views = [
-            VehicleView(v.whoami, v.cid, v.path, v.length, v.human, gnss_id=ID_GNSS)
+            VehicleView(v.whoami, v.cid, v.path, v.length, v.human, gnss_id=lan.GNSS)
             for v in self.plan.vehicles
         ]
         live = LiveView(sc.intersection, sc.r_cz, views, time_scale=self.plan.time_scale)
@@ -484,7 +483,8 @@ def _expected_order(scenario: Any) -> list[str]:
 
 def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True) -> dict[str, Any]:
     """metrics.json and the figures from the recordings; returns the metrics."""
-    from services.demo.analysis import crossing_metrics, load_track
+    from services.controller.law import LawConfig
+    from tools.analysis.recordings import crossing_metrics, load_track
 
     tracks = []
     for v in plan.vehicles:
@@ -495,11 +495,11 @@ def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True)
         tracks.append(
             load_track(
                 rec, v.whoami, lambda la, lo, pn=path_name: scenario.intersection.path_position(pn, la, lo),
-                gnss_id=ID_GNSS, can_id=ID_CAN, controller_id=ID_CONTROLLER, time_scale=plan.time_scale,
+                gnss_id=lan.GNSS, can_id=lan.CAN, controller_id=lan.CONTROLLER, time_scale=plan.time_scale,
             )
         )  # fmt: skip
     crossing = crossing_metrics(scenario, tracks)
-    law = scenario.law
+    law = LawConfig.from_mapping(scenario.law, source=scenario.source)
     metrics: dict[str, Any] = {
         "scenario": scenario.name,
         "law": {k: getattr(law, k) for k in law.__dataclass_fields__},
@@ -523,7 +523,7 @@ def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True)
         "hermes_log": "hermes.log",
     }
     if plots:
-        from services.controller.plots import plot_crossing
+        from tools.analysis.plots import plot_crossing
 
         names = [vs.whoami for vs in scenario.vehicles]
         files = plot_crossing(
@@ -574,7 +574,8 @@ def main(argv: Sequence[str]) -> int:
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
                         format="%(levelname)s %(name)s: %(message)s")  # fmt: skip
     from services.common.geometry import IntersectionError
-    from services.controller.sim import Scenario, ScenarioError
+    from services.common.scenario import Scenario, ScenarioError
+    from services.controller.law import LawConfig
 
     scenario_file = args.scenario
     if scenario_file is None:
@@ -588,7 +589,8 @@ def main(argv: Sequence[str]) -> int:
         scenario = Scenario.load(scenario_file)
         overrides = dict(ROBUST_LAW) if args.law == "robust" else {}
         if overrides:
-            scenario = dataclasses.replace(scenario, law=dataclasses.replace(scenario.law, **overrides))
+            scenario = dataclasses.replace(scenario, law={**scenario.law, **overrides})
+        LawConfig.from_mapping(scenario.law, source=scenario.source)  # a bad law section is a config error
         port = args.port
         if port is None:
             port = 0 if args.no_monitor or not _port_free(MONITOR_DEFAULT_PORT) else MONITOR_DEFAULT_PORT

@@ -1,6 +1,6 @@
 """Faster than real time for unmodified services: one clock warp shared by every process of the demo.
 
-``python -m services.demo.timewarp CIC-ARGS...`` (the demo's launcher of every child, see :func:`main`)
+``python -m tools.demo.timewarp CIC-ARGS...`` (the demo's launcher of every child, see :func:`main`)
 runs ``cic CIC-ARGS...`` with the process's clocks scaled by ``S`` around a common epoch, read from
 ``CIC_TIME_WARP=S:WALL_EPOCH:MONOTONIC_EPOCH``:
 
@@ -99,7 +99,7 @@ def install(spec: WarpSpec) -> None:
 
 
 def main(argv: list[str]) -> int:
-    """``python -m services.demo.timewarp CIC-ARGS...``: the demo's launcher of every child.
+    """``python -m tools.demo.timewarp CIC-ARGS...``: the demo's launcher of every child.
 
     Installs the clock warp of ``CIC_TIME_WARP`` (if any), imports the subcommand's module (and the
     comma-separated modules of ``CIC_PREIMPORT``), and then waits for the start time: ``CIC_START_AT`` (a
@@ -119,8 +119,8 @@ def main(argv: list[str]) -> int:
             install(spec)
     import importlib
 
-    from services.cli import COMMANDS
-    from services.cli import main as cic_main
+    from tools.cli import COMMANDS
+    from tools.cli import main as cic_main
 
     if argv and argv[0] in COMMANDS:
         importlib.import_module(COMMANDS[argv[0]][0].split(":")[0])

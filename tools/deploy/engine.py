@@ -32,7 +32,7 @@ __all__ = [
     "wait_healthy",
 ]
 
-log = logging.getLogger("services.deploy.engine")
+log = logging.getLogger("tools.deploy.engine")
 
 LABEL_PROJECT = "com.docker.compose.project"
 LABEL_COMPOSE_SERVICE = "com.docker.compose.service"

@@ -4,8 +4,8 @@ Each vehicle's recording holds its LAN: gnss_proxy's ``GeodeticWgs84Reading`` (t
 the vehicle's path), can_proxy's ``GroundSpeedReading`` and ``AccelerationReading``, the controller's
 ``cic.ControllerState`` and comm_5g's ``cic.LinkStatus``.  The series are resampled on one time base
 (sample timestamps, so the same for every vehicle) and handed to the simulator's own metrics
-(:func:`services.controller.sim.compute_metrics`) and figures
-(:func:`services.controller.plots.plot_crossing`), so ``metrics.json`` has the keys ``cic sim`` writes.
+(:func:`tools.analysis.metrics.compute_metrics`) and figures
+(:func:`tools.analysis.plots.plot_crossing`), so ``metrics.json`` has the keys ``cic sim`` writes.
 """
 
 from __future__ import annotations
@@ -23,10 +23,11 @@ import numpy.typing as npt
 from odvd import default_message_set
 from odvd.errors import FrameError, UnknownMessageError
 from odvd.rec import read_recording
+from services.controller.law import LawConfig
 
 __all__ = ["Track", "crossing_metrics", "load_track", "resample"]
 
-log = logging.getLogger("services.demo.analysis")
+log = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 GRID_HZ = 20.0
@@ -148,13 +149,13 @@ class Crossing:
 
 
 def crossing_metrics(scenario: Any, tracks: Sequence[Track], *, t_start: float | None = None) -> Crossing:
-    """The simulator's metrics of a recorded crossing (``scenario``: a ``services.controller.sim.Scenario``).
+    """The simulator's metrics of a recorded crossing (``scenario``: a ``services.common.scenario.Scenario``).
 
     ``t_start`` (s since the epoch) is time zero; default: the first position sample of any vehicle.
     Raises ValueError if a vehicle has no positions.
     """
     from services.controller.platoon import MemberInfo, virtual_platoon_order
-    from services.controller.sim import SimResult, compute_metrics
+    from tools.analysis.metrics import SimResult, compute_metrics
 
     names = [v.whoami for v in scenario.vehicles]
     by_name = {tr.whoami: tr for tr in tracks}
@@ -201,7 +202,7 @@ def crossing_metrics(scenario: Any, tracks: Sequence[Track], *, t_start: float |
         ca_exit=ca_exit,
         p0=p[:1],
         v0=v[:1],
-        law=scenario.law,
+        law=LawConfig.from_mapping(scenario.law, source=scenario.source),
     )
     metrics = compute_metrics(res)[0]
     return Crossing(metrics, t, p, v, a, order, float(t0))

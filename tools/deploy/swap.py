@@ -16,7 +16,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from services.deploy.engine import DeployError, HealthWait, wait_healthy
+from tools.deploy.engine import DeployError, HealthWait, wait_healthy
 
 if TYPE_CHECKING:
     from docker import DockerClient
@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 
 __all__ = ["LABEL_SWAPPED_FROM", "SwapResult", "replacement_config", "swap_container"]
 
-log = logging.getLogger("services.deploy.swap")
+log = logging.getLogger("tools.deploy.swap")
 
 LABEL_SWAPPED_FROM = "cic.swapped-from"
 STOP_TIMEOUT_S = 10

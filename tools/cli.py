@@ -14,14 +14,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "hermes": ("services.hermes.service:main", "the Hermes traffic manager (edge server)"),
     "comm-5g": ("services.comm_5g.service:main", "the vehicle's 5G link between its OD4 LAN and Hermes"),
     "controller": ("services.controller.service:main", "the finite-time distributed crossing controller"),
-    "sim": ("services.controller.sim:main", "closed-loop simulation of a crossing scenario"),
+    "sim": ("tools.sim.cli:main", "closed-loop simulation of a crossing scenario"),
     "gnss-proxy": ("services.gnss_proxy.service:main", "GNSS receiver (NMEA) to OD4"),
     "can-proxy": ("services.can_proxy.service:main", "vehicle CAN bus (DBC) to OD4"),
     "actuation": ("services.actuation.service:main", "acceleration requests to CAN, with limits and a watchdog"),
     "vehicle-sim": ("services.vehicle_sim.service:main", "one simulated vehicle speaking NMEA and CAN"),
-    "demo": ("services.demo.main:main", "the paper's three-vehicle crossing, live, as local processes"),
-    "vehicle": ("services.deploy.vehicle:main", "a vehicle's containers: status, swap"),
-    "fleet": ("services.deploy.fleet:main", "bring a fleet scenario up or down with Docker"),
+    "demo": ("tools.demo.main:main", "the paper's three-vehicle crossing, live, as local processes"),
+    "vehicle": ("tools.deploy.vehicle:main", "a vehicle's containers: status, swap"),
+    "fleet": ("tools.deploy.fleet:main", "bring a fleet scenario up or down with Docker"),
 }
 
 

@@ -1,6 +1,6 @@
 """Child processes of the demo: started in their own process groups, logged to files, never left behind.
 
-Every child is a ``cic`` subcommand run by this interpreter (``python -m services.cli ...``), in a new
+Every child is a ``cic`` subcommand run by this interpreter (``python -m tools.cli ...``), in a new
 process group (a Ctrl-C in the terminal reaches only the demo, which then stops the children in order),
 with its stdout and stderr in ``LOGDIR/NAME.log``.  On Linux each child also gets ``PR_SET_PDEATHSIG``
 (SIGTERM), so even a demo killed with SIGKILL leaves no child running.  :meth:`ProcessGroup.stop_all`
@@ -24,7 +24,7 @@ from typing import IO
 
 __all__ = ["Child", "ProcessGroup"]
 
-log = logging.getLogger("services.demo.procs")
+log = logging.getLogger("tools.demo.procs")
 
 PR_SET_PDEATHSIG = 1
 
@@ -67,7 +67,7 @@ class ProcessGroup:
         log_dir: Path,
         *,
         env: Mapping[str, str] | None = None,
-        launcher: Sequence[str] = ("-m", "services.cli"),
+        launcher: Sequence[str] = ("-m", "tools.cli"),
         python: str | None = None,
     ) -> None:
         self.log_dir = log_dir

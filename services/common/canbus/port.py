@@ -1,0 +1,356 @@
+"""One python-can bus for an asyncio service (:class:`CanPort`), and its configuration.
+
+:class:`CanPort` owns one ``can.Bus`` (any python-can interface: ``socketcan``, ``udp_multicast``,
+``virtual``, ``pcan``, ...; imported lazily by python-can).  A reader thread receives frames (python-can's
+receive blocks) and hands them to the asyncio loop; error frames and receive errors are counted; a bus that
+goes off (bus-off error frame) or away (closed device, ENODEV/ENETDOWN) is reopened with exponential
+backoff.  Sending happens on the caller's thread with a short timeout.  What the frames mean is the
+mapping's business (:mod:`services.common.canbus.mapping`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import errno
+import logging
+import threading
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    import can
+
+__all__ = ["CAN_ERR_BUSOFF", "CanBusConfig", "CanConfigError", "CanCounters", "CanPort", "parse_can_options"]
+
+log = logging.getLogger(__name__)
+
+# linux/can/error.h: error class bits in the identifier of an error frame
+CAN_ERR_TX_TIMEOUT = 0x001
+CAN_ERR_CRTL = 0x004
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_RESTARTED = 0x100
+
+
+class CanConfigError(ValueError):
+    """The CAN bus configuration cannot work (unknown interface, missing back-end package)."""
+
+
+def _parse_value(text: str) -> Any:
+    low = text.lower()
+    if low in ("true", "yes", "on"):
+        return True
+    if low in ("false", "no", "off"):
+        return False
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    return text
+
+
+def parse_can_options(items: list[str] | None) -> dict[str, Any]:
+    """``["port=43114", "fd=false"]`` -> ``{"port": 43114, "fd": False}`` (python-can bus keyword arguments)."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        k, sep, v = item.partition("=")
+        if not sep or not k.strip():
+            raise CanConfigError(f"CAN option {item!r}: expected KEY=VALUE")
+        out[k.strip().replace("-", "_")] = _parse_value(v.strip())
+    return out
+
+
+@dataclass(frozen=True)
+class CanBusConfig:
+    """A python-can bus: ``interface`` (socketcan, udp_multicast, virtual, pcan, ...), ``channel``, ``bitrate``,
+    and any other keyword arguments of that interface in ``options``."""
+
+    interface: str = "virtual"
+    channel: str = "cic"
+    bitrate: int | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
+
+    def describe(self) -> str:
+        return f"{self.interface}:{self.channel}"
+
+    @classmethod
+    def parse(cls, spec: CanBusConfig | str) -> CanBusConfig:
+        """``"virtual:cic"``, ``"socketcan:vcan0"``, ``"udp_multicast:239.74.163.2"`` (or a config, unchanged)."""
+        if isinstance(spec, CanBusConfig):
+            return spec
+        interface, sep, channel = spec.partition(":")
+        if not sep or not interface or not channel:
+            raise CanConfigError(f"CAN bus {spec!r}: expected INTERFACE:CHANNEL, e.g. socketcan:can0")
+        return cls(interface=interface, channel=channel)
+
+    def kwargs(self) -> dict[str, Any]:
+        kw: dict[str, Any] = {"interface": self.interface, "channel": self.channel}
+        if self.bitrate:
+            kw["bitrate"] = self.bitrate
+        if self.interface == "udp_multicast":
+            kw.setdefault("fd", False)  # classic CAN unless asked otherwise
+        kw.update(self.options)
+        return kw
+
+
+@dataclass
+class CanCounters:
+    rx_frames: int = 0
+    tx_frames: int = 0
+    error_frames: int = 0
+    bus_off: int = 0
+    receive_errors: int = 0
+    send_errors: int = 0
+    opens: int = 0
+    open_failures: int = 0
+    reopens: int = 0
+    dropped_closed: int = 0  # sends while the bus was down
+    dropped_overload: int = 0  # received frames dropped because the event loop fell behind by MAX_PENDING
+    callback_errors: int = 0  # frame callbacks that raised
+
+    def as_dict(self) -> dict[str, int]:
+        return {f"can_{k}": v for k, v in self.__dict__.items()}
+
+
+_DEVICE_GONE = {errno.ENODEV, errno.ENETDOWN, errno.EBADF, errno.ENXIO, errno.EPIPE, errno.EIO, errno.ENOTCONN,
+                errno.ENETUNREACH}  # fmt: skip
+MAX_CONSECUTIVE_ERRORS = 20
+MAX_PENDING = 10_000  # received frames handed to the event loop and not yet processed
+
+
+def _device_gone(exc: BaseException, bus: Any) -> bool:
+    if getattr(bus, "_is_shutdown", False) or getattr(bus, "_open", True) is False:
+        return True
+    e: BaseException | None = exc
+    while e is not None:
+        code = getattr(e, "errno", None) or getattr(e, "error_code", None)
+        if code in _DEVICE_GONE:
+            return True
+        e = e.__cause__ or e.__context__
+    return False
+
+
+class CanPort:
+    """One python-can bus for an asyncio service; see the module doc.
+
+    ``on_frame(msg)`` runs on the event loop for every data frame; ``on_error_frame(msg)`` for error frames.
+    The bus is always read (frames nobody wants are dropped), so no back-end queue grows without bound.
+    """
+
+    def __init__(
+        self,
+        config: CanBusConfig,
+        *,
+        on_frame: Callable[[can.Message], None] | None = None,
+        on_error_frame: Callable[[can.Message], None] | None = None,
+        name: str = "can",
+        backoff_min: float = 0.1,
+        backoff_max: float = 5.0,
+        recv_timeout: float = 0.05,
+        send_timeout: float = 0.005,
+    ) -> None:
+        self.config = config
+        self.on_frame = on_frame
+        self.on_error_frame = on_error_frame
+        self.name = name
+        self.backoff_min, self.backoff_max = backoff_min, backoff_max
+        self.recv_timeout = recv_timeout
+        self.send_timeout = send_timeout
+        self.counters = CanCounters()
+        self._bus: Any = None
+        self._lock = threading.Lock()
+        self._halt = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._opened = asyncio.Event()
+        self._config_error: BaseException | None = None
+        self._logged: set[str] = set()
+        self._pending = 0
+        self._pending_lock = threading.Lock()
+        self.last_rx = 0.0
+
+    # -- lifecycle ---------------------------------------------------------------------------------------
+    async def start(self, *, wait_open: float = 2.0) -> CanPort:
+        """Start the bus thread; wait up to ``wait_open`` s for the first open (it keeps retrying after that).
+
+        Raises :class:`CanConfigError` if the interface does not exist or its package is missing.
+        """
+        self._loop = asyncio.get_running_loop()
+        self._halt.clear()
+        self._thread = threading.Thread(target=self._main, name=f"{self.name} {self.config.describe()}", daemon=True)
+        self._thread.start()
+        deadline = time.monotonic() + wait_open
+        while time.monotonic() < deadline and not self.is_open and self._config_error is None:
+            await asyncio.sleep(0.01)
+        if self._config_error is not None:
+            await self.close()
+            raise CanConfigError(str(self._config_error)) from self._config_error
+        return self
+
+    async def close(self) -> None:
+        self._halt.set()
+        t = self._thread
+        if t is not None:
+            await asyncio.to_thread(t.join, 3.0)
+            self._thread = None
+        self._close_bus()
+
+    @property
+    def is_open(self) -> bool:
+        return self._bus is not None
+
+    async def wait_open(self, timeout: float = 5.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while not self.is_open:
+            if time.monotonic() > deadline:
+                return False
+            await asyncio.sleep(0.01)
+        return True
+
+    def _log_once(self, key: str, msg: str, *args: Any) -> None:
+        if key not in self._logged:
+            self._logged.add(key)
+            log.warning(msg + " (logged once; see counters)", *args)
+
+    def _open(self) -> Any:
+        import can
+
+        try:
+            bus = can.Bus(**self.config.kwargs())
+        except can.CanInterfaceNotImplementedError as exc:
+            raise CanConfigError(f"CAN interface {self.config.interface!r}: {exc}") from exc
+        except (ImportError, TypeError) as exc:
+            raise CanConfigError(f"CAN interface {self.config.interface!r}: {exc}") from exc
+        return bus
+
+    def _close_bus(self) -> None:
+        with self._lock:
+            bus, self._bus = self._bus, None
+        if bus is not None:
+            with contextlib.suppress(Exception):
+                bus.shutdown()
+
+    def _main(self) -> None:
+        delay = self.backoff_min
+        first = True
+        consecutive = 0
+        while not self._halt.is_set():
+            if self._bus is None:
+                try:
+                    bus = self._open()
+                except CanConfigError as exc:
+                    self._config_error = exc
+                    log.error("%s: %s", self.name, exc)
+                    return
+                except Exception as exc:  # CanInitializationError, OSError (no such device), ...
+                    self.counters.open_failures += 1
+                    self._log_once("open", "%s: cannot open CAN bus %s: %s (retrying with backoff)", self.name,
+                                   self.config.describe(), exc)  # fmt: skip
+                    self._halt.wait(delay)
+                    delay = min(self.backoff_max, delay * 2)
+                    continue
+                with self._lock:
+                    self._bus = bus
+                self.counters.opens += 1
+                if not first:
+                    self.counters.reopens += 1
+                    log.info("%s: CAN bus %s reopened", self.name, self.config.describe())
+                else:
+                    log.info("%s: CAN bus %s open", self.name, self.config.describe())
+                first = False
+                consecutive = 0
+            bus = self._bus
+            try:
+                msg = bus.recv(self.recv_timeout)
+            except Exception as exc:
+                self.counters.receive_errors += 1
+                consecutive += 1
+                gone = _device_gone(exc, bus)
+                if gone or consecutive >= MAX_CONSECUTIVE_ERRORS:
+                    self._log_once("gone", "%s: CAN bus %s failed: %s (reopening with backoff)", self.name,
+                                   self.config.describe(), exc)  # fmt: skip
+                    self._close_bus()
+                    self._halt.wait(delay)
+                    delay = min(self.backoff_max, delay * 2)
+                else:
+                    self._log_once("rx", "%s: CAN receive error on %s: %s", self.name, self.config.describe(), exc)
+                continue
+            if msg is None:
+                continue
+            consecutive = 0
+            delay = self.backoff_min
+            if msg.is_error_frame:
+                self.counters.error_frames += 1
+                self._post(self.on_error_frame, msg)
+                if msg.arbitration_id & CAN_ERR_BUSOFF:
+                    self.counters.bus_off += 1
+                    self._log_once("busoff", "%s: CAN bus %s is bus-off (reopening with backoff)", self.name,
+                                   self.config.describe())  # fmt: skip
+                    self._close_bus()
+                    self._halt.wait(delay)
+                    delay = min(self.backoff_max, delay * 2)
+                continue
+            self.counters.rx_frames += 1
+            self.last_rx = time.time()
+            self._post(self.on_frame, msg)
+
+    def _post(self, fn: Callable[[Any], None] | None, msg: Any) -> None:
+        if fn is None or self._loop is None:
+            return
+        if self._pending >= MAX_PENDING:
+            self.counters.dropped_overload += 1
+            self._log_once("overload", "%s: event loop behind by %d frames; dropping", self.name, MAX_PENDING)
+            return
+        with self._pending_lock:
+            self._pending += 1
+        with contextlib.suppress(RuntimeError):  # loop closed during shutdown
+            self._loop.call_soon_threadsafe(self._deliver, fn, msg)
+
+    def _deliver(self, fn: Callable[[Any], None], msg: Any) -> None:
+        with self._pending_lock:
+            self._pending -= 1
+        try:
+            fn(msg)
+        except Exception:  # a broken callback must not stop the bus; count it and log it once
+            self.counters.callback_errors += 1
+            self._log_once("cb", "%s: frame callback %r raised", self.name, fn)
+            log.debug("frame callback failed", exc_info=True)
+
+    # -- sending -----------------------------------------------------------------------------------------
+    def send(self, frame_id: int, data: bytes, *, is_extended: bool = False) -> bool:
+        """Send one data frame; False (and counted) if the bus is down or the send failed."""
+        import can
+
+        with self._lock:
+            bus = self._bus
+            if bus is None:
+                self.counters.dropped_closed += 1
+                return False
+            msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=is_extended)
+            try:
+                bus.send(msg, timeout=self.send_timeout)
+            except Exception as exc:
+                self.counters.send_errors += 1
+                self._log_once("tx", "%s: CAN send failed on %s: %s", self.name, self.config.describe(), exc)
+                return False
+        self.counters.tx_frames += 1
+        return True
+
+    def send_message(self, msg: can.Message) -> bool:
+        """Send an already built python-can message (tests use it for error frames)."""
+        with self._lock:
+            bus = self._bus
+            if bus is None:
+                self.counters.dropped_closed += 1
+                return False
+            try:
+                bus.send(msg, timeout=self.send_timeout)
+            except Exception as exc:
+                self.counters.send_errors += 1
+                self._log_once("tx", "%s: CAN send failed on %s: %s", self.name, self.config.describe(), exc)
+                return False
+        self.counters.tx_frames += 1
+        return True

@@ -1,0 +1,1 @@
+"""Analysis of crossing runs, simulated or recorded: metrics, recordings, figures."""

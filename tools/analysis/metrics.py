@@ -1,0 +1,210 @@
+"""Paper metrics of crossing runs (simulated or recorded): settling, conflict-area occupancy, gaps, chatter.
+
+:class:`SimResult` holds the time series of a batch of runs on one time base; :func:`compute_metrics` turns
+it into the keys of ``metrics.json`` (the same for ``cic sim``, ``cic demo`` and ``cic report``), and
+:func:`summarise_monte_carlo` aggregates many runs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from services.controller import law
+from services.controller.law import LawConfig
+
+__all__ = ["SETTLE_SPACING_M", "SETTLE_SPEED_MPS", "SimResult", "compute_metrics", "spacing_error_series",
+           "summarise_monte_carlo"]  # fmt: skip
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.intp]
+BoolArray = npt.NDArray[np.bool_]
+
+SETTLE_SPACING_M = 0.5
+SETTLE_SPEED_MPS = 0.1
+STEADY_WINDOW_S = 5.0  # chatter metrics over this window before the first conflict-area entry
+
+
+@dataclass
+class SimResult:
+    """Time series of a (batch of) simulation(s), in scenario vehicle order."""
+
+    t: FloatArray  # (S,)
+    p: FloatArray  # (S, K, N) path positions of the fronts
+    v: FloatArray  # (S, K, N)
+    a: FloatArray  # (S, K, N) actual accelerations
+    u: FloatArray  # (S, K, N) commands (human: driver model)
+    order: IntArray  # (K, N) vehicle indices in virtual platoon order
+    names: list[str]
+    length: FloatArray  # (N,)
+    human: BoolArray  # (N,)
+    ca_entry: FloatArray  # (N,)
+    ca_exit: FloatArray  # (N,)
+    p0: FloatArray  # (K, N)
+    v0: FloatArray  # (K, N)
+    law: LawConfig
+    wall_s: float = 0.0
+
+
+def _first_true(mask: BoolArray, axis: int = 0) -> IntArray:
+    """Index of the first True along ``axis`` (``-1`` where never)."""
+    idx = np.argmax(mask, axis=axis)
+    return np.where(mask.any(axis=axis), idx, -1)
+
+
+def spacing_error_series(res: SimResult) -> tuple[FloatArray, FloatArray]:
+    """Spacing errors and speed differences to the predecessor, ``(S, K, N-1)``, in platoon order."""
+    kk = np.arange(res.order.shape[0])[:, None]
+    p = res.p[:, kk, res.order]
+    v = res.v[:, kk, res.order]
+    e = law.spacing_errors(p, v, res.length[res.order], res.law)
+    dv = v[..., 1:] - v[..., :-1]
+    return e, dv
+
+
+def compute_metrics(res: SimResult) -> list[dict[str, Any]]:
+    """Per-run metrics, one dict per run.
+
+    * ``settling_time_s``: from then until the first vehicle enters the conflict area, every spacing error
+      is below 0.5 m and every speed difference to the predecessor below 0.1 m/s (None: not settled).
+    * ``first_ca_entry_s``, ``settled_before_ca``.
+    * ``ca_occupancy``: ``[{vehicle, enter_s, exit_s}]``, occupied while front > ca_entry and rear
+      (front - length) < ca_exit; ``ca_conflicts``: overlapping pairs; ``crossing_order``;
+      ``virtual_platoon_order``.
+    * ``min_gap_m``: smallest *virtual* bumper-to-bumper gap (path positions, vehicles on different roads,
+      so negative at the start is possible) to the predecessor while the follower is before its exit;
+      ``min_gap_at_ca_entry_m``: the same when the follower's front enters the conflict area (conflict-free
+      needs more than the conflict-area length).
+    * ``max_abs_accel`` (actuated vehicles), ``steady_accel_rms`` / ``steady_jerk_rms``: chatter in the
+      5 s before the first entry.
+    """
+    t = res.t
+    s_len = t.shape[0]
+    dt = float(t[1] - t[0]) if s_len > 1 else 0.0
+    k, n = res.order.shape
+    front_in = res.p > res.ca_entry  # (S, K, N)
+    rear_out = res.p - res.length > res.ca_exit
+    s_enter = _first_true(front_in)  # (K, N)
+    s_exit = _first_true(rear_out)
+    enter_s = np.where(s_enter >= 0, s_enter * dt, np.nan)
+    exit_s = np.where(s_exit >= 0, s_exit * dt, np.where(s_enter >= 0, np.inf, np.nan))
+    first_entry = np.where(
+        np.isnan(enter_s).all(axis=1), np.nan, np.nanmin(np.where(np.isnan(enter_s), np.inf, enter_s), axis=1)
+    )
+    s_first = np.where(
+        np.isfinite(first_entry), np.round(np.nan_to_num(first_entry, posinf=0) / max(dt, 1e-12)), s_len - 1
+    )
+    s_first = s_first.astype(np.intp)
+    # conflicts: overlapping occupancy intervals [enter, exit)
+    en = np.where(np.isnan(enter_s), np.inf, enter_s)
+    ex = np.where(np.isnan(exit_s), np.inf, exit_s)
+    overlap = (en[:, :, None] < ex[:, None, :]) & (en[:, None, :] < ex[:, :, None]) & np.isfinite(en)[:, :, None]
+    overlap &= np.isfinite(en)[:, None, :]
+    iu = np.triu_indices(n, 1)
+    conflicts = overlap[:, iu[0], iu[1]].sum(axis=1)
+    # settling: all spacing errors < 0.5 m and speed differences < 0.1 m/s from then until the first entry
+    e, dv = spacing_error_series(res)
+    ok = (np.abs(e) < SETTLE_SPACING_M).all(axis=-1) & (np.abs(dv) < SETTLE_SPEED_MPS).all(axis=-1)  # (S, K)
+    steps_idx = np.arange(s_len)[:, None]
+    bad = ~ok & (steps_idx <= s_first[None, :])
+    any_bad = bad.any(axis=0)
+    last_bad = np.where(any_bad, s_len - 1 - np.argmax(bad[::-1], axis=0), -1)
+    settled = last_bad < s_first
+    settling = np.where(settled, (last_bad + 1) * dt, np.nan)
+    # gaps between consecutive platoon members while the follower is before its exit
+    kk = np.arange(k)[:, None]
+    p_r = res.p[:, kk, res.order]
+    l_r = res.length[res.order]
+    gap = p_r[..., :-1] - l_r[:, :-1] - p_r[..., 1:]  # (S, K, N-1)
+    follower_active = ~rear_out[:, kk, res.order][..., 1:]
+    gap = np.where(follower_active, gap, np.inf)
+    min_gap = gap.min(axis=(0, 2)) if n > 1 else np.full(k, np.inf)
+    act = ~res.human
+    max_acc = np.abs(res.a[:, :, act]).max(axis=(0, 2)) if act.any() else np.zeros(k)
+    # chatter: RMS acceleration and jerk of the actuated vehicles in the window before the first entry
+    win = int(round(STEADY_WINDOW_S / max(dt, 1e-12)))
+    in_win = (steps_idx <= s_first[None, :]) & (steps_idx > s_first[None, :] - win)  # (S, K)
+    a_act = res.a[:, :, act] if act.any() else np.zeros((s_len, k, 1))
+    jerk = np.diff(a_act, axis=0, prepend=a_act[:1]) / max(dt, 1e-12)
+    cnt = np.maximum(in_win.sum(axis=0) * a_act.shape[2], 1)
+    acc_rms = np.sqrt(np.sum(np.where(in_win[..., None], a_act**2, 0.0), axis=(0, 2)) / cnt)
+    jerk_rms = np.sqrt(np.sum(np.where(in_win[..., None], jerk**2, 0.0), axis=(0, 2)) / cnt)
+    # virtual gap of each follower to its predecessor when the follower's front enters the conflict area
+    s_ent_r = np.take_along_axis(s_enter, res.order, axis=1)[:, 1:]  # (K, N-1) in platoon order
+    gap_at = np.full(s_ent_r.shape, np.inf)
+    if n > 1:
+        valid = s_ent_r >= 0
+        g_at = gap[np.clip(s_ent_r, 0, None), np.arange(k)[:, None], np.arange(n - 1)[None, :]]
+        gap_at = np.where(valid, g_at, np.inf)
+    min_gap_entry = gap_at.min(axis=1) if n > 1 else np.full(k, np.inf)
+    out = []
+    for r in range(k):
+        occ = [
+            {
+                "vehicle": res.names[i],
+                "enter_s": _json_num(enter_s[r, i]),
+                "exit_s": _json_num(exit_s[r, i]),
+            }
+            for i in range(n)
+        ]
+        crossing = [res.names[i] for i in np.argsort(en[r], kind="stable") if np.isfinite(en[r, i])]
+        out.append(
+            {
+                "settling_time_s": _json_num(settling[r]),
+                "first_ca_entry_s": _json_num(first_entry[r]),
+                "settled_before_ca": bool(settled[r] and np.isfinite(first_entry[r])),
+                "ca_occupancy": occ,
+                "ca_conflicts": int(conflicts[r]),
+                "crossing_order": crossing,
+                "virtual_platoon_order": [res.names[i] for i in res.order[r]],
+                "min_gap_m": _json_num(min_gap[r]),
+                "max_abs_accel": _json_num(max_acc[r]),
+                "min_gap_at_ca_entry_m": _json_num(min_gap_entry[r]),
+                "steady_accel_rms": _json_num(acc_rms[r]),
+                "steady_jerk_rms": _json_num(jerk_rms[r]),
+            }
+        )
+    return out
+
+
+def _json_num(x: Any) -> float | None:
+    x = float(x)
+    return round(x, 4) if math.isfinite(x) else None
+
+
+def summarise_monte_carlo(metrics: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Aggregate per-run metrics: conflict counts, settling rate and settling-time percentiles."""
+    runs = len(metrics)
+    st = np.array([m["settling_time_s"] for m in metrics if m["settling_time_s"] is not None], dtype=float)
+    settled = sum(bool(m["settled_before_ca"]) for m in metrics)
+    gaps = np.array([m["min_gap_m"] for m in metrics if m["min_gap_m"] is not None], dtype=float)
+
+    gaps_entry = [m["min_gap_at_ca_entry_m"] for m in metrics if m.get("min_gap_at_ca_entry_m") is not None]
+    acc_rms = [m["steady_accel_rms"] for m in metrics if m.get("steady_accel_rms") is not None]
+    jerk_rms = [m["steady_jerk_rms"] for m in metrics if m.get("steady_jerk_rms") is not None]
+
+    def pct(q: float) -> float | None:
+        return _json_num(np.percentile(st, q)) if st.size else None
+
+    return {
+        "runs": runs,
+        "runs_with_conflict": sum(m["ca_conflicts"] > 0 for m in metrics),
+        "conflict_rate": runs and sum(m["ca_conflicts"] > 0 for m in metrics) / runs,
+        "settled_before_ca_rate": runs and settled / runs,
+        "settling_time_s": {
+            "p50": pct(50),
+            "p95": pct(95),
+            "max": _json_num(st.max()) if st.size else None,
+            "of_runs": int(st.size),
+        },
+        "min_gap_m": _json_num(gaps.min()) if gaps.size else None,
+        "min_gap_at_ca_entry_m": _json_num(min(gaps_entry)) if gaps_entry else None,
+        "steady_accel_rms_mean": _json_num(np.mean(acc_rms)) if acc_rms else None,
+        "steady_jerk_rms_mean": _json_num(np.mean(jerk_rms)) if jerk_rms else None,
+    }
+

@@ -1,0 +1,1 @@
+"""``cic sim``: closed-loop simulation of a crossing scenario, and its Monte Carlo."""
