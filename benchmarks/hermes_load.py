@@ -24,18 +24,13 @@ from array import array
 from collections import deque
 from typing import Any
 
-from odvd import default_message_set
-from odvd.messages import cluon_message_set
+from odvd import FrameError, TimeStamp, default_message_set, frame_payload
 
 MS = default_message_set()
 ID_TU = MS.id_of("cic.TrafficUpdate")
 ID_STATUS = MS.id_of("cic.VehicleStatus")
 ID_ACK = MS.id_of("cic.SubscribeAck")
-TU = MS.cls("cic.TrafficUpdate")
 STATUS = MS.cls("cic.VehicleStatus")
-ACK = MS.cls("cic.SubscribeAck")
-ENV = cluon_message_set().cls("cluon.data.Envelope")
-_HEADER = struct.Struct("<I").pack
 _ZERO_MASK = b"\x00\x00\x00\x00"
 
 
@@ -77,9 +72,6 @@ class SimVehicle(asyncio.Protocol):
         self.pending: deque[tuple[int, float, bytes]] = deque(maxlen=16)
         self.msg = STATUS(whoami=whoami, vehicleType=1, automation=1, latitude=57.783, longitude=12.78,
                           heading=0.5, speedLongitudinal=10.0, length=4.6, connectionStatus=1)  # fmt: skip
-        zero = {"seconds": 0, "microseconds": 0}
-        self.env = ENV(dataType=ID_STATUS, serializedData=b"", sent=zero, received=zero, sampleTimeStamp=zero,
-                       senderStamp=0)  # fmt: skip
         self.updates = 0
         self.last_gseq = -1
         self.gaps = 0
@@ -149,11 +141,14 @@ class SimVehicle(asyncio.Protocol):
     # -- messages -----------------------------------------------------------------------------------
     def on_message(self, m: bytes) -> None:
         now = time.time()
-        length = m[2] | (m[3] << 8) | (m[4] << 16)
-        env = ENV.FromString(m[5 : 5 + length])
-        dt = env.dataType
+        try:
+            env, msg = MS.decode_frame(m)  # the message's first frame
+        except FrameError as exc:
+            self.stats.errors.append(f"{self.whoami}: {exc}")
+            return
+        dt = env.data_type
         if dt == ID_TU:
-            tu = TU.FromString(env.serializedData)
+            tu = msg
             stats = self.stats
             gseq = tu.globalSequence
             if self.last_gseq >= 0 and gseq != self.last_gseq + 1:
@@ -165,10 +160,10 @@ class SimVehicle(asyncio.Protocol):
                 if not self.relay:
                     self._rtt(m, now)
         elif dt == ID_STATUS:
-            if env.senderStamp == self.node_id and self.stats.in_window(now):
+            if env.sender_stamp == self.node_id and self.stats.in_window(now):
                 self._rtt(m, now)
         elif dt == ID_ACK and self.state == "subscribing":
-            ack = ACK.FromString(env.serializedData)
+            ack = msg
             if ack.accepted:
                 self.node_id = ack.nodeId
                 self.state = "active"
@@ -194,14 +189,9 @@ class SimVehicle(asyncio.Protocol):
         msg = self.msg
         msg.localSequence = self.seq
         msg.localTimestamp = us
-        payload = msg.SerializeToString()
-        env = self.env
-        env.serializedData = payload
-        s, u = divmod(us, 1_000_000)
-        env.sent.seconds = env.sampleTimeStamp.seconds = s
-        env.sent.microseconds = env.sampleTimeStamp.microseconds = u
-        body = env.SerializeToString()
-        self.transport.write(client_frame(b"\x0d" + _HEADER((len(body) << 8) | 0xA4) + body))
+        payload = MS.encode(msg)
+        ts = TimeStamp.from_micros(us)
+        self.transport.write(client_frame(frame_payload(ID_STATUS, payload, sent=ts, sample=ts)))
         self.pending.append((self.seq, t, payload))
         self.seq += 1
 

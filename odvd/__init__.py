@@ -9,9 +9,12 @@ from odvd.codec import (
     decode_frame,
     encode_envelope,
     encode_frame,
+    frame_extent,
+    frame_payload,
     iter_frames,
+    split_frames,
 )
-from odvd.errors import EncodeError, FrameError, OdvdError, UnknownMessageError, WireError
+from odvd.errors import EncodeError, FrameError, OdvdError, PayloadError, UnknownMessageError, WireError
 from odvd.messages import DEFAULT_ODVD_FILES, MessageSet, default_message_set, load_message_set
 from odvd.schema import load_odvd, parse_odvd, to_proto
 
@@ -24,6 +27,7 @@ __all__ = [
     "FrameError",
     "MessageSet",
     "OdvdError",
+    "PayloadError",
     "TimeStamp",
     "UnknownMessageError",
     "WireError",
@@ -32,9 +36,12 @@ __all__ = [
     "default_message_set",
     "encode_envelope",
     "encode_frame",
+    "frame_extent",
+    "frame_payload",
     "iter_frames",
     "load_message_set",
     "load_odvd",
     "parse_odvd",
+    "split_frames",
     "to_proto",
 ]

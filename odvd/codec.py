@@ -14,19 +14,23 @@ from collections.abc import Iterator
 from typing import Any, NamedTuple
 
 from odvd.errors import EncodeError, FrameError
+from odvd.pool import cluon_classes
+from odvd.varint import read_uvarint, skip_field, uvarint, zigzag_decode32
 
 __all__ = [
     "HEADER_SIZE",
     "MAX_FRAME_SIZE",
     "Envelope",
     "TimeStamp",
+    "canonical_payload",
     "decode_envelope",
     "decode_frame",
     "encode_envelope",
     "encode_frame",
+    "frame_extent",
+    "frame_payload",
     "iter_frames",
-    "uvarint",
-    "zigzag",
+    "split_frames",
 ]
 
 #: Largest frame libcluon sends or receives: 65535 - 20 (IP) - 8 (UDP) bytes, header included.
@@ -36,46 +40,6 @@ _MAGIC0, _MAGIC1 = 0x0D, 0xA4
 
 _ONE_BYTE = [bytes((i,)) for i in range(128)]
 _HEADER_TAIL = struct.Struct("<I")  # bytes 1..4 of the header: 0xA4 then the 24-bit length
-
-
-def uvarint(value: int) -> bytes:
-    """Protobuf base-128 varint of a non-negative integer below 2**64."""
-    if 0 <= value < 0x80:
-        return _ONE_BYTE[value]
-    if 0 < value < 0x4000:
-        return bytes(((value & 0x7F) | 0x80, value >> 7))
-    if 0 < value < 0x200000:
-        return bytes(((value & 0x7F) | 0x80, ((value >> 7) & 0x7F) | 0x80, value >> 14))
-    if value < 0 or value >= 1 << 64:
-        raise EncodeError(f"varint value {value} is out of range [0, 2**64)")
-    out = bytearray()
-    while value >= 0x80:
-        out.append((value & 0x7F) | 0x80)
-        value >>= 7
-    out.append(value)
-    return bytes(out)
-
-
-def zigzag(value: int) -> int:
-    """Zigzag mapping of a signed 64-bit integer (0, -1, 1, -2 ... -> 0, 1, 2, 3 ...)."""
-    return (value << 1) ^ (value >> 63)
-
-
-def read_uvarint(data: bytes | memoryview, pos: int, end: int) -> tuple[int, int]:
-    """Decode a varint at ``pos``; returns (value, next position).  Raises FrameError if truncated or overlong."""
-    result = 0
-    shift = 0
-    while True:
-        if pos >= end:
-            raise FrameError("truncated varint")
-        b = data[pos]
-        pos += 1
-        result |= (b & 0x7F) << shift
-        if b < 0x80:
-            return result & 0xFFFFFFFFFFFFFFFF, pos
-        shift += 7
-        if shift >= 70:
-            raise FrameError("varint longer than 10 bytes")
 
 
 class TimeStamp(NamedTuple):
@@ -232,18 +196,39 @@ def _timestamp_bytes(ts: TimeStamp) -> bytes:
     return _ONE_BYTE[len(inner)] + inner  # at most 12 bytes
 
 
+def _envelope_parts(
+    data_type: int, payload: bytes, sent: TimeStamp, received: TimeStamp, sample: TimeStamp, sender_stamp: int
+) -> tuple[bytes, ...]:
+    if not _INT32_MIN <= data_type <= _INT32_MAX:
+        raise EncodeError(f"dataType {data_type} does not fit int32")
+    if not 0 <= sender_stamp <= 0xFFFFFFFF:
+        raise EncodeError(f"senderStamp {sender_stamp} does not fit uint32")
+    tsb = _timestamp_bytes
+    return (b"\x08", uvarint((data_type << 1) ^ (data_type >> 63)), b"\x12", uvarint(len(payload)), payload,
+            b"\x1a", tsb(sent), b'"', tsb(received), b"*", tsb(sample), b"0", uvarint(sender_stamp))  # fmt: skip
+
+
 def encode_envelope(env: Envelope) -> bytes:
     """The Envelope's bytes as libcluon writes them (no frame header)."""
-    dt = env.data_type
-    if not _INT32_MIN <= dt <= _INT32_MAX:
-        raise EncodeError(f"dataType {dt} does not fit int32")
-    stamp = env.sender_stamp
-    if not 0 <= stamp <= 0xFFFFFFFF:
-        raise EncodeError(f"senderStamp {stamp} does not fit uint32")
-    payload = env.payload
-    tsb = _timestamp_bytes
-    return b"".join((b"\x08", uvarint((dt << 1) ^ (dt >> 63)), b"\x12", uvarint(len(payload)), payload,
-                     b"\x1a", tsb(env.sent), b'"', tsb(env.received), b"*", tsb(env.sample), b"0", uvarint(stamp)))
+    return b"".join(_envelope_parts(env.data_type, env.payload, env.sent, env.received, env.sample, env.sender_stamp))
+
+
+def frame_payload(
+    data_type: int,
+    payload: bytes,
+    *,
+    sender_stamp: int = 0,
+    sent: TimeStamp = _ZERO_TS,
+    received: TimeStamp = _ZERO_TS,
+    sample: TimeStamp = _ZERO_TS,
+) -> bytes:
+    """One OD4 frame carrying an already encoded payload, as libcluon writes it (the fast path: no Envelope
+    object).  Raises EncodeError for values that do not fit, or a frame over 65507 bytes."""
+    parts = _envelope_parts(data_type, payload, sent, received, sample, sender_stamp)
+    n = sum(map(len, parts))
+    if n + HEADER_SIZE > MAX_FRAME_SIZE:
+        raise EncodeError(f"frame of {n + HEADER_SIZE} bytes is over the OD4 limit of {MAX_FRAME_SIZE}")
+    return b"".join((b"\x0d", _HEADER_TAIL.pack((n << 8) | 0xA4), *parts))
 
 
 def frame_bytes(envelope_bytes: bytes) -> bytes:
@@ -256,7 +241,8 @@ def frame_bytes(envelope_bytes: bytes) -> bytes:
 
 def encode_frame(env: Envelope) -> bytes:
     """One OD4 frame (header + Envelope), exactly as libcluon puts it in a datagram or a .rec file."""
-    return frame_bytes(encode_envelope(env))
+    return frame_payload(env.data_type, env.payload, sender_stamp=env.sender_stamp, sent=env.sent,
+                         received=env.received, sample=env.sample)  # fmt: skip
 
 
 def _frame_length(data: bytes | memoryview, pos: int) -> int:
@@ -271,6 +257,51 @@ def _frame_length(data: bytes | memoryview, pos: int) -> int:
     if avail - HEADER_SIZE < length:
         raise FrameError(f"truncated OD4 frame: {avail - HEADER_SIZE} of {length} Envelope bytes")
     return length
+
+
+def frame_extent(data: bytes | bytearray | memoryview, pos: int = 0) -> int | None:
+    """Size (header included) of the frame at ``pos``, or None if ``data`` ends before the frame does.
+
+    For readers of a byte stream (a .rec file read in chunks): raises FrameError for a bad magic or a
+    frame over the OD4 limit as soon as the header shows it.
+    """
+    avail = len(data) - pos
+    if avail >= 1 and data[pos] != _MAGIC0 or avail >= 2 and data[pos + 1] != _MAGIC1:
+        raise FrameError(f"bad OD4 magic {bytes(data[pos : pos + 2]).hex()}, expected 0da4")
+    if avail < HEADER_SIZE:
+        return None
+    size = HEADER_SIZE + (data[pos + 2] | (data[pos + 3] << 8) | (data[pos + 4] << 16))
+    if size > MAX_FRAME_SIZE:
+        raise FrameError(f"frame length {size} is over the OD4 limit of {MAX_FRAME_SIZE}")
+    return size if avail >= size else None
+
+
+def canonical_payload(data: bytes) -> tuple[int, int, int, int] | None:
+    """``(dataType, payload start, payload end, frame end)`` of a frame at the start of ``data`` that opens as
+    libcluon writes one (field 1, then field 2), or None for any other layout or a buffer cut short.
+
+    A shortcut for parsers only: the caller must still check the rest of the frame.
+    """
+    n = len(data)
+    if n <= 9 or data[0] != _MAGIC0 or data[1] != _MAGIC1 or data[5] != 0x08:
+        return None
+    end = HEADER_SIZE + (data[2] | (data[3] << 8) | (data[4] << 16))
+    b = data[6]
+    if b < 0x80:
+        zz, pos = b, 7
+    elif data[7] < 0x80:
+        zz, pos = (b & 0x7F) | (data[7] << 7), 8
+    else:
+        return None
+    if end > n or pos >= end or data[pos] != 0x12:
+        return None
+    try:
+        plen, at = read_uvarint(data, pos + 1, end)
+    except FrameError:
+        return None
+    if at + plen > end:
+        return None
+    return (zz >> 1) ^ -(zz & 1), at, at + plen, end
 
 
 def decode_frame(data: bytes | memoryview) -> Envelope:
@@ -308,12 +339,6 @@ def split_frames(data: bytes | memoryview) -> Iterator[tuple[int, int]]:
 # input size.  Otherwise (a repeated field, an over-long varint) the first-wins decoder below decides.
 
 
-def _envelope_class() -> Any:
-    from odvd.messages import cluon_message_set
-
-    return cluon_message_set().cls("cluon.data.Envelope")
-
-
 _ENV_CLS: Any = None
 
 
@@ -322,7 +347,7 @@ def decode_envelope(data: bytes) -> Envelope:
     global _ENV_CLS
     cls = _ENV_CLS
     if cls is None:
-        cls = _ENV_CLS = _envelope_class()
+        cls = _ENV_CLS = cluon_classes()["cluon.data.Envelope"].message
     try:
         e = cls.FromString(data)
     except Exception as exc:  # google.protobuf.message.DecodeError and friends
@@ -330,11 +355,6 @@ def decode_envelope(data: bytes) -> Envelope:
     if e.ByteSize() == len(data):
         return _lazy_envelope(e, e.dataType, e.serializedData, e.senderStamp)
     return _decode_envelope_first_wins(data)
-
-
-def _zz32(v: int) -> int:
-    v &= 0xFFFFFFFF
-    return (v >> 1) ^ -(v & 1)
 
 
 def _decode_timestamp(data: bytes, pos: int, end: int) -> TimeStamp:
@@ -345,28 +365,10 @@ def _decode_timestamp(data: bytes, pos: int, end: int) -> TimeStamp:
         if wt == 0:
             v, pos = read_uvarint(data, pos, end)
             if fid in (1, 2) and fid not in seen:
-                seen[fid] = _zz32(v)
+                seen[fid] = zigzag_decode32(v)
         else:
             pos = skip_field(data, pos, end, wt)
     return TimeStamp(seen.get(1, 0), seen.get(2, 0))
-
-
-def skip_field(data: bytes, pos: int, end: int, wt: int) -> int:
-    """Skip a field's value of wire type ``wt``; returns the position after it."""
-    if wt == 0:
-        return read_uvarint(data, pos, end)[1]
-    if wt == 1:
-        pos += 8
-    elif wt == 5:
-        pos += 4
-    elif wt == 2:
-        n, pos = read_uvarint(data, pos, end)
-        pos += n
-    else:
-        raise FrameError(f"unsupported wire type {wt}")
-    if pos > end:
-        raise FrameError("truncated field")
-    return pos
 
 
 def _decode_envelope_first_wins(data: bytes) -> Envelope:
@@ -381,7 +383,7 @@ def _decode_envelope_first_wins(data: bytes) -> Envelope:
         if wt == 0 and fid in (1, 6):
             v, pos = read_uvarint(data, pos, end)
             if fid not in vals:
-                vals[fid] = _zz32(v) if fid == 1 else v & 0xFFFFFFFF
+                vals[fid] = zigzag_decode32(v) if fid == 1 else v & 0xFFFFFFFF
         elif wt == 2 and fid in (2, 3, 4, 5):
             n, pos = read_uvarint(data, pos, end)
             if pos + n > end:

@@ -17,24 +17,16 @@ import keyword
 import struct
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.message import Message
 
-from odvd.codec import (
-    HEADER_SIZE,
-    Envelope,
-    TimeStamp,
-    _lazy_envelope,
-    decode_frame,
-    encode_frame,
-    read_uvarint,
-    skip_field,
-    uvarint,
-)
+from odvd.codec import HEADER_SIZE, Envelope, TimeStamp, _lazy_envelope, canonical_payload, decode_frame, frame_payload
 from odvd.errors import EncodeError, FrameError, OdvdError, PayloadError, UnknownMessageError
+from odvd.pool import CLUON_ODVD, build_classes
 from odvd.schema import MessageSpec, Specification, load_odvd, parse_odvd
+from odvd.varint import read_uvarint, skip_field, uvarint
 
 __all__ = ["MessageSet", "cluon_message_set", "default_message_set", "DEFAULT_ODVD_FILES"]
 
@@ -42,72 +34,12 @@ _HERE = Path(__file__).resolve().parent
 #: The project's message set: the OpenDLV Standard Message Set subset and the cic extension.
 DEFAULT_ODVD_FILES: tuple[Path, ...] = (_HERE / "opendlv-standard.odvd", _HERE / "cic.odvd")
 
-#: libcluon's own messages (cluon-data.odvd), always part of every message set.
-CLUON_ODVD = """
-message cluon.data.Envelope [id = 1] {
-    int32 dataType [id = 1];
-    bytes serializedData [id = 2];
-    cluon.data.TimeStamp sent [id = 3];
-    cluon.data.TimeStamp received [id = 4];
-    cluon.data.TimeStamp sampleTimeStamp [id = 5];
-    uint32 senderStamp [id = 6];
-}
-message cluon.data.PlayerCommand [id = 9] {
-    uint8 command [id = 1]; // 0 = nothing, 1 = play, 2 = pause, 3 = seek, 4 = step
-    float seekTo [id = 2];
-}
-message cluon.data.PlayerStatus [id = 10] {
-    uint8 state [id = 1]; // 0 = unknown, 1 = loading file, 2 = playback
-    uint32 numberOfEntries [id = 2];
-    uint32 currentEntryForPlayback [id = 3];
-}
-message cluon.data.RecorderCommand [id = 11] {
-    uint8 command [id = 1]; // 0 = nothing, 1 = record, 2 = stop
-}
-message cluon.data.TimeStamp [id = 12] {
-    int32 seconds [id = 1];
-    int32 microseconds [id = 2];
-}
-"""
-
-_PROTO_TYPE = {
-    "bool": descriptor_pb2.FieldDescriptorProto.TYPE_BOOL,
-    "float": descriptor_pb2.FieldDescriptorProto.TYPE_FLOAT,
-    "double": descriptor_pb2.FieldDescriptorProto.TYPE_DOUBLE,
-    "char": descriptor_pb2.FieldDescriptorProto.TYPE_SINT32,
-    "bytes": descriptor_pb2.FieldDescriptorProto.TYPE_BYTES,
-    "string": descriptor_pb2.FieldDescriptorProto.TYPE_STRING,
-    "int8": descriptor_pb2.FieldDescriptorProto.TYPE_SINT32,
-    "int16": descriptor_pb2.FieldDescriptorProto.TYPE_SINT32,
-    "int32": descriptor_pb2.FieldDescriptorProto.TYPE_SINT32,
-    "int64": descriptor_pb2.FieldDescriptorProto.TYPE_SINT64,
-    "uint8": descriptor_pb2.FieldDescriptorProto.TYPE_UINT32,
-    "uint16": descriptor_pb2.FieldDescriptorProto.TYPE_UINT32,
-    "uint32": descriptor_pb2.FieldDescriptorProto.TYPE_UINT32,
-    "uint64": descriptor_pb2.FieldDescriptorProto.TYPE_UINT64,
-}
-
 #: Wire width in bits of each integer type; libcluon truncates a varint to this width before zigzag-decoding.
 _INT_BITS = {"int8": 8, "int16": 16, "int32": 32, "int64": 64, "char": 8,
              "uint8": 8, "uint16": 16, "uint32": 32, "uint64": 64}  # fmt: skip
 _SIGNED = {"int8", "int16", "int32", "int64"}
 _NARROW = {"int8": (-128, 127), "int16": (-32768, 32767), "uint8": (0, 255), "uint16": (0, 65535), "char": (0, 255)}
 _WIRE_TYPE = {"bool": 0, "float": 5, "double": 1, "bytes": 2, "string": 2}
-
-
-_FDP = descriptor_pb2.FieldDescriptorProto
-_FRAMED_FIELDS = (
-    (1, "dataType", _FDP.TYPE_SINT32, ""),
-    (2, "serializedData", _FDP.TYPE_MESSAGE, "*"),
-    (3, "sent", _FDP.TYPE_MESSAGE, "cluon_data_TimeStamp"),
-    (4, "received", _FDP.TYPE_MESSAGE, "cluon_data_TimeStamp"),
-    (5, "sampleTimeStamp", _FDP.TYPE_MESSAGE, "cluon_data_TimeStamp"),
-    (6, "senderStamp", _FDP.TYPE_UINT32, ""),
-)
-
-
-def _framed_name(m: MessageSpec) -> str:
-    return "_framed_" + m.proto_name
 
 
 def _wire_type(ftype: str) -> int:
@@ -120,16 +52,10 @@ def _tag(fid: int, wt: int) -> bytes:
     return uvarint((fid << 3) | wt)
 
 
-def _default_text(ftype: str, value: object) -> str:
-    if ftype == "bool":
-        return "true" if value else "false"
-    return str(value)
-
-
 class _Codec:
     """Encoder and decoder of one message type."""
 
-    __slots__ = ("spec", "cls", "framed", "encode", "table", "narrow", "nested", "names")
+    __slots__ = ("spec", "cls", "framed", "encode", "table", "narrow", "nested", "names", "defaults")
 
     def __init__(self, spec: MessageSpec, cls: type[Message], framed: type[Message]) -> None:
         self.spec = spec
@@ -139,6 +65,8 @@ class _Codec:
         self.table: dict[int, tuple[str, str, int]] = {f.id: (f.name, f.type, _wire_type(f.type)) for f in spec.fields}
         self.narrow = tuple((f.name, *_NARROW[f.type]) for f in spec.fields if f.type in _NARROW)
         self.names = tuple(f.name for f in spec.fields)
+        proto = cls()
+        self.defaults: dict[str, Any] = {f.name: getattr(proto, f.name) for f in spec.fields}
         self.nested: tuple[tuple[str, _Codec], ...] = ()  # nested fields whose type has narrow integers
 
 
@@ -214,10 +142,10 @@ def _compile_encoder(codec: _Codec, codecs: Mapping[str, _Codec]) -> Any:
             parts.append(f"_s({attr})")
         elif f.type == "bytes":
             parts.append(f"_lp({attr})")
-        else:
+        else:  # a nested message, or its bytes already encoded (MessageSet.encode_fields)
             sub = f"_e{f.id}"
             ns[sub] = codecs[f.type]
-            parts.append(f"_lp({sub}.encode({attr}))")
+            parts.append(f"_lp({attr} if {attr}.__class__ is bytes else {sub}.encode({attr}))")
     flush_fixed()
     if not parts:
         src = "def encode(m):\n    return b''\n"
@@ -272,39 +200,8 @@ class MessageSet:
         return cls([load_odvd(p) for p in paths])
 
     def _build_classes(self) -> dict[str, _Codec]:
-        fdp = descriptor_pb2.FileDescriptorProto(name="odvd_message_set.proto", syntax="proto2")
-        for m in self._specs.values():
-            d = fdp.message_type.add(name=m.proto_name)
-            for f in m.fields:
-                fd = d.field.add(name=f.name, number=f.id, label=descriptor_pb2.FieldDescriptorProto.LABEL_OPTIONAL)
-                if f.is_message:
-                    if f.type not in self._specs:
-                        raise OdvdError(m.source, f.line, f"field {f.name} has unknown message type {f.type}")
-                    fd.type = descriptor_pb2.FieldDescriptorProto.TYPE_MESSAGE
-                    fd.type_name = "." + self._specs[f.type].proto_name
-                else:
-                    fd.type = _PROTO_TYPE[f.type]
-                    if f.default is not None:
-                        fd.default_value = _default_text(f.type, f.default)
-            # The same bytes as cluon.data.Envelope, with the payload parsed as this message type.
-            env = fdp.message_type.add(name=_framed_name(m))
-            for number, name, ftype, type_name in _FRAMED_FIELDS:
-                fe = env.field.add(name=name, number=number, type=ftype,
-                                   label=descriptor_pb2.FieldDescriptorProto.LABEL_OPTIONAL)  # fmt: skip
-                if type_name:
-                    fe.type_name = "." + (m.proto_name if type_name == "*" else type_name)
-        pool = descriptor_pool.DescriptorPool()
-        try:
-            fd_obj = pool.Add(fdp)
-        except Exception as exc:  # a cycle of nested types, or something protobuf rejects
-            raise OdvdError("<message set>", 0, f"cannot build protobuf classes: {exc}") from exc
-        del fd_obj
-        codecs: dict[str, _Codec] = {}
-        for m in self._specs.values():
-            desc = pool.FindMessageTypeByName(m.proto_name)
-            framed = pool.FindMessageTypeByName(_framed_name(m))
-            codecs[m.name] = _Codec(m, message_factory.GetMessageClass(desc), message_factory.GetMessageClass(framed))
-        return codecs
+        classes = build_classes(self._specs)
+        return {name: _Codec(m, *classes[name]) for name, m in self._specs.items()}
 
     # --- look-up --------------------------------------------------------------------------------
     @property
@@ -426,28 +323,19 @@ class MessageSet:
         PayloadError (a FrameError carrying the envelope) for a good Envelope with a bad payload.  For the
         canonical layout libcluon writes, Envelope and payload are parsed in one protobuf call.
         """
-        n = len(data)
-        if n > 9 and data[0] == 0x0D and data[1] == 0xA4 and data[5] == 0x08:
-            length = data[2] | (data[3] << 8) | (data[4] << 16)
-            b = data[6]
-            if b < 0x80:
-                zz, pos = b, 7
-            elif data[7] < 0x80:
-                zz, pos = (b & 0x7F) | (data[7] << 7), 8
-            else:
-                zz, pos = -1, 0
-            end = HEADER_SIZE + length
-            codec = self._codec_by_id.get((zz >> 1) ^ -(zz & 1)) if 0 < pos < end and data[pos] == 0x12 else None
-            if codec is not None and end <= n:
+        head = canonical_payload(data)
+        if head is not None:
+            data_type, start, stop, end = head
+            codec = self._codec_by_id.get(data_type)
+            if codec is not None:
                 try:
-                    e = codec.framed.FromString(data[HEADER_SIZE : HEADER_SIZE + length])
+                    e = codec.framed.FromString(data[HEADER_SIZE:end])
                 except Exception:  # malformed: the general path below says what is wrong
                     e = None
-                if e is not None and e.ByteSize() == length:
+                if e is not None and e.ByteSize() == end - HEADER_SIZE:
                     msg = e.serializedData
                     if not (codec.narrow or codec.nested) or _narrow_ok(codec, msg):
-                        plen, at = read_uvarint(data, pos + 1, end)
-                        return _lazy_envelope(e, e.dataType, data[at : at + plen], e.senderStamp), msg
+                        return _lazy_envelope(e, e.dataType, data[start:stop], e.senderStamp), msg
         env = decode_frame(data)
         codec = self._codec_by_id.get(env.data_type)
         if codec is None:
@@ -472,9 +360,39 @@ class MessageSet:
             sample = now
         return Envelope(self.id_of(msg), self.encode(msg), now, TimeStamp(0, 0), sample, sender_stamp)
 
-    def frame(self, msg: Message, **kwargs: Any) -> bytes:
-        """One OD4 frame carrying ``msg`` (see :meth:`envelope` for the keywords)."""
-        return encode_frame(self.envelope(msg, **kwargs))
+    def frame(
+        self,
+        msg: Message,
+        *,
+        sender_stamp: int = 0,
+        sent: TimeStamp | None = None,
+        sample: TimeStamp | None = None,
+    ) -> bytes:
+        """One OD4 frame carrying ``msg``, as ``od4.send(msg, sampleTs, stamp)`` sends it (sample defaults to sent)."""
+        now = sent if sent is not None else TimeStamp.now()
+        if sample is None or sample.is_zero():
+            sample = now
+        return frame_payload(self.id_of(msg), self.encode(msg), sender_stamp=sender_stamp, sent=now, sample=sample)
+
+    def encode_fields(self, name: str, /, **fields: Any) -> bytes:
+        """The payload of message ``name`` from field values, as libcluon encodes it.
+
+        Fields not given take their ODVD default.  A nested-message field may be given as its payload
+        bytes, already encoded (say, a VehicleStatus exactly as a vehicle encoded it, inside a
+        NeighbourState): they are copied in as they are.  Unknown names raise EncodeError.
+        """
+        codec = self._codec(name)
+        values = codec.defaults.copy()
+        for key, value in fields.items():
+            if key not in values:
+                raise EncodeError(f"{codec.spec.name} has no field {key!r}")
+            values[key] = value
+        try:
+            return codec.encode(SimpleNamespace(**values))  # type: ignore[no-any-return]
+        except EncodeError:
+            raise
+        except (struct.error, OverflowError, TypeError, ValueError, UnicodeError, AttributeError) as exc:
+            raise EncodeError(f"cannot encode {codec.spec.name}: {exc}") from exc
 
     def unpack(self, env: Envelope) -> Message:
         """Decode an Envelope's payload by its dataType.  Raises UnknownMessageError or FrameError."""

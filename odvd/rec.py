@@ -17,14 +17,14 @@ from typing import IO, Any
 
 from google.protobuf.message import Message
 
-from odvd.codec import HEADER_SIZE, MAX_FRAME_SIZE, Envelope, decode_envelope, encode_frame
+from odvd.codec import HEADER_SIZE, MAX_FRAME_SIZE, Envelope, decode_envelope, encode_frame, frame_extent
 from odvd.errors import FrameError, UnknownMessageError
 from odvd.messages import MessageSet
 from odvd.schema import MessageSpec
 
 __all__ = ["RecordingWriter", "read_recording", "sample_time_order", "to_csv_tables"]
 
-log = logging.getLogger("odvd.rec")
+log = logging.getLogger(__name__)
 
 _CHUNK = 1 << 20
 
@@ -87,21 +87,19 @@ def read_recording(source: str | Path | IO[bytes], *, strict: bool = True) -> It
             if avail < HEADER_SIZE and not eof:
                 continue
             try:
-                if avail < HEADER_SIZE or buf[pos] != 0x0D or buf[pos + 1] != 0xA4:
-                    raise FrameError(f"bad or cut-off OD4 frame header {buf[pos : pos + 5].hex()}")
-                length = buf[pos + 2] | (buf[pos + 3] << 8) | (buf[pos + 4] << 16)
-                if avail < HEADER_SIZE + length:
+                size = frame_extent(buf, pos)
+                if size is None:
                     if not eof:
                         continue
-                    raise FrameError(f"truncated frame: {avail - HEADER_SIZE} of {length} bytes")
-                env = decode_envelope(buf[pos + HEADER_SIZE : pos + HEADER_SIZE + length])
+                    raise FrameError(f"cut-off OD4 frame: {avail} bytes left at the end")
+                env = decode_envelope(buf[pos + HEADER_SIZE : pos + size])
             except FrameError as exc:
                 if strict:
                     raise FrameError(f"{name} at byte {offset + pos}: {exc}") from exc
                 log.warning("recording %s: stopped at byte %d: %s", name, offset + pos, exc)
                 return
             yield env
-            pos += HEADER_SIZE + length
+            pos += size
     finally:
         if isinstance(source, (str, Path)):
             fh.close()

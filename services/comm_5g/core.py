@@ -23,7 +23,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from odvd.codec import Envelope, TimeStamp, iter_frames, uvarint, zigzag
+from odvd.codec import Envelope, TimeStamp, iter_frames
 from odvd.errors import FrameError
 from odvd.messages import MessageSet
 from services.common.geometry import Intersection, Path
@@ -663,8 +663,7 @@ class Replayer:
     sample time = the status' sampleTimestamp), then the ``cic.TrafficUpdate`` summary (senderStamp =
     ``sender_stamp``, sample time = its globalTimestamp).  The own status (by whoami) is not replayed.
     What :class:`NeighbourFilter` refuses is left out and counted.  The NeighbourState embeds the status
-    bytes exactly as Hermes forwarded them (the vehicle's own encoding), and the summary is the TrafficUpdate
-    payload as received.
+    bytes exactly as Hermes forwarded them, and the summary is the TrafficUpdate payload as received.
     """
 
     def __init__(self, ms: MessageSet, own_whoami: str, sender_stamp: int) -> None:
@@ -673,63 +672,33 @@ class Replayer:
         self.sender_stamp = sender_stamp
         self.neighbours = NeighbourFilter()
         self.context = UpdateContext()
-        self._ns = ms.cls("cic.NeighbourState")
         self._ns_id = ms.id_of("cic.NeighbourState")
         self._tu_id = ms.id_of("cic.TrafficUpdate")
         self.dropped_older_neighbour = 0  # a status older than one already replayed for that node
         self.skipped_repeated_neighbour = 0  # a periodic copy of a status a relay already replayed
         self.dropped_duplicate_relay = 0  # a relayed status already replayed (the other link's copy)
-        self._middle = b""
-        self._fast = False
-        self._fast = self._fast_path_ok()
-        self._set_context(UpdateContext())
 
     def _neighbour(self, rs: RemoteStatus, now_ts: TimeStamp) -> Envelope:
-        active = rs.status.connectionStatus == 1
-        if self._fast:
-            payload = b"".join((b"\x0a", uvarint(len(rs.payload)), rs.payload, b"\x10", uvarint(rs.node_id),
-                                self._middle, b"\x38\x01" if active else b"\x38\x00"))  # fmt: skip
-        else:
-            payload = self._slow(rs.status, rs.node_id, active)
+        ctx = self.context
+        payload = self.ms.encode_fields(
+            "cic.NeighbourState",
+            status=rs.payload,  # the status bytes as Hermes forwarded them
+            nodeId=rs.node_id,
+            connectedNodes=ctx.connected_nodes,
+            globalSequence=ctx.global_sequence,
+            serverEpoch=ctx.server_epoch,
+            globalTimestamp=ctx.global_timestamp,
+            active=rs.status.connectionStatus == 1,
+        )
         sample = TimeStamp.from_micros(rs.status.sampleTimestamp) if rs.status.sampleTimestamp > 0 else now_ts
         return Envelope(self._ns_id, payload, now_ts, TimeStamp(0, 0), sample, rs.node_id)
-
-    def _slow(self, status: Any, node_id: int, active: bool) -> bytes:
-        ctx = self.context
-        msg = self._ns(status=status, nodeId=node_id, connectedNodes=ctx.connected_nodes,
-                       globalSequence=ctx.global_sequence, serverEpoch=ctx.server_epoch,
-                       globalTimestamp=ctx.global_timestamp, active=active)  # fmt: skip
-        return self.ms.encode(msg)
-
-    def _set_context(self, ctx: UpdateContext) -> None:
-        self.context = ctx
-        # NeighbourState fields 3..6, the same for every neighbour of an update (libcluon's order and varints)
-        self._middle = b"".join((b"\x18", uvarint(ctx.connected_nodes), b"\x20", uvarint(ctx.global_sequence),
-                                 b"\x28", uvarint(ctx.server_epoch),
-                                 b"\x30", uvarint(zigzag(ctx.global_timestamp))))  # fmt: skip
-
-    def _fast_path_ok(self) -> bool:
-        """The hand-built NeighbourState bytes equal the codec's (checked once; else the codec is used)."""
-        saved = self.context
-        try:
-            status = self.ms.new("cic.VehicleStatus", whoami="check", localSequence=7, latitude=57.5,
-                                 localTimestamp=-5, connectionStatus=1)  # fmt: skip
-            self._set_context(UpdateContext(3, 2**40 + 5, 2**52 + 1, -(2**50) - 3))
-            rs = RemoteStatus(300, status, self.ms.encode(status), TimeStamp(0, 0))
-            self._fast = True
-            fast = self._neighbour(rs, TimeStamp(1, 0)).payload
-            return fast == self._slow(status, 300, True)
-        except Exception:
-            return False
-        finally:
-            self._set_context(saved)
 
     def update(self, su: ServerUpdate, now_ts: TimeStamp, *, update_payload: bytes | None = None) -> list[Envelope]:
         """The LAN Envelopes for an update the sequence filter accepted."""
         tu = su.update
         if tu.serverEpoch != self.context.server_epoch:
             self.neighbours.reset()  # another Hermes instance: node ids start again
-        self._set_context(UpdateContext(tu.connectedNodes, tu.globalSequence, tu.serverEpoch, tu.globalTimestamp))
+        self.context = UpdateContext(tu.connectedNodes, tu.globalSequence, tu.serverEpoch, tu.globalTimestamp)
         out: list[Envelope] = []
         for rs in su.statuses:
             if rs.status.whoami == self.own:

@@ -24,16 +24,14 @@ import json
 import logging
 import math
 import re
-import struct
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from odvd import Envelope, FrameError, MessageSet, default_message_set
-from odvd.codec import MAX_FRAME_SIZE, decode_envelope, split_frames
+from odvd import Envelope, FrameError, MessageSet, PayloadError, TimeStamp, default_message_set
+from odvd.codec import HEADER_SIZE, frame_extent, frame_payload, split_frames
 from odvd.errors import EncodeError
-from odvd.messages import cluon_message_set
 
 __all__ = [
     "CLOSE_AUTH",
@@ -67,7 +65,6 @@ _RECENT = 16  # accepted localSequences remembered per vehicle, to tell a redund
 CLOSE_RATE = 4429
 
 DEFAULT_GROUP = "default"
-_HEADER_TAIL = struct.Struct("<I").pack  # OD4 header bytes 1..4: 0xA4 and the 24-bit length
 _NAME_RE = re.compile(r"[^\s,\x00-\x1f\x7f]{1,64}")
 
 
@@ -171,8 +168,9 @@ class Vehicle:
         "length",
         "last_seq",
         "msg",
-        "env",
         "frame",
+        "sent",
+        "sample",
         "stale_frame",
         "rx",
         "json_base",
@@ -191,9 +189,9 @@ class Vehicle:
         self.automation = int(sub.automation)
         self.length = float(sub.length)
         self.last_seq = -1  # the first status of a subscription is accepted whatever its localSequence
-        self.msg: Any = None  # latest accepted cic.VehicleStatus (decoded by protobuf's parser)
-        self.env: Any = None  # its cluon.data.Envelope (protobuf message) as Hermes forwards it
-        self.frame: bytes | None = None  # its OD4 frame as Hermes forwards it (senderStamp = nodeId)
+        self.msg: Any = None  # latest accepted cic.VehicleStatus (decoded as libcluon decodes it)
+        self.frame: bytes | None = None  # its OD4 frame as Hermes forwards it (re-encoded, senderStamp = nodeId)
+        self.sent = self.sample = TimeStamp()  # its Envelope's sent and sample times
         self.stale_frame: bytes | None = None  # the same with connectionStatus = 0, built when first needed
         self.rx = -math.inf  # monotonic time it was accepted
         self.json_base: dict[str, Any] | None = None
@@ -314,15 +312,8 @@ class Hub:
         self._cls_status = ms.cls("cic.VehicleStatus")
         self._cls_ack = ms.cls("cic.SubscribeAck")
         self._cls_tu = ms.cls("cic.TrafficUpdate")
-        self._cls_env = cluon_message_set().cls("cluon.data.Envelope")
-        self._env_from_string = self._cls_env.FromString
-        self._status_from_string = self._cls_status.FromString
         self._rate_limit = self.limits.rate_limit
         self._rate_burst = self.limits.rate_burst
-        # the tick's Envelope, reused: every field set, so protobuf writes what libcluon writes
-        self._tu_env = self._cls_env(dataType=self.id_tu, serializedData=b"", sent={"seconds": 0, "microseconds": 0},
-                                     received={"seconds": 0, "microseconds": 0},
-                                     sampleTimeStamp={"seconds": 0, "microseconds": 0}, senderStamp=0)  # fmt: skip
         self.global_sequence = 0
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
         self.groups: dict[str, Group] = {}
@@ -411,8 +402,13 @@ class Hub:
             self._malformed(client, "text message on /v1/vehicles")
             return
         n = len(data)
-        # Fast path: a message holding exactly one frame (what a vehicle sends at 20 Hz).
-        if n > 5 and data[0] == 0x0D and data[1] == 0xA4 and data[2] | (data[3] << 8) | (data[4] << 16) == n - 5:
+        if isinstance(data, bytearray | memoryview):
+            data = bytes(data)
+        try:
+            single = frame_extent(data) == n
+        except FrameError:
+            single = False
+        if single:  # a message holding exactly one frame: what a vehicle sends at 20 Hz
             # the token bucket of _allow, inlined: this runs for every status of every vehicle
             now = self.mono()
             tokens = client.tokens + (now - client.t_tokens) * self._rate_limit
@@ -425,23 +421,8 @@ class Hub:
                     return
             else:
                 client.tokens = tokens - 1.0
-            raw = bytes(data[5:])
-            try:
-                env = self._env_from_string(raw)
-                exact = env.ByteSize() == n - 5
-            except Exception:
-                exact = False
-            if not exact:
-                env = self._parse_envelope(client, raw)
-                if env is None:
-                    return
-            if client.state == ACTIVE and env.dataType == self.id_status:
-                self._on_status(client, client.vehicle, env)  # type: ignore[arg-type]
-            else:
-                self._on_envelope(client, env)
+            self._on_frame(client, data)
             return
-        if isinstance(data, bytearray):
-            data = bytes(data)
         try:
             spans = list(split_frames(data))
         except FrameError as exc:
@@ -463,45 +444,33 @@ class Hub:
             return
         self._handle_spans(client, data, spans)
 
-    def _handle_spans(self, client: Client, data: Any, spans: list[tuple[int, int]]) -> None:
+    def _handle_spans(self, client: Client, data: bytes, spans: list[tuple[int, int]]) -> None:
         for start, end in spans:
             if client.state == CLOSING or not self._allow(client, 1):
                 return
-            env = self._parse_envelope(client, bytes(data[start:end]))
-            if env is None:
-                return
-            self._on_envelope(client, env)
+            self._on_frame(client, data[start - HEADER_SIZE : end])
 
-    def _parse_envelope(self, client: Client, raw: bytes) -> Any:
-        """Envelope bytes -> a cluon.data.Envelope protobuf message (first value wins, as in libcluon)."""
+    def _on_frame(self, client: Client, frame: bytes) -> None:
+        """One OD4 frame from a vehicle link: its Envelope and payload decoded together, as libcluon does."""
         try:
-            env = self._cls_env.FromString(raw)
-            if env.ByteSize() == len(raw):
-                return env
-        except Exception:  # protobuf's DecodeError; the decoder below gives the reason
-            pass
-        try:
-            e = decode_envelope(raw)
+            env, msg = self.ms.decode_frame(frame)
+        except PayloadError as exc:  # a good Envelope whose payload is not what its dataType says
+            env, msg = exc.envelope, None  # type: ignore[assignment]
+            if client.state == AWAIT_SUBSCRIBE or env.data_type == self.id_status:
+                self._malformed(client, str(exc))
+                return
         except FrameError as exc:
             self._malformed(client, str(exc))
-            return None
-        return self._envelope_msg(e)
-
-    def _envelope_msg(self, e: Envelope) -> Any:
-        ts = lambda t: {"seconds": t.seconds, "microseconds": t.microseconds}  # noqa: E731
-        return self._cls_env(dataType=e.data_type, serializedData=e.payload, sent=ts(e.sent), received=ts(e.received),
-                             sampleTimeStamp=ts(e.sample), senderStamp=e.sender_stamp)  # fmt: skip
-
-    def _on_envelope(self, client: Client, env: Any) -> None:
+            return
         if client.state == ACTIVE:
             v = client.vehicle
             assert v is not None
-            if env.dataType == self.id_status:
-                self._on_status(client, v, env)
+            if env.data_type == self.id_status and msg is not None:
+                self._on_status(client, v, env, msg)
             else:
                 self.counters["dropped_unexpected"] += 1
         elif client.state == AWAIT_SUBSCRIBE:
-            self._on_subscribe(client, env)
+            self._on_subscribe(client, env, msg)
 
     def _allow(self, client: Client, cost: float) -> bool:
         """Token bucket per connection; sustained excess closes it with 4429."""
@@ -551,17 +520,12 @@ class Hub:
         self._event("reject", peer=client.peer, code=code, reason=reason)
         self.close(client, code, reason, counter)
 
-    def _on_subscribe(self, client: Client, env: Any) -> None:
-        dt = env.dataType
-        if dt != self.id_subscribe:
+    def _on_subscribe(self, client: Client, env: Envelope, sub: Any) -> None:
+        dt = env.data_type
+        if dt != self.id_subscribe or sub is None:
             name = self.ms.name_of(dt) if dt in self.ms else f"id {dt}"
             self._reject(client, CLOSE_PROTOCOL, f"first frame must be cic.Subscribe, got {name}",
                          "rejected_protocol")  # fmt: skip
-            return
-        try:
-            sub = self.ms.decode(self.id_subscribe, env.serializedData)
-        except FrameError as exc:
-            self._reject(client, CLOSE_PROTOCOL, f"malformed cic.Subscribe: {exc}", "rejected_protocol")
             return
         whoami = sub.whoami
         intersection = sub.intersection or DEFAULT_GROUP
@@ -620,19 +584,7 @@ class Hub:
                     links=len(v.links))  # fmt: skip
 
     # -- status -------------------------------------------------------------------------------------
-    def _on_status(self, client: Client, v: Vehicle, env: Any) -> None:
-        payload = env.serializedData
-        try:
-            msg = self._status_from_string(payload)
-            exact = msg.ByteSize() == len(payload)
-        except Exception:
-            exact = False
-        if not exact:  # a field twice, or something protobuf refuses: decide as libcluon does
-            try:
-                msg = self.ms.decode(self.id_status, payload)
-            except FrameError as exc:
-                self._malformed(client, f"malformed cic.VehicleStatus: {exc}")
-                return
+    def _on_status(self, client: Client, v: Vehicle, env: Envelope, msg: Any) -> None:
         if msg.whoami != v.whoami:
             self.counters["dropped_spoofed"] += 1
             return
@@ -644,15 +596,12 @@ class Hub:
                     return
             self.counters["dropped_out_of_sequence"] += 1
             return
-        s, us = divmod(self.wall_us(), 1_000_000)
-        r = env.received
-        r.seconds = s
-        r.microseconds = us
-        env.senderStamp = v.node_id
-        body = env.SerializeToString()
-        n = len(body)
-        if n + 5 > MAX_FRAME_SIZE:
-            self._malformed(client, "status too large to forward")
+        # Forwarded as Hermes encodes it, not as received: senderStamp = its nodeId, received = now.
+        try:
+            frame = frame_payload(self.id_status, self.ms.encode(msg), sender_stamp=v.node_id, sent=env.sent,
+                                  received=TimeStamp.from_micros(self.wall_us()), sample=env.sample)  # fmt: skip
+        except EncodeError as exc:
+            self._malformed(client, f"status cannot be forwarded: {exc}")
             return
         v.last_seq = seq
         recent = v.recent
@@ -661,29 +610,27 @@ class Hub:
             del recent[0]
         v.msg = msg
         v.rx = self.mono()
-        v.env = env
-        v.frame = b"\x0d" + _HEADER_TAIL((n << 8) | 0xA4) + body
+        v.frame = frame
+        v.sent = env.sent
+        v.sample = env.sample
         v.stale_frame = None
         v.json_base = None
         self.counters["statuses_accepted"] += 1
         if self.relay_immediate:
             clients = v.group.clients
-            self.transport.fanout(clients, v.frame)
+            self.transport.fanout(clients, frame)
             self.counters["relays_sent"] += len(clients)
 
     def _stale(self, v: Vehicle) -> bytes:
+        """The vehicle's last status with connectionStatus = 0 (it went silent), built once per silence."""
         f = v.stale_frame
         if f is None:
-            env = self._cls_env()
-            env.CopyFrom(v.env)
-            try:
-                m = self.ms.decode(self.id_status, env.serializedData)
-                m.connectionStatus = 0
-                env.serializedData = self.ms.encode(m)
-            except (FrameError, EncodeError):  # a value the codec cannot write back: send what it accepted
-                pass
-            body = env.SerializeToString()
-            f = v.stale_frame = b"\x0d" + _HEADER_TAIL((len(body) << 8) | 0xA4) + body
+            m = self._cls_status()
+            m.CopyFrom(v.msg)
+            m.connectionStatus = 0
+            f = v.stale_frame = frame_payload(self.id_status, self.ms.encode(m), sender_stamp=v.node_id,
+                                              sent=v.sent, received=TimeStamp.from_micros(self.wall_us()),
+                                              sample=v.sample)  # fmt: skip
         return f
 
     # -- ticks --------------------------------------------------------------------------------------
@@ -695,11 +642,7 @@ class Hub:
         ts_us = self.wall_us()
         self.last_tick_wall_us = ts_us
         stale_before = self.mono() - self.stale_s
-        tu_env = self._tu_env
-        secs, usecs = divmod(ts_us, 1_000_000)
-        for t in (tu_env.sent, tu_env.received, tu_env.sampleTimeStamp):
-            t.seconds = secs
-            t.microseconds = usecs
+        tick_ts = TimeStamp.from_micros(ts_us)
         all_monitors = self.all_monitors
         fanout = self.transport.fanout
         sent = 0
@@ -733,9 +676,7 @@ class Hub:
             else:
                 tu.priorityVehicle = ""
                 tu.forcedOrder = ""
-            tu_env.serializedData = tu.SerializeToString()  # every field set: libcluon's bytes
-            body = tu_env.SerializeToString()
-            parts[0] = b"\x0d" + _HEADER_TAIL((len(body) << 8) | 0xA4) + body
+            parts[0] = frame_payload(self.id_tu, self.ms.encode(tu), sent=tick_ts, received=tick_ts, sample=tick_ts)
             if clients:
                 fanout(clients, b"".join(parts))
                 sent += len(clients)
@@ -778,10 +719,7 @@ class Hub:
         }
 
     def _vehicle_json(self, v: Vehicle) -> dict[str, Any]:
-        try:
-            m = self.ms.decode(self.id_status, v.env.serializedData)  # libcluon's reading of narrow fields
-        except FrameError:
-            m = v.msg
+        m = v.msg
         lat, lon = float(m.latitude), float(m.longitude)
         return {
             "nodeId": v.node_id,

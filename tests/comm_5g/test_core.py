@@ -434,10 +434,9 @@ def test_a_sequence_that_went_back_and_stays_back_is_followed_again() -> None:
 def test_neighbour_state_bytes_equal_the_codec(
     node: int, connected: int, gseq: int, epoch: int, gts: int, seq: int, conn: int, who: str
 ) -> None:
-    """The replay builds NeighbourState bytes by hand (it runs for every neighbour at 20 Hz): they must be
-    exactly what the message set's (libcluon-identical) encoder writes."""
+    """The replay embeds the forwarded status bytes as they are (a pre-encoded sub-message): the NeighbourState
+    must be exactly what the message set's (libcluon-identical) encoder writes for the decoded messages."""
     r = Replayer(ms, "OWN", sender_stamp=1)
-    assert r._fast
     tu = ms.new("cic.TrafficUpdate", connectedNodes=connected, globalSequence=gseq, serverEpoch=epoch,
                 globalTimestamp=gts, vehicleCount=1)  # fmt: skip
     vs = status("n" + who, seq, 5, connectionStatus=conn, latitude=1.5)

@@ -16,7 +16,10 @@ from odvd import (
     decode_frame,
     default_message_set,
     encode_frame,
+    frame_extent,
+    frame_payload,
     iter_frames,
+    split_frames,
 )
 from odvd.codec import MAX_FRAME_SIZE, decode_envelope
 from odvd.errors import PayloadError, UnknownMessageError
@@ -315,3 +318,83 @@ def test_decode_frame_applies_first_wins_and_narrow_rules() -> None:
     assert (msg.latitude, msg.longitude) == (1.0, 0.0)
     d2 = bytes.fromhex("0da410000008a010120b08ffffffffffffffffff01")
     assert ms.decode_frame(d2)[1].state == -32768
+
+
+# --- the exported fast paths: frame a payload, pre-encoded sub-messages, frame extents ---------------------
+
+
+@settings(max_examples=200, deadline=None)
+@given(dt=st.integers(-(2**31), 2**31 - 1), payload=st.binary(max_size=300), stamp=st.integers(0, 2**32 - 1),
+       ts=st.tuples(*[st.integers(-(2**31), 2**31 - 1)] * 6))  # fmt: skip
+def test_frame_payload_equals_the_envelope_path(dt: int, payload: bytes, stamp: int, ts: tuple[int, ...]) -> None:
+    sent, received, sample = TimeStamp(*ts[0:2]), TimeStamp(*ts[2:4]), TimeStamp(*ts[4:6])
+    fast = frame_payload(dt, payload, sender_stamp=stamp, sent=sent, received=received, sample=sample)
+    assert fast == encode_frame(Envelope(dt, payload, sent, received, sample, stamp))
+    assert decode_frame(fast) == Envelope(dt, payload, sent, received, sample, stamp)
+
+
+def test_frame_payload_refuses_what_libcluon_would_not_send() -> None:
+    with pytest.raises(EncodeError, match="over the OD4 limit"):
+        frame_payload(19, b"x" * MAX_FRAME_SIZE)
+    with pytest.raises(EncodeError, match="senderStamp"):
+        frame_payload(19, b"", sender_stamp=2**32)
+    with pytest.raises(EncodeError, match="dataType"):
+        frame_payload(2**31, b"")
+    # the largest frame that fits is sent
+    big = frame_payload(19, b"x" * (MAX_FRAME_SIZE - 40))
+    assert len(big) <= MAX_FRAME_SIZE and frame_extent(big) == len(big)
+
+
+def test_message_set_frame_is_the_envelope_path() -> None:
+    msg = ms.new("opendlv.proxy.GeodeticWgs84Reading", latitude=57.7, longitude=11.9)
+    ts = TimeStamp(1704067200, 123456)
+    assert ms.frame(msg, sender_stamp=3, sent=ts, sample=TimeStamp(1704067200, 100000))[11:] == V1[11:]
+    assert encode_frame(ms.envelope(msg, sender_stamp=3, sent=ts)) == ms.frame(msg, sender_stamp=3, sent=ts)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_encode_fields_with_a_pre_encoded_sub_message(data: st.DataObject) -> None:
+    """A nested message given as its bytes is copied in as it is: the result is the codec's own encoding."""
+    status = ms.from_dict("cic.VehicleStatus", data.draw(_message_strategy(ms.spec("cic.VehicleStatus"))))
+    rest = data.draw(_message_strategy(ms.spec("cic.NeighbourState")))
+    rest.pop("status")
+    whole = ms.from_dict("cic.NeighbourState", {**rest, "status": ms.to_dict(status)})
+    assert ms.encode_fields("cic.NeighbourState", status=ms.encode(status), **rest) == ms.encode(whole)
+    # and as a message object, too
+    assert ms.encode_fields("cic.NeighbourState", status=status, **rest) == ms.encode(whole)
+
+
+def test_encode_fields_defaults_and_errors() -> None:
+    # fields not given take their ODVD default (LogMessage.level is 6 by default)
+    assert ms.encode_fields("opendlv.system.LogMessage") == bytes.fromhex("08061200")
+    assert ms.encode_fields("cic.NeighbourState") == ms.encode(ms.new("cic.NeighbourState"))
+    # pre-encoded bytes go in as they are, even empty ones (a nested message with no field on the wire)
+    assert ms.encode_fields("cic.NeighbourState", status=b"").startswith(b"\x0a\x00\x10")
+    with pytest.raises(EncodeError, match="no field 'nope'"):
+        ms.encode_fields("cic.NeighbourState", nope=1)
+    with pytest.raises(EncodeError):
+        ms.encode_fields("cic.NeighbourState", nodeId=-1)
+    with pytest.raises(EncodeError):
+        ms.encode_fields("cic.NeighbourState", status=1.5)
+
+
+def test_frame_extent_reads_a_stream_of_frames() -> None:
+    frames = V1 + encode_frame(Envelope(1)) + V1
+    pos, sizes = 0, []
+    while pos < len(frames):
+        # every prefix of the next frame says "not yet"; the whole frame gives its size
+        size = frame_extent(frames, pos)
+        assert size is not None
+        assert all(frame_extent(frames[: pos + k], pos) is None for k in range(size))
+        sizes.append(size)
+        pos += size
+    assert sizes == [len(V1), len(encode_frame(Envelope(1))), len(V1)]
+    starts = [0, sizes[0], sizes[0] + sizes[1]]
+    assert list(split_frames(frames)) == [(a + 5, a + n) for a, n in zip(starts, sizes, strict=True)]
+    with pytest.raises(FrameError, match="magic"):
+        frame_extent(b"\x0d\xa5")
+    with pytest.raises(FrameError, match="magic"):
+        frame_extent(b"\x0e")
+    with pytest.raises(FrameError, match="over the OD4 limit"):
+        frame_extent(b"\x0d\xa4\xff\xff\x00")
