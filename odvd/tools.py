@@ -1,6 +1,8 @@
 """``cic odvd ...`` and ``cic od4 ...``: message specifications, live sessions and recordings from the shell.
 
 - ``cic odvd proto FILE.odvd``: the proto2 text ``cluon-msc --proto`` prints.
+- ``cic odvd check FILE.odvd...``: parse files together as one message set; list the messages
+- ``cic odvd stubs FILE.odvd... --out DIR``: write typing.Protocol modules of the messages (see odvd.stubs)
 - ``cic od4 record --cid N -o F.rec [--count K] [--timeout S]``
 - ``cic od4 replay F.rec --cid N [--nodelay]``: sample-time order, real-time spacing (gaps capped at 1 s)
 - ``cic od4 dump --cid N [--count K] [--timeout S]`` or ``cic od4 dump F.rec``: one JSON object a line
@@ -27,6 +29,7 @@ from odvd.flags import normalise_flags
 from odvd.messages import MessageSet, load_message_set
 from odvd.rec import RecordingWriter, read_recording, sample_time_order, to_csv_tables
 from odvd.schema import load_odvd, to_proto
+from odvd.stubs import write_stubs
 
 __all__ = ["envelope_json", "od4_main", "odvd_main"]
 
@@ -38,16 +41,25 @@ def odvd_main(argv: Sequence[str]) -> int:
     proto.add_argument("file")
     check = sub.add_parser("check", help="parse files together as one message set; list the messages")
     check.add_argument("files", nargs="+")
+    stubs = sub.add_parser("stubs", help="write typing.Protocol modules of the messages, one per namespace")
+    stubs.add_argument("files", nargs="+")
+    stubs.add_argument("--out", required=True, help="folder of the modules (the project's: odvd/types)")
     args = p.parse_args(list(argv))
     try:
         if args.cmd == "proto":
             sys.stdout.write(to_proto(load_odvd(args.file)))
+        elif args.cmd == "stubs":
+            for path in write_stubs(args.files, args.out):
+                print(path)
         else:
             ms = MessageSet.from_files(args.files)
             for name in ms.names:
                 print(f"{ms.id_of(name):>6}  {name}")
     except OdvdError as exc:
         print(f"cic odvd: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # the output folder
+        print(f"cic odvd {args.cmd}: {exc}", file=sys.stderr)
         return 1
     return 0
 

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 
 #: subcommand -> ("module:function", one-line help).  Each function takes argv (list[str]) and returns an exit code.
 COMMANDS: dict[str, tuple[str, str]] = {
-    "odvd": ("odvd.tools:odvd_main", "message specifications: `cic odvd proto FILE.odvd`"),
+    "odvd": ("odvd.tools:odvd_main", "message specifications: `cic odvd proto|check|stubs FILE.odvd...`"),
     "od4": ("odvd.tools:od4_main", "OD4 sessions and recordings: record, replay, dump, send, rec2csv"),
     "health": ("services.common.health:health_main", "health probe for a docker HEALTHCHECK"),
     "hermes": ("services.hermes.service:main", "the Hermes traffic manager (edge server)"),
