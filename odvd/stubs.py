@@ -39,7 +39,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from odvd.errors import OdvdError
-from odvd.messages import CLUON_ODVD, MessageSet
+from odvd.messages import MessageSet
+from odvd.pool import CLUON_ODVD
 from odvd.schema import FieldSpec, MessageSpec, Specification, _strip_comments, parse_odvd
 
 __all__ = ["GENERATED_MARKER", "StubSource", "generate_stubs", "module_of", "stub_files", "write_stubs"]
