@@ -20,13 +20,13 @@ import math
 import random
 from collections import OrderedDict, deque
 from collections.abc import Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
-from odvd.codec import Envelope, TimeStamp, iter_frames
-from odvd.errors import FrameError
+from odvd.codec import Envelope, TimeStamp
 from odvd.messages import MessageSet
 from services.common.geometry import Intersection, Path
+from services.common.hermes_protocol import RemoteStatus, ServerUpdate
 
 __all__ = [
     "AUTOMATION",
@@ -34,133 +34,19 @@ __all__ = [
     "Backoff",
     "InputFreshness",
     "NeighbourFilter",
-    "ParsedMessage",
-    "RemoteStatus",
     "Replayer",
     "RttSample",
     "SequenceFilter",
-    "ServerUpdate",
     "StateRttTracker",
     "StatusBuilder",
     "Verdict",
     "VehicleIdentity",
     "compare_status",
-    "parse_server_message",
     "percentile",
 ]
 
 VEHICLE_TYPES = {"car": 1, "truck": 2, "bus": 3, "emergency": 4}
 AUTOMATION = {"autonomous": 1, "human": 2}
-
-ID_SUBSCRIBE_ACK = 7401
-ID_VEHICLE_STATUS = 7402
-ID_TRAFFIC_UPDATE = 7403
-
-
-# --- parsing what Hermes sends ----------------------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class RemoteStatus:
-    """One vehicle's status as Hermes forwarded it: senderStamp = its nodeId, payload as the vehicle sent it."""
-
-    node_id: int
-    status: Any  # cic.VehicleStatus
-    payload: bytes
-    sample: TimeStamp
-
-
-@dataclass(frozen=True, slots=True)
-class ServerUpdate:
-    """A ``cic.TrafficUpdate`` and the VehicleStatus frames that followed it in the same message."""
-
-    update: Any  # cic.TrafficUpdate
-    statuses: tuple[RemoteStatus, ...]
-    payload: bytes = b""  # the TrafficUpdate's payload as Hermes sent it
-
-    @property
-    def complete(self) -> bool:
-        return bool(len(self.statuses) == self.update.vehicleCount)
-
-
-@dataclass(slots=True)
-class ParsedMessage:
-    acks: list[Any] = field(default_factory=list)  # cic.SubscribeAck
-    updates: list[ServerUpdate] = field(default_factory=list)
-    relays: list[RemoteStatus] = field(default_factory=list)  # VehicleStatus frames with no TrafficUpdate
-    malformed: int = 0  # frames (or trailing bytes) that could not be decoded; dropped
-    unknown: int = 0  # well-formed frames of a type comm_5g does not take from Hermes; dropped
-    error: str | None = None  # the first decoding problem, for a log line
-
-
-def parse_server_message(data: bytes, ms: MessageSet) -> ParsedMessage:
-    """Split one binary WebSocket message from Hermes into what it holds.
-
-    A message is OD4 frames back to back.  A ``TrafficUpdate`` frame opens a group that takes the
-    ``VehicleStatus`` frames after it; VehicleStatus frames before any TrafficUpdate are single relayed
-    statuses (Hermes' "immediate" relay mode).  Bad frames are counted and dropped, valid ones kept; bytes
-    after a framing error cannot be re-synchronised and count as one malformed frame.  The statuses after a
-    TrafficUpdate whose payload is bad are dropped too, so that they are never taken for relays.
-    """
-    out = ParsedMessage()
-    group: tuple[Any, list[RemoteStatus], bytes] | None = None
-    broken_group = False
-
-    def close_group() -> None:
-        nonlocal group
-        if group is not None:
-            out.updates.append(ServerUpdate(group[0], tuple(group[1]), group[2]))
-            group = None
-
-    def bad(why: str) -> None:
-        out.malformed += 1
-        if out.error is None:
-            out.error = why
-
-    frames = iter_frames(data)
-    while True:
-        try:
-            env = next(frames)
-        except StopIteration:
-            break
-        except FrameError as exc:
-            bad(str(exc))
-            break
-        dt = env.data_type
-        if dt == ID_VEHICLE_STATUS:
-            if broken_group:
-                bad("VehicleStatus after a malformed TrafficUpdate")
-                continue
-            try:
-                status = ms.decode(dt, env.payload)
-            except FrameError as exc:
-                bad(str(exc))
-                continue
-            rs = RemoteStatus(env.sender_stamp, status, env.payload, env.sample)
-            if group is not None:
-                group[1].append(rs)
-            else:
-                out.relays.append(rs)
-        elif dt == ID_TRAFFIC_UPDATE:
-            close_group()
-            try:
-                group = (ms.decode(dt, env.payload), [], env.payload)
-                broken_group = False
-            except FrameError as exc:
-                broken_group = True
-                bad(str(exc))
-        elif dt == ID_SUBSCRIBE_ACK:
-            close_group()
-            broken_group = False
-            try:
-                out.acks.append(ms.decode(dt, env.payload))
-            except FrameError as exc:
-                bad(str(exc))
-        else:
-            out.unknown += 1
-            if out.error is None:
-                out.error = f"unexpected dataType {dt}"
-    close_group()
-    return out
-
 
 # --- the sequence rule ------------------------------------------------------------------------------
 class Verdict(enum.Enum):

@@ -57,29 +57,35 @@ from services.comm_5g.core import (
     AUTOMATION,
     VEHICLE_TYPES,
     Backoff,
-    ParsedMessage,
     Replayer,
     SequenceFilter,
     StateRttTracker,
     StatusBuilder,
     VehicleIdentity,
     Verdict,
-    parse_server_message,
 )
 from services.common.geometry import Intersection
+from services.common.hermes_protocol import (
+    CLOSE_AUTH,
+    CLOSE_DUPLICATE,
+    CLOSE_NAMES,
+    MAX_SERVER_MESSAGE,
+    ParsedMessage,
+    normalise_name,
+    parse_server_message,
+    subscribe_frame,
+)
 
 __all__ = ["Comm5G", "Comm5GConfig", "Comm5GError", "LinkInfo"]
 
 log = logging.getLogger("services.comm_5g")
 
 #: Largest WebSocket message taken from Hermes (an update for ~5000 vehicles); above it the link closes (1009).
-MAX_MESSAGE_SIZE = 1 << 20
+MAX_MESSAGE_SIZE = MAX_SERVER_MESSAGE
 #: Statuses a link holds while its socket is backed up; the oldest is dropped first (counted).
 SEND_QUEUE = 4
 #: How often the monitor loop looks at link timeouts.
 MONITOR_PERIOD = 0.025
-
-CLOSE_REASONS = {4400: "protocol", 4401: "auth", 4409: "duplicate", 4429: "rate", 1009: "oversize"}
 
 
 class Comm5GError(ValueError):
@@ -130,8 +136,9 @@ class Comm5GConfig:
                 raise Comm5GError(f"Hermes URL must be ws:// or wss://, got {url!r}")
         if len(set(self.hermes_urls)) != len(self.hermes_urls):
             raise Comm5GError("the same Hermes URL is given twice")
-        if not self.whoami or len(self.whoami) > 64 or any(c.isspace() or c == "," for c in self.whoami):
-            raise Comm5GError(f"whoami must be 1..64 characters without spaces or commas, got {self.whoami!r}")
+        if normalise_name(self.whoami) != self.whoami:
+            raise Comm5GError(f"whoami must be 1..64 printable characters (NFC) without spaces, invisible characters "
+                              f"or commas, got {self.whoami!r}")  # fmt: skip
         vehicle_type(self.vehicle_type)
         automation(self.automation)
         if not (math.isfinite(self.length) and 0 < self.length < 100):
@@ -268,7 +275,7 @@ class _Link:
                     info.counters["disconnects"] += 1
                     log.info("link %s lost (close code %s)", info.url, info.last_close_code)
                 self.comm._link_changed()
-            if info.last_close_code == 4409:
+            if info.last_close_code == CLOSE_DUPLICATE:
                 delay = min(delay, 1.0)  # the whoami is taken: maybe our own old connection, about to go
             await asyncio.sleep(delay)
 
@@ -363,13 +370,13 @@ class _Link:
                 code = _close_code(ws)
                 info.last_close_code = code
                 info.last_error = f"rejected ({code}): {ack.reason}"
-                comm.counters_[f"rejected_{CLOSE_REASONS.get(code or 0, 'other')}"] += 1
-                if code == 4409 and any(o.info.state == "subscribed" for o in comm._links if o is not self):
+                comm.counters_[f"rejected_{CLOSE_NAMES.get(code or 0, 'other')}"] += 1
+                if code == CLOSE_DUPLICATE and any(o.info.state == "subscribed" for o in comm._links if o is not self):
                     self._log_once("standby", logging.WARNING, "link %s: Hermes refused a second link of %s (4409; "
                                    "a Hermes without linkSession?): the link stays a standby that takes over when "
                                    "the other one goes (logged once)", info.url, comm.config.whoami)  # fmt: skip
                     return None
-                level = logging.ERROR if code == 4401 else logging.WARNING
+                level = logging.ERROR if code == CLOSE_AUTH else logging.WARNING
                 self._log_once(f"reject:{code}", level, "link %s: Hermes refused the subscription (%s): %s",
                                info.url, code, ack.reason)  # fmt: skip
                 return None
@@ -428,12 +435,10 @@ class Comm5G:
         self.counters_: dict[str, int] = dict.fromkeys(COUNTERS, 0)
         #: sent in the Subscribe of every link: a Hermes takes the links of one linkSession as one subscription
         self.link_session = secrets.randbits(63) | 1
-        self._subscribe_frame = self.ms.frame(
-            self.ms.new("cic.Subscribe", whoami=config.whoami, vehicleType=self.identity.vehicle_type,
-                        automation=self.identity.automation, length=self.identity.length,
-                        intersection=self.intersection.name, token=config.token,
-                        linkSession=self.link_session),
-            sender_stamp=config.sender_stamp,
+        self._subscribe_frame = subscribe_frame(
+            self.ms, whoami=config.whoami, vehicle_type=self.identity.vehicle_type,
+            automation=self.identity.automation, length=self.identity.length, intersection=self.intersection.name,
+            token=config.token, link_session=self.link_session, sender_stamp=config.sender_stamp,
         )  # fmt: skip
         self._ls_cls = self.ms.cls("cic.LinkStatus")
         self._tasks: list[asyncio.Task[Any]] = []
@@ -801,6 +806,7 @@ COUNTERS = (
     "rejected_duplicate",
     "rejected_rate",
     "rejected_oversize",
+    "rejected_budget",
     "rejected_other",
     "handler_errors",
 )

@@ -23,22 +23,27 @@ from __future__ import annotations
 import json
 import logging
 import math
-import re
 import time
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 from odvd import Envelope, FrameError, MessageSet, PayloadError, TimeStamp, default_message_set
 from odvd.codec import HEADER_SIZE, frame_extent, frame_payload, split_frames
 from odvd.errors import EncodeError
+from services.common.hermes_protocol import (
+    CLOSE_AUTH,
+    CLOSE_DUPLICATE,
+    CLOSE_PROTOCOL,
+    CLOSE_RATE,
+    CLOSE_TOO_BIG,
+    MAX_LINKS,
+    ack_frame,
+    message_ids,
+    normalise_name,
+)
 
 __all__ = [
-    "CLOSE_AUTH",
-    "CLOSE_DUPLICATE",
-    "CLOSE_PROTOCOL",
-    "CLOSE_RATE",
-    "MAX_LINKS",
     "Client",
     "Control",
     "ControlError",
@@ -46,34 +51,13 @@ __all__ = [
     "HubLimits",
     "Transport",
     "Vehicle",
-    "valid_name",
 ]
 
 log = logging.getLogger("services.hermes.hub")
 
-#: Protocol violation: a first frame that is not cic.Subscribe, a bad Subscribe, persistent malformed frames.
-CLOSE_PROTOCOL = 4400
-#: Bad or missing token.
-CLOSE_AUTH = 4401
-#: The whoami is already connected (the paper's rule: one link per vehicle) and this is not a redundant
-#: link of it (same non-zero linkSession), or the vehicle already has MAX_LINKS links.
-CLOSE_DUPLICATE = 4409
-#: Links one vehicle may have at once (two modems to one edge server).
-MAX_LINKS = 2
 _RECENT = 16  # accepted localSequences remembered per vehicle, to tell a redundant copy from a late status
-#: Sustained rate-limit abuse.
-CLOSE_RATE = 4429
 
 DEFAULT_GROUP = "default"
-_NAME_RE = re.compile(r"[^\s,\x00-\x1f\x7f]{1,64}")
-
-
-def valid_name(name: str) -> bool:
-    """A whoami or intersection name: 1..64 printable characters, no whitespace and no comma
-    (forcedOrder is a comma-separated list of whoamis)."""
-    return _NAME_RE.fullmatch(name) is not None
-
-
 class ControlError(ValueError):
     """An operator's control-side request is invalid."""
 
@@ -305,12 +289,11 @@ class Hub:
         self.on_event = on_event
         self.ms = message_set or default_message_set()
         ms = self.ms
-        self.id_subscribe = ms.id_of("cic.Subscribe")
-        self.id_status = ms.id_of("cic.VehicleStatus")
-        self.id_tu = ms.id_of("cic.TrafficUpdate")
-        self._cls_subscribe = ms.cls("cic.Subscribe")
+        ids = message_ids(ms)
+        self.id_subscribe = ids.subscribe
+        self.id_status = ids.vehicle_status
+        self.id_tu = ids.traffic_update
         self._cls_status = ms.cls("cic.VehicleStatus")
-        self._cls_ack = ms.cls("cic.SubscribeAck")
         self._cls_tu = ms.cls("cic.TrafficUpdate")
         self._rate_limit = self.limits.rate_limit
         self._rate_burst = self.limits.rate_burst
@@ -346,7 +329,7 @@ class Hub:
         if client not in self.clients:
             return
         self.clients.discard(client)
-        if code == 1009:
+        if code == CLOSE_TOO_BIG:
             self.counters["closed_oversize"] += 1
         if client.state != CLOSING:
             client.state = CLOSING
@@ -511,8 +494,8 @@ class Hub:
 
     # -- subscription -------------------------------------------------------------------------------
     def _ack(self, client: Client, accepted: bool, node_id: int = 0, reason: str = "") -> None:
-        ack = self._cls_ack(accepted=accepted, nodeId=node_id, serverEpoch=self.server_epoch, reason=reason)
-        self.transport.fanout((client,), self.ms.frame(ack, sender_stamp=0))
+        frame = ack_frame(self.ms, accepted=accepted, node_id=node_id, server_epoch=self.server_epoch, reason=reason)
+        self.transport.fanout((client,), frame)
 
     def _reject(self, client: Client, code: int, reason: str, counter: str) -> None:
         reason = reason[:200]
@@ -527,15 +510,15 @@ class Hub:
             self._reject(client, CLOSE_PROTOCOL, f"first frame must be cic.Subscribe, got {name}",
                          "rejected_protocol")  # fmt: skip
             return
-        whoami = sub.whoami
-        intersection = sub.intersection or DEFAULT_GROUP
-        if not valid_name(whoami):
-            self._reject(client, CLOSE_PROTOCOL, "whoami must be 1..64 printable characters without spaces or commas",
-                         "rejected_protocol")  # fmt: skip
+        whoami = normalise_name(sub.whoami)
+        if whoami is None:
+            self._reject(client, CLOSE_PROTOCOL, "whoami must be 1..64 printable characters (NFC) without spaces, "
+                         "invisible characters or commas", "rejected_protocol")  # fmt: skip
             return
-        if not valid_name(intersection):
-            self._reject(client, CLOSE_PROTOCOL, "intersection must be 1..64 printable characters without spaces",
-                         "rejected_protocol")  # fmt: skip
+        intersection = normalise_name(sub.intersection or DEFAULT_GROUP)
+        if intersection is None:
+            self._reject(client, CLOSE_PROTOCOL, "intersection must be 1..64 printable characters (NFC) without "
+                         "spaces, invisible characters or commas", "rejected_protocol")  # fmt: skip
             return
         if not self.tokens.allows_vehicle(sub.token, whoami):
             self._reject(client, CLOSE_AUTH, "bad or missing token", "rejected_bad_token")
@@ -585,7 +568,7 @@ class Hub:
 
     # -- status -------------------------------------------------------------------------------------
     def _on_status(self, client: Client, v: Vehicle, env: Envelope, msg: Any) -> None:
-        if msg.whoami != v.whoami:
+        if msg.whoami != v.whoami and normalise_name(msg.whoami) != v.whoami:
             self.counters["dropped_spoofed"] += 1
             return
         seq = msg.localSequence
@@ -755,8 +738,8 @@ class Hub:
         name = body.get("intersection", DEFAULT_GROUP)
         if not isinstance(name, str):
             raise ControlError("intersection must be a string")
-        name = name or DEFAULT_GROUP
-        if not valid_name(name):
+        name = normalise_name(name or DEFAULT_GROUP)
+        if name is None:
             raise ControlError("intersection must be 1..64 printable characters without spaces or commas")
         if name not in self.controls and len(self.controls) >= 1024:
             raise ControlError("too many intersections with control-side info")
@@ -764,16 +747,18 @@ class Hub:
         priority = body.get("priorityVehicle", old.priority_vehicle)
         if priority is None:
             priority = ""
-        if not isinstance(priority, str) or (priority and not valid_name(priority)):
+        if not isinstance(priority, str) or (priority and normalise_name(priority) is None):
             raise ControlError("priorityVehicle must be a whoami or empty")
+        priority = normalise_name(priority) or ""
         order = body.get("forcedOrder", list(old.forced_order))
         if order is None:
             order = []
         if not isinstance(order, list) or len(order) > 256:
             raise ControlError("forcedOrder must be a list of at most 256 whoamis")
         for w in order:
-            if not isinstance(w, str) or not valid_name(w):
+            if not isinstance(w, str) or normalise_name(w) is None:
                 raise ControlError("forcedOrder must hold whoamis (strings without spaces or commas)")
+        order = [normalise_name(w) for w in order]
         if len(set(order)) != len(order):
             raise ControlError("forcedOrder names a whoami twice")
         c = Control(priority, tuple(order))
@@ -823,18 +808,3 @@ def _remove(seq: list[Client], item: Client) -> None:
         seq.remove(item)
     except ValueError:
         pass
-
-
-@dataclass
-class RecordingTransport:
-    """A transport that records what the hub sends: for tests of the core without sockets."""
-
-    sent: list[tuple[Client, bytes | str]] = field(default_factory=list)
-    closed: list[tuple[Client, int, str]] = field(default_factory=list)
-
-    def fanout(self, clients: Sequence[Client], message: bytes | str) -> None:
-        for c in clients:
-            self.sent.append((c, message))
-
-    def close(self, client: Client, code: int, reason: str) -> None:
-        self.closed.append((client, code, reason))

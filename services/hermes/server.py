@@ -47,6 +47,14 @@ try:  # websockets' C helper (it ships compiled); the pure-Python one is the fal
 except ImportError:  # pragma: no cover
     from websockets.utils import apply_mask
 
+from services.common.hermes_protocol import (
+    CLOSE_AUTH,
+    CLOSE_PROTOCOL,
+    MAX_VEHICLE_MESSAGE,
+    PATH_MONITOR,
+    PATH_VEHICLES,
+    normalise_name,
+)
 from services.common.runtime import ConfigError
 from services.hermes.auth import TokenTable
 from services.hermes.hub import Client, Hub, HubLimits
@@ -79,7 +87,7 @@ class HermesConfig:
     tls_key: str | None = None
     intersections: Sequence[str] = ()  # intersection YAML files, drawn by the monitor page
     log_file: str | None = None  # JSON-lines event log
-    max_message_size: int = 65536  # bytes of one incoming WebSocket message (over: close 1009)
+    max_message_size: int = MAX_VEHICLE_MESSAGE  # bytes of one incoming WebSocket message (over: close 1009)
     queue_size: int = 64  # updates a client's send queue holds while its transport is backed up
     write_limit: int = 64 * 1024  # transport buffer high-water mark per client (bytes)
     send_buffer: int | None = 256 * 1024  # SO_SNDBUF per client socket (None: kernel default)
@@ -629,22 +637,25 @@ class HermesServer:
         query = parse_qs(parts.query)
         if request.method != "GET":
             return _json_response(405, {"error": f"{request.method} not allowed on {path}"})
-        if path == "/v1/vehicles" or path == "/v1/monitor":
+        if path == PATH_VEHICLES or path == PATH_MONITOR:
             if len(self.hub.clients) >= self.config.max_clients:
                 return _json_response(503, {"error": "too many connections"})
             peer = _peer(ws)
-            if path == "/v1/vehicles":
+            if path == PATH_VEHICLES:
                 client = Client("vehicle", ws, peer=peer)
             else:
                 inter = query.get("intersection", [""])[0] or None
                 client = Client("monitor", ws, peer=peer, intersection=inter)
                 if not self.tokens.allows_monitor(_bearer(request.headers, query)):
-                    ws.hermes_reject = (4401, "bad or missing token")
+                    ws.hermes_reject = (CLOSE_AUTH, "bad or missing token")
                     self.hub.counters["rejected_bad_token"] += 1
                     return None
-                if inter is not None and not _valid_group(inter):
-                    ws.hermes_reject = (4400, "bad intersection name")
-                    return None
+                if inter is not None:
+                    inter = normalise_name(inter)
+                    if inter is None:
+                        ws.hermes_reject = (CLOSE_PROTOCOL, "bad intersection name")
+                        return None
+                    client.intersection = inter
             ws.hermes_client = client
             self.hub.connect(client)
             return None
@@ -700,7 +711,7 @@ class HermesServer:
 
     def _subscribe_timeout(self, client: Client) -> None:
         if client.vehicle is None and client in self.hub.clients:
-            self.hub.close(client, 4400, "no cic.Subscribe in time", "closed_subscribe_timeout")
+            self.hub.close(client, CLOSE_PROTOCOL, "no cic.Subscribe in time", "closed_subscribe_timeout")
 
     # -- HTTP -------------------------------------------------------------------------------------
     def handle_post(self, method: str, target: str, headers: Headers, body: bytes) -> Response:
@@ -793,12 +804,6 @@ class HermesServer:
             except IntersectionError as exc:
                 raise ConfigError(str(exc)) from exc
         return out
-
-
-def _valid_group(name: str) -> bool:
-    from services.hermes.hub import valid_name
-
-    return valid_name(name)
 
 
 def _peer(ws: ServerConnection) -> str:

@@ -24,10 +24,10 @@ from services.comm_5g.core import (
     VehicleIdentity,
     Verdict,
     compare_status,
-    parse_server_message,
     percentile,
 )
 from services.common.geometry import Intersection, IntersectionError
+from services.common.hermes_protocol import parse_server_message
 
 ms = default_message_set()
 ROOT = Path(__file__).resolve().parents[2]

@@ -19,8 +19,8 @@ import pytest
 
 from odvd import default_message_set
 from services.comm_5g.link import Comm5G
-from tools.linkemu import LinkEmulator
 from services.hermes.server import HermesServer
+from tools.linkemu import LinkEmulator
 
 from .helpers import (
     ID_LINK,

@@ -7,20 +7,13 @@ from pathlib import Path
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from support.hermes import RecordingTransport
 
 from odvd import Envelope, TimeStamp, encode_frame, iter_frames
+from services.common.hermes_protocol import CLOSE_PROTOCOL, MAX_LINKS, normalise_name
 from services.common.runtime import ConfigError
 from services.hermes.auth import TokenTable
-from services.hermes.hub import (
-    CLOSE_PROTOCOL,
-    MAX_LINKS,
-    Client,
-    ControlError,
-    Hub,
-    HubLimits,
-    RecordingTransport,
-    valid_name,
-)
+from services.hermes.hub import Client, ControlError, Hub, HubLimits
 
 from .helpers import ID_ACK, ID_STATUS, MS, status_frame, subscribe_frame
 
@@ -123,9 +116,14 @@ def test_set_control_validation() -> None:
 
 
 def test_names() -> None:
-    assert valid_name("XC90") and valid_name("astazero-1") and valid_name("Å1")
-    for bad in ("", "a b", "a,b", "x" * 65, "tab\t", "nl\n", "\x00"):
-        assert not valid_name(bad)
+    for good in ("XC90", "astazero-1", "Å1", "x" * 64, "トラック"):
+        assert normalise_name(good) == good
+    # NFC: a decomposed Å is the same name as the composed one
+    assert normalise_name("A\u030a1") == "Å1"
+    # controls, invisible and bidirectional format characters, every kind of space, commas, too long
+    for bad in ("", "a b", "a,b", "x" * 65, "tab\t", "nl\n", "\x00", "XC90\u200b", "\u202eXC90", "\ufeffXC90",
+                "XC\u009b90", "a\u00a0b", "a\u2028b", "a\u2029b", "a\u3000b", 5, None):  # fmt: skip
+        assert normalise_name(bad) is None, repr(bad)  # type: ignore[arg-type]
 
 
 def test_token_file_errors(tmp_path: Path) -> None:
