@@ -19,6 +19,7 @@ APT_PACKAGES=(
     debootstrap
     qemu-system-x86 linux-image-amd64 busybox-static kmod iproute2
     chromium fonts-liberation
+    cmake g++ make
     ca-certificates python3-venv
 )
 SOURCES=/etc/apt/sources.list.d/debian.sources
