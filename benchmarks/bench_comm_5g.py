@@ -67,7 +67,8 @@ def free_port() -> int:
 
 # --- role: one measured vehicle -------------------------------------------------------------------
 async def vehicle_main(a: argparse.Namespace) -> dict[str, Any]:
-    from services.comm_5g.link import Comm5G, Comm5GConfig
+    from services.comm_5g.config import Comm5GConfig
+    from services.comm_5g.node import Comm5G
     from services.common.geometry import Intersection
 
     ms = default_message_set()
@@ -115,15 +116,16 @@ async def vehicle_main(a: argparse.Namespace) -> dict[str, Any]:
     # the CPU time comm_5g spends on each message from Hermes (parse, sequence rule, RTT, replay on the LAN):
     # what the software costs whatever else the host runs
     handler_cpu: list[tuple[int, float]] = []  # (frames in the message, CPU seconds)
-    on_message = comm._on_message
+    on_message = comm.core.on_message
 
-    def timed(link: Any, message: bytes | str) -> None:
+    def timed(i: int, message: bytes | str, now: float, now_ts: Any) -> Any:
         c0 = time.thread_time()
-        on_message(link, message)
+        out = on_message(i, message, now, now_ts)
         if t_start <= time.monotonic() <= t_end:
             handler_cpu.append((len(message), time.thread_time() - c0))
+        return out
 
-    comm._on_message = timed  # type: ignore[method-assign]
+    comm.core.on_message = timed  # type: ignore[method-assign]
     import gc
 
     gc.freeze()  # as ``cic comm-5g`` does once started: the start-up objects leave the collector's scans

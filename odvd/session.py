@@ -26,7 +26,7 @@ from odvd.messages import MessageSet, default_message_set
 
 __all__ = ["OD4_PORT", "OD4Session", "SessionCounters", "group_address", "local_ipv4_addresses"]
 
-log = logging.getLogger("odvd.session")
+log = logging.getLogger(__name__)
 
 OD4_PORT = 12175
 _RCVBUF = 26214400  # what libcluon asks for; the kernel caps it at net.core.rmem_max

@@ -29,7 +29,7 @@ from typing import Literal
 
 __all__ = ["Direction", "LinkCounters", "LinkEmulator"]
 
-log = logging.getLogger("services.linkemu")
+log = logging.getLogger(__name__)
 
 Direction = Literal["up", "down", "both"]
 #: Bytes read from a socket at a time.

@@ -33,7 +33,7 @@ if TYPE_CHECKING:
 
 __all__ = ["Actuation", "build_parser", "main", "run"]
 
-log = logging.getLogger("services.actuation")
+log = logging.getLogger(__name__)
 
 DRY_RUN_LOG_PERIOD_S = 1.0
 

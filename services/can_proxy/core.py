@@ -28,7 +28,7 @@ from services.common.canbus.mapping import CanMapping, DecodeFailure
 
 __all__ = ["CanDecoder", "DecoderCounters", "Publication", "publication_for"]
 
-log = logging.getLogger("services.can_proxy.core")
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)

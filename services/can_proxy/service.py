@@ -29,7 +29,7 @@ if TYPE_CHECKING:
 
 __all__ = ["CanProxy", "add_can_args", "build_parser", "can_config_from_args", "main", "mapping_from_args", "run"]
 
-log = logging.getLogger("services.can_proxy")
+log = logging.getLogger(__name__)
 
 FRESH_S = 1.0
 

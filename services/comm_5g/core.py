@@ -1,618 +1,550 @@
-"""The comm_5g protocol core: pure state machines, no sockets, no timers, no event loop.
+"""comm_5g's protocol core: every decision of the vehicle's 5G link, without sockets, timers or an event loop.
 
-Every class takes the current time as an argument (seconds on a monotonic clock, or µs since the epoch
-where the wire wants wall-clock time), so each one is tested by feeding it inputs.
+:class:`Comm5GCore` composes the pure parts -- the :class:`~services.comm_5g.status.StatusBuilder`, the
+:class:`~services.comm_5g.sequence.SequenceFilter`, the :class:`~services.comm_5g.replay.Replayer`, the
+:class:`~services.comm_5g.rtt.StateRttTracker` -- with the state of each link to Hermes.  An adapter feeds it
+events with the time they happened (``now``: monotonic seconds; ``now_us``: µs since the epoch, the vehicle's
+wall clock) and carries out what it returns:
 
-- :func:`parse_server_message`: one WebSocket message from Hermes -> acks, traffic updates, relayed statuses.
-- :class:`SequenceFilter`: the paper's rule against late predecessors, per serverEpoch, across redundant links.
-- :class:`NeighbourFilter`: never replays an older (or, for relays, an equal) status of a vehicle.
-- :class:`StateRttTracker`: state RTT, status sent -> same status seen again in an update.
-- :class:`Backoff`: exponential reconnect delay with jitter.
-- :class:`StatusBuilder`: the vehicle's LAN inputs -> ``cic.VehicleStatus``.
-- :class:`Replayer`: an accepted update -> the Envelopes comm_5g puts on the LAN.
+* LAN inputs (:meth:`~Comm5GCore.on_position` ... :meth:`~Comm5GCore.on_controller`) feed the status;
+* :meth:`~Comm5GCore.tick` (at ``freq``) gives the status frame to send on every subscribed link;
+* a link's lifecycle: :meth:`~Comm5GCore.link_connecting`, :meth:`~Comm5GCore.link_open` (returns the
+  Subscribe frame), :meth:`~Comm5GCore.on_message` (the SubscribeAck, then traffic updates and relays),
+  :meth:`~Comm5GCore.link_down` (returns the delay before the next attempt);
+* :meth:`~Comm5GCore.poll` (every few tens of ms) finds silent links and links whose SubscribeAck is late, and
+  repeats the inactive LinkStatus while no link is active.
+
+What goes on the LAN comes back as Envelopes in a :class:`Output`.  The asyncio service
+(:mod:`services.comm_5g.node`) and the deployed-code simulation drive the same core.
+
+Rules (the paper's, and what a vehicle with two modems needs):
+
+* localSequence +1 per status, the same bytes on every subscribed link; 0 again only when the vehicle
+  subscribes with no other link up;
+* a TrafficUpdate goes through the one SequenceFilter shared by all links (the first copy of each
+  (serverEpoch, globalSequence) wins); accepted ones are replayed as NeighbourState per other vehicle, the
+  TrafficUpdate summary and a LinkStatus;
+* a link is active while its updates come within ``link_timeout_ms``; with none active, LinkStatus(status=0)
+  goes out at once and then every ``inactive_period_s``;
+* a link refused as a duplicate whoami (4409) while another link is up stays a standby that retries at least
+  every second.
 """
 
 from __future__ import annotations
 
-import bisect
-import enum
+import logging
 import math
-import random
-from collections import OrderedDict, deque
-from collections.abc import Iterable
-from dataclasses import dataclass
+import secrets
+from dataclasses import dataclass, field
 from typing import Any
 
 from odvd.codec import Envelope, TimeStamp
+from odvd.errors import EncodeError
 from odvd.messages import MessageSet
-from services.common.geometry import Intersection, Path
-from services.common.hermes_protocol import RemoteStatus, ServerUpdate
-
-__all__ = [
-    "AUTOMATION",
-    "VEHICLE_TYPES",
-    "Backoff",
-    "InputFreshness",
-    "NeighbourFilter",
-    "Replayer",
-    "RttSample",
-    "SequenceFilter",
-    "StateRttTracker",
-    "StatusBuilder",
-    "Verdict",
-    "VehicleIdentity",
-    "compare_status",
-    "percentile",
-]
-
-VEHICLE_TYPES = {"car": 1, "truck": 2, "bus": 3, "emergency": 4}
-AUTOMATION = {"autonomous": 1, "human": 2}
-
-# --- the sequence rule ------------------------------------------------------------------------------
-class Verdict(enum.Enum):
-    ACCEPT = "accept"  # next in sequence of the current epoch
-    FIRST = "first"  # the first update ever
-    NEW_EPOCH = "new_epoch"  # Hermes restarted (a larger serverEpoch): the sequence starts again
-    FAILOVER = "failover"  # a smaller epoch, after the current one went silent (another edge server)
-    DUPLICATE = "duplicate"  # (epoch, globalSequence) already accepted: a copy from a redundant link
-    OUT_OF_SEQUENCE = "out_of_sequence"  # not above the last accepted of its epoch: a late predecessor
-    OLD_EPOCH = "old_epoch"  # from an older epoch while the current one is alive
-    IMPLAUSIBLE = "implausible"  # a jump ahead larger than any Hermes could tick in the time since the last
-    RESYNC = "resync"  # the current epoch's sequence went back and stayed back: follow it again
-
-    @property
-    def accepted(self) -> bool:
-        return self in _ACCEPTED
-
-
-_ACCEPTED = frozenset((Verdict.ACCEPT, Verdict.FIRST, Verdict.NEW_EPOCH, Verdict.FAILOVER, Verdict.RESYNC))
-
-
-class SequenceFilter:
-    """Accept a TrafficUpdate only if it is newer than everything accepted so far.
-
-    Within one serverEpoch an update is accepted only if its globalSequence is above the last accepted
-    one of that epoch (the paper's rule against late predecessors).  An epoch never accepted before and
-    larger than the current one is a restarted Hermes: accepted, and its sequence starts afresh.  Any
-    other change of epoch (a smaller one: another edge server behind a redundant link; or an epoch that
-    was current before) is a failover, accepted only once the current epoch has been silent for
-    ``failover_after`` seconds *and* the update's globalTimestamp is later than the last accepted one, so
-    that bytes held up in a stalled link never get through as news.  The last ``remember`` accepted keys
-    tell duplicates (the copy from the other link) from late predecessors in the counters.
-
-    Two guards keep one bad update from locking the link out: a jump ahead of more than ``max_rate``
-    ticks per second since the last accepted update is refused (Hermes ticks at most 1000 times a
-    second); and if the current epoch's updates keep coming below the accepted sequence, increasing among
-    themselves, for ``resync_after`` seconds with nothing accepted, the sequence is followed again.
-    """
-
-    MAX_EPOCHS = 16
-    RESYNC_RUN = 3  # consecutive increasing refusals needed for a resync
-
-    def __init__(
-        self, *, failover_after: float = 1.0, remember: int = 512, max_rate: float = 1000.0, resync_after: float = 2.0
-    ) -> None:
-        self.failover_after = failover_after
-        self.max_rate = max_rate
-        self.resync_after = resync_after
-        self._refused_run = 0
-        self._refused_last = -1
-        self.epoch: int | None = None
-        self.sequence = -1
-        self.timestamp_us = 0
-        self.accepted_at = -math.inf
-        self.counts: dict[Verdict, int] = dict.fromkeys(Verdict, 0)
-        self._recent: OrderedDict[tuple[int, int], None] = OrderedDict()
-        self._remember = remember
-        self._last: OrderedDict[int, int] = OrderedDict()  # epoch -> last accepted globalSequence
-
-    def check(self, epoch: int, sequence: int, timestamp_us: int, now: float) -> Verdict:
-        """Verdict on an update (and take it as the latest if accepted).  ``now``: monotonic seconds."""
-        v = self._verdict(epoch, sequence, timestamp_us, now)
-        if epoch == self.epoch and v in (Verdict.OUT_OF_SEQUENCE, Verdict.IMPLAUSIBLE):
-            self._refused_run = self._refused_run + 1 if sequence > self._refused_last else 1
-            self._refused_last = sequence
-            if self._refused_run >= self.RESYNC_RUN and now - self.accepted_at >= self.resync_after:
-                v = Verdict.RESYNC
-        self.counts[v] += 1
-        if v.accepted:
-            self._refused_run = 0
-            self._refused_last = -1
-            self.epoch = epoch
-            self.sequence = sequence
-            self.timestamp_us = timestamp_us
-            self.accepted_at = now
-            self._recent[(epoch, sequence)] = None
-            if len(self._recent) > self._remember:
-                self._recent.popitem(last=False)
-            self._last[epoch] = sequence
-            self._last.move_to_end(epoch)
-            if len(self._last) > self.MAX_EPOCHS:
-                self._last.popitem(last=False)
-        return v
-
-    def _verdict(self, epoch: int, sequence: int, timestamp_us: int, now: float) -> Verdict:
-        if self.epoch is None:
-            return Verdict.FIRST
-        last = self._last.get(epoch)
-        if last is not None and sequence <= last:
-            return Verdict.DUPLICATE if (epoch, sequence) in self._recent else Verdict.OUT_OF_SEQUENCE
-        if epoch == self.epoch:
-            if sequence - self.sequence > self.max_rate * (now - self.accepted_at) + 2:
-                return Verdict.IMPLAUSIBLE
-            return Verdict.ACCEPT
-        if epoch > self.epoch and last is None:
-            return Verdict.NEW_EPOCH
-        if now - self.accepted_at >= self.failover_after and timestamp_us > self.timestamp_us:
-            return Verdict.FAILOVER
-        return Verdict.OLD_EPOCH
-
-    @property
-    def dropped_out_of_sequence(self) -> int:
-        """Late predecessors: updates not above the last accepted of their epoch, or from a superseded one."""
-        return self.counts[Verdict.OUT_OF_SEQUENCE] + self.counts[Verdict.OLD_EPOCH]
-
-    @property
-    def dropped_implausible(self) -> int:
-        return self.counts[Verdict.IMPLAUSIBLE]
-
-    @property
-    def dropped_duplicate(self) -> int:
-        return self.counts[Verdict.DUPLICATE]
-
-
-def compare_status(seq: int, ts: int, last_seq: int, last_ts: int) -> int:
-    """Order of two statuses of one vehicle: 1 if (seq, ts) is newer than (last_seq, last_ts), 0 if the
-    same, -1 if older.
-
-    localSequence orders statuses within a subscription; it starts again at 0 when the vehicle
-    re-subscribes, and then its localTimestamp (µs, increasing) tells that the lower sequence is newer.
-    """
-    if seq == last_seq:
-        return 0 if ts == last_ts else (1 if ts > last_ts else -1)
-    if seq > last_seq:
-        return 1
-    return 1 if ts > last_ts else -1  # a lower sequence is newer only after a re-subscription
-
-
-class NeighbourFilter:
-    """What has been replayed on the LAN for each nodeId, so that nothing older or repeated follows it.
-
-    Relays (Hermes' immediate mode) are admitted only if newer than what was replayed.  A status in a
-    periodic update is admitted if newer, or if equal unless it was already delivered by a relay with the
-    same active flag: an equal status in a periodic update still carries news (the next globalSequence,
-    or Hermes marking the vehicle stale).  Node ids belong to one Hermes instance: :meth:`reset` when the
-    accepted serverEpoch changes.
-    """
-
-    def __init__(self) -> None:
-        self._last: dict[int, tuple[int, int, bool, bool]] = {}  # node -> (seq, ts, active, via relay)
-
-    def reset(self) -> None:
-        self._last.clear()
-
-    ADMITTED, REPEATED, OLDER = 0, 1, 2
-
-    def check(self, node_id: int, status: Any, *, relay: bool) -> int:
-        """ADMITTED (and remembered), REPEATED (already replayed) or OLDER (than already replayed)."""
-        seq, ts = status.localSequence, status.localTimestamp
-        active = status.connectionStatus == 1
-        last = self._last.get(node_id)
-        if last is not None:
-            order = compare_status(seq, ts, last[0], last[1])
-            if order < 0:
-                return self.OLDER
-            if order == 0 and (relay or (last[3] and last[2] == active)):
-                return self.REPEATED
-        self._last[node_id] = (seq, ts, active, relay)
-        return self.ADMITTED
-
-    def admit(self, node_id: int, status: Any, *, relay: bool) -> bool:
-        return self.check(node_id, status, relay=relay) == self.ADMITTED
-
-    def retain(self, node_ids: Iterable[int]) -> None:
-        """Forget every node not in ``node_ids`` (the vehicles of a complete update)."""
-        keep = set(node_ids)
-        for n in [n for n in self._last if n not in keep]:
-            del self._last[n]
-
-    def __len__(self) -> int:
-        return len(self._last)
-
-
-# --- state RTT --------------------------------------------------------------------------------------
-def percentile(sorted_values: list[float], q: float) -> float:
-    """Nearest-rank percentile (q in 0..100) of an ascending list; NaN for an empty one."""
-    if not sorted_values:
-        return math.nan
-    k = max(0, math.ceil(q / 100.0 * len(sorted_values)) - 1)
-    return sorted_values[min(k, len(sorted_values) - 1)]
-
-
-@dataclass(frozen=True, slots=True)
-class RttSample:
-    at: float  # monotonic s, when the status came back
-    rtt: float  # s
-    tick_wait: float  # s, the part spent waiting for Hermes' tick (0 for an immediate relay)
-
-    @property
-    def software(self) -> float:
-        return max(0.0, self.rtt - self.tick_wait)
-
-
-class StateRttTracker:
-    """State RTT: the time from sending a status to receiving that same status back from Hermes.
-
-    A status is known by its localTimestamp (unique per built status, the same on every redundant link).
-    The first copy to come back gives the sample; later copies (the other link, the periodic update
-    after an immediate relay) find nothing pending.  Pending statuses older than ``pending_ttl`` are
-    forgotten (at most ``max_pending`` are kept).  Percentiles are over the last ``window`` seconds.
-    """
-
-    def __init__(self, *, window: float = 10.0, pending_ttl: float = 5.0, max_pending: int = 1024) -> None:
-        self.window = window
-        self.pending_ttl = pending_ttl
-        self.max_pending = max_pending
-        self._pending: OrderedDict[int, tuple[float, int]] = OrderedDict()  # ts -> (sent mono, sent µs)
-        self._samples: deque[RttSample] = deque()
-        self._sorted: list[float] = []  # the window's RTTs, kept sorted as samples come and go
-        self.latest: RttSample | None = None
-        self.count = 0
-        self.expired = 0
-
-    def sent(self, local_timestamp: int, now: float, now_us: int) -> None:
-        if local_timestamp in self._pending:
-            return  # the same status on a second link: the first send counts
-        self._pending[local_timestamp] = (now, now_us)
-        while len(self._pending) > self.max_pending:
-            self._pending.popitem(last=False)
-            self.expired += 1
-
-    def received(self, local_timestamp: int, now: float, *, tick_us: int | None = None) -> RttSample | None:
-        """The own status with this localTimestamp came back; ``tick_us``: the update's globalTimestamp
-        (None for an immediate relay).  Returns the new sample, or None for a copy already counted."""
-        sent = self._pending.pop(local_timestamp, None)
-        self._expire(now)
-        if sent is None:
-            return None
-        t_sent, sent_us = sent
-        rtt = max(0.0, now - t_sent)
-        wait = 0.0 if tick_us is None else min(rtt, max(0.0, (tick_us - sent_us) / 1e6))
-        sample = RttSample(now, rtt, wait)
-        self.latest = sample
-        self.count += 1
-        self._samples.append(sample)
-        bisect.insort(self._sorted, rtt)
-        return sample
-
-    def _expire(self, now: float) -> None:
-        while self._pending:
-            ts, (t_sent, _) = next(iter(self._pending.items()))
-            if now - t_sent <= self.pending_ttl:
-                break
-            self._pending.popitem(last=False)
-            self.expired += 1
-        cutoff = now - self.window
-        while self._samples and self._samples[0].at < cutoff:
-            old = self._samples.popleft().rtt
-            del self._sorted[bisect.bisect_left(self._sorted, old)]
-
-    def samples(self) -> list[RttSample]:
-        """The samples in the window, oldest first."""
-        return list(self._samples)
-
-    def reset_pending(self) -> None:
-        self._pending.clear()
-
-    def stats(self, now: float) -> tuple[int, float, float]:
-        """(samples, p50 ms, p99 ms) over the window (NaN without samples)."""
-        self._expire(now)
-        return len(self._sorted), percentile(self._sorted, 50) * 1e3, percentile(self._sorted, 99) * 1e3
-
-    def software_stats(self, now: float) -> tuple[int, float, float]:
-        """(samples, p50 ms, p99 ms) of the software share (RTT minus the tick wait) over the window."""
-        self._expire(now)
-        values = sorted(s.software for s in self._samples)
-        return len(values), percentile(values, 50) * 1e3, percentile(values, 99) * 1e3
-
-    @property
-    def latest_ms(self) -> float:
-        return 0.0 if self.latest is None else self.latest.rtt * 1e3
-
-    @property
-    def pending(self) -> int:
-        return len(self._pending)
-
-
-# --- reconnecting -----------------------------------------------------------------------------------
-class Backoff:
-    """Exponential reconnect delays from ``initial`` to ``maximum`` seconds with jitter.
-
-    The n-th delay is drawn uniformly from [(1 - jitter) * d, d] with d = min(maximum, initial * factor**n),
-    and never below ``initial``.  :meth:`reset` after a successful subscription.
-    """
-
-    def __init__(
-        self,
-        initial: float = 0.1,
-        maximum: float = 5.0,
-        *,
-        factor: float = 2.0,
-        jitter: float = 0.5,
-        rng: random.Random | None = None,
-    ) -> None:
-        if not 0 < initial <= maximum:
-            raise ValueError(f"need 0 < initial <= maximum, got {initial}, {maximum}")
-        if factor < 1 or not 0 <= jitter <= 1:
-            raise ValueError(f"need factor >= 1 and 0 <= jitter <= 1, got {factor}, {jitter}")
-        self.initial = initial
-        self.maximum = maximum
-        self.factor = factor
-        self.jitter = jitter
-        self.attempt = 0
-        self._rng = rng or random.Random()
-
-    def next(self) -> float:
-        d = min(self.maximum, self.initial * self.factor ** min(self.attempt, 64))
-        self.attempt += 1
-        return max(self.initial, d * self._rng.uniform(1.0 - self.jitter, 1.0))
-
-    def reset(self) -> None:
-        self.attempt = 0
-
-
-# --- building the vehicle's status ------------------------------------------------------------------
-@dataclass(frozen=True, slots=True)
-class VehicleIdentity:
-    whoami: str
-    vehicle_type: int  # 1 car, 2 truck, 3 bus, 4 emergency
-    automation: int  # 1 autonomous, 2 human
-    length: float  # m
-
-
-@dataclass(frozen=True, slots=True)
-class InputFreshness:
-    position_age: float  # s since the last position input (inf if none yet)
-    speed_age: float
-    stale: bool
-
-
-class StatusBuilder:
-    """The vehicle's own ``cic.VehicleStatus`` from its latest LAN inputs.
-
-    Inputs carry the monotonic time they were received (``now``), which decides their freshness: a status
-    whose position or speed input is older than ``input_max_age`` seconds has ``inputsStale`` set.  The
-    path position comes from the controller's ``ControllerState`` while that is fresh, else from the
-    intersection geometry along ``path_name`` (or, if None, the path nearest to the vehicle, preferring
-    the one whose heading matches and keeping the current choice unless another is clearly nearer).
-    """
-
-    #: A path is "as near" as the nearest one if its lateral distance is within this (m).
-    PATH_TIE_M = 2.0
-
-    def __init__(
-        self,
-        ms: MessageSet,
-        intersection: Intersection,
-        identity: VehicleIdentity,
-        *,
-        path_name: str | None = None,
-        input_max_age: float = 0.5,
-    ) -> None:
-        self.ms = ms
-        self.intersection = intersection
-        self.identity = identity
-        if path_name is not None:
-            intersection.path(path_name)  # IntersectionError if there is no such path
-        self.fixed_path = path_name
-        self.path_name: str | None = path_name
-        self.input_max_age = input_max_age
-        self._cls = ms.cls("cic.VehicleStatus")
-        self.position: tuple[float, float] | None = None
-        self.position_sample_us = 0
-        self.position_at = -math.inf
-        self.heading = 0.0
-        self.heading_at = -math.inf
-        self.speed = 0.0
-        self.speed_at = -math.inf
-        self.acceleration = 0.0
-        self.acceleration_at = -math.inf
-        self.controller: tuple[float, int] | None = None
-        self.controller_at = -math.inf
-        self._geo: tuple[float, float] = (math.inf, 0.0)  # (proximity, path position) of the last position
-
-    # inputs -------------------------------------------------------------------------------------
-    def on_position(self, lat: float, lon: float, sample_us: int, now: float) -> None:
-        if not (math.isfinite(lat) and math.isfinite(lon) and -90 <= lat <= 90 and -180 <= lon <= 180):
-            raise ValueError(f"position out of range: {lat}, {lon}")
-        self.position = (lat, lon)
-        self.position_sample_us = sample_us
-        self.position_at = now
-        self._geo = self._geometry(lat, lon)
-
-    def on_heading(self, north_heading: float, now: float) -> None:
-        if not math.isfinite(north_heading):
-            raise ValueError(f"heading not finite: {north_heading}")
-        self.heading = north_heading
-        self.heading_at = now
-
-    def on_speed(self, speed: float, now: float) -> None:
-        if not math.isfinite(speed):
-            raise ValueError(f"speed not finite: {speed}")
-        self.speed = speed
-        self.speed_at = now
-
-    def on_acceleration(self, acceleration: float, now: float) -> None:
-        if not math.isfinite(acceleration):
-            raise ValueError(f"acceleration not finite: {acceleration}")
-        self.acceleration = acceleration
-        self.acceleration_at = now
-
-    def on_controller(self, path_position: float, mode: int, now: float) -> None:
-        if not math.isfinite(path_position):
-            raise ValueError(f"path position not finite: {path_position}")
-        self.controller = (path_position, mode)
-        self.controller_at = now
-
-    # geometry -----------------------------------------------------------------------------------
-    def _geometry(self, lat: float, lon: float) -> tuple[float, float]:
-        inter = self.intersection
-        e, n = inter.to_enu(lat, lon)
-        proximity = math.hypot(e, n)
-        if self.fixed_path is None:
-            self.path_name = self._nearest_path(e, n)
-        assert self.path_name is not None
-        return proximity, float(inter.path(self.path_name).project(e, n))
-
-    def _nearest_path(self, e: float, n: float) -> str:
-        scored: list[tuple[float, float, str]] = []  # (lateral distance, heading error, name)
-        heading_known = math.isfinite(self.heading_at)
-        for name, path in self.intersection.paths.items():
-            p = path.project(e, n)
-            pe, pn = path.position_at(p)
-            lateral = math.hypot(e - pe, n - pn)
-            herr = _angle_diff(path.heading_at(p), self.heading) if heading_known else 0.0
-            scored.append((lateral, herr, name))
-        best_lateral = min(s[0] for s in scored)
-        near = [s for s in scored if s[0] <= best_lateral + self.PATH_TIE_M]
-        current = next((s for s in near if s[2] == self.path_name), None)
-        if current is not None and current[1] <= math.pi / 2:
-            return current[2]
-        return min(near, key=lambda s: (s[1], s[0]))[2]
-
-    def path(self) -> Path | None:
-        return None if self.path_name is None else self.intersection.path(self.path_name)
-
-    # output -------------------------------------------------------------------------------------
-    def freshness(self, now: float) -> InputFreshness:
-        pa, sa = now - self.position_at, now - self.speed_at
-        return InputFreshness(pa, sa, not (pa <= self.input_max_age and sa <= self.input_max_age))
-
-    @property
-    def has_position(self) -> bool:
-        return self.position is not None
-
-    def build(self, now: float, timestamp_us: int, *, latency_ms: float, connection_status: int) -> Any:
-        """The status now (localSequence 0: the sender stamps each link's own), or None without a position."""
-        if self.position is None:
-            return None
-        ident = self.identity
-        lat, lon = self.position
-        proximity, path_position = self._geo
-        mode = 0
-        if self.controller is not None and now - self.controller_at <= self.input_max_age:
-            path_position, mode = self.controller
-        fresh = self.freshness(now)
-        return self._cls(
-            whoami=ident.whoami,
-            vehicleType=ident.vehicle_type,
-            automation=ident.automation,
-            latitude=lat,
-            longitude=lon,
-            heading=self.heading,
-            speedLongitudinal=self.speed,
-            speedLateral=0.0,
-            acceleration=self.acceleration if now - self.acceleration_at <= self.input_max_age else 0.0,
-            proximity=proximity,
-            pathPosition=path_position,
-            length=ident.length,
-            connectionStatus=connection_status,
-            latency=latency_ms,
-            localTimestamp=timestamp_us,
-            localSequence=0,
-            inputsStale=fresh.stale,
-            controlMode=mode if 0 <= mode <= 255 else 0,
-            sampleTimestamp=self.position_sample_us,
-        )
-
-
-def _angle_diff(a: float, b: float) -> float:
-    d = (a - b + math.pi) % (2 * math.pi) - math.pi
-    return abs(d)
-
-
-# --- replay on the LAN ------------------------------------------------------------------------------
-@dataclass(slots=True)
-class UpdateContext:
-    """What the last accepted TrafficUpdate said, for relayed statuses replayed between updates."""
-
-    connected_nodes: int = 0
-    global_sequence: int = 0
+from services.comm_5g.config import Comm5GConfig, automation, vehicle_type
+from services.comm_5g.replay import Replayer
+from services.comm_5g.rtt import StateRttTracker
+from services.comm_5g.sequence import SequenceFilter, Verdict
+from services.comm_5g.status import StatusBuilder, VehicleIdentity
+from services.common.backoff import Backoff
+from services.common.counters import counter_dict
+from services.common.geometry import Intersection
+from services.common.hermes_protocol import (
+    CLOSE_AUTH,
+    CLOSE_DUPLICATE,
+    CLOSE_NAMES,
+    ParsedMessage,
+    parse_server_message,
+    subscribe_frame,
+)
+from services.common.logs import LogOnce
+
+__all__ = ["COUNTERS", "LINK_COUNTERS", "Comm5GCore", "LinkInfo", "Output"]
+
+log = logging.getLogger(__name__)
+
+LINK_COUNTERS = ("connects", "connect_failures", "subscriptions", "rejected", "disconnects", "silence_aborts",
+                 "messages", "updates", "duplicates", "relays", "statuses_sent", "dropped_send_backlog",
+                 "send_errors")  # fmt: skip
+COUNTERS = (
+    "statuses_built",
+    "statuses_without_position",
+    "statuses_inputs_stale",
+    "dropped_unencodable_status",
+    "dropped_bad_input",
+    "dropped_malformed",
+    "dropped_unexpected",
+    "dropped_relay_other_epoch",
+    "dropped_unencodable_replay",
+    "incomplete_updates",
+    "updates_replayed",
+    "relays_replayed",
+    "link_status_sent",
+    "link_status_inactive_sent",
+    "rejected_protocol",
+    "rejected_auth",
+    "rejected_duplicate",
+    "rejected_rate",
+    "rejected_oversize",
+    "rejected_budget",
+    "rejected_other",
+    "handler_errors",
+)
+#: a refused duplicate whoami retries at least this often (it may be our own old connection, about to go)
+DUPLICATE_RETRY_S = 1.0
+
+
+@dataclass
+class LinkInfo:
+    """One link's state, as the core sees it (read-only for callers)."""
+
+    url: str
+    index: int
+    state: str = "idle"  # idle, connecting, subscribed, backoff, closed
+    node_id: int = 0
     server_epoch: int = 0
-    global_timestamp: int = 0
+    subscribed_at: float = -math.inf  # monotonic
+    last_update: float = -math.inf  # monotonic time of the last TrafficUpdate received
+    last_rx: float = -math.inf  # monotonic time of the last message of any kind
+    last_close_code: int | None = None
+    close_codes: dict[int, int] = field(default_factory=dict)  # how often each WebSocket close code ended a link
+    last_error: str = ""
+    counters: dict[str, int] = field(default_factory=lambda: counter_dict(LINK_COUNTERS))
+    ack_deadline: float = math.inf  # monotonic time by which the SubscribeAck must come (while connecting)
+    awaiting_ack: bool = False
+    rejected: str | None = None  # the reason Hermes gave when it refused the subscription
+
+    def active(self, now: float, timeout: float) -> bool:
+        """Subscribed, and a TrafficUpdate came within ``timeout`` seconds."""
+        return self.state == "subscribed" and now - self.last_update <= timeout
+
+    def connection_status(self, now: float, timeout: float) -> int:
+        """1 unless the link has lost its updates (a fresh subscription gets ``timeout`` to bring one)."""
+        if self.state != "subscribed":
+            return 0
+        return 1 if now - max(self.last_update, self.subscribed_at) <= timeout else 0
 
 
-class Replayer:
-    """Accepted updates and relays -> the Envelopes comm_5g sends on its LAN (pure; the caller sends them).
+@dataclass
+class Output:
+    """What the adapter must do after an event: send these Envelopes on the LAN, and drop these links."""
 
-    For an accepted update: one ``cic.NeighbourState`` per other vehicle (senderStamp = its nodeId,
-    sample time = the status' sampleTimestamp), then the ``cic.TrafficUpdate`` summary (senderStamp =
-    ``sender_stamp``, sample time = its globalTimestamp).  The own status (by whoami) is not replayed.
-    What :class:`NeighbourFilter` refuses is left out and counted.  The NeighbourState embeds the status
-    bytes exactly as Hermes forwarded them, and the summary is the TrafficUpdate payload as received.
-    """
+    lan: list[Envelope] = field(default_factory=list)
+    abort: list[int] = field(default_factory=list)  # link indices whose connection to drop now
+    close: bool = False  # (on_message) the subscription was refused: close this link once Hermes has
 
-    def __init__(self, ms: MessageSet, own_whoami: str, sender_stamp: int) -> None:
-        self.ms = ms
-        self.own = own_whoami
-        self.sender_stamp = sender_stamp
-        self.neighbours = NeighbourFilter()
-        self.context = UpdateContext()
-        self._ns_id = ms.id_of("cic.NeighbourState")
-        self._tu_id = ms.id_of("cic.TrafficUpdate")
-        self.dropped_older_neighbour = 0  # a status older than one already replayed for that node
-        self.skipped_repeated_neighbour = 0  # a periodic copy of a status a relay already replayed
-        self.dropped_duplicate_relay = 0  # a relayed status already replayed (the other link's copy)
+    def extend(self, other: Output) -> None:
+        self.lan.extend(other.lan)
+        self.abort.extend(other.abort)
+        self.close = self.close or other.close
 
-    def _neighbour(self, rs: RemoteStatus, now_ts: TimeStamp) -> Envelope:
-        ctx = self.context
-        payload = self.ms.encode_fields(
-            "cic.NeighbourState",
-            status=rs.payload,  # the status bytes as Hermes forwarded them
-            nodeId=rs.node_id,
-            connectedNodes=ctx.connected_nodes,
-            globalSequence=ctx.global_sequence,
-            serverEpoch=ctx.server_epoch,
-            globalTimestamp=ctx.global_timestamp,
-            active=rs.status.connectionStatus == 1,
-        )
-        sample = TimeStamp.from_micros(rs.status.sampleTimestamp) if rs.status.sampleTimestamp > 0 else now_ts
-        return Envelope(self._ns_id, payload, now_ts, TimeStamp(0, 0), sample, rs.node_id)
 
-    def update(self, su: ServerUpdate, now_ts: TimeStamp, *, update_payload: bytes | None = None) -> list[Envelope]:
-        """The LAN Envelopes for an update the sequence filter accepted."""
-        tu = su.update
-        if tu.serverEpoch != self.context.server_epoch:
-            self.neighbours.reset()  # another Hermes instance: node ids start again
-        self.context = UpdateContext(tu.connectedNodes, tu.globalSequence, tu.serverEpoch, tu.globalTimestamp)
-        out: list[Envelope] = []
-        for rs in su.statuses:
-            if rs.status.whoami == self.own:
-                continue
-            verdict = self.neighbours.check(rs.node_id, rs.status, relay=False)
-            if verdict != NeighbourFilter.ADMITTED:
-                if verdict == NeighbourFilter.OLDER:
-                    self.dropped_older_neighbour += 1
-                else:
-                    self.skipped_repeated_neighbour += 1
-                continue
-            out.append(self._neighbour(rs, now_ts))
-        if su.complete:
-            self.neighbours.retain(rs.node_id for rs in su.statuses)
-        payload = update_payload if update_payload is not None else (su.payload or self.ms.encode(tu))
-        sample = TimeStamp.from_micros(tu.globalTimestamp) if tu.globalTimestamp > 0 else now_ts
-        out.append(Envelope(self._tu_id, payload, now_ts, TimeStamp(0, 0), sample, self.sender_stamp))
+class Comm5GCore:
+    """The comm_5g service's state and rules (see the module doc).  Not thread-safe: one loop drives it."""
+
+    def __init__(
+        self,
+        config: Comm5GConfig,
+        *,
+        message_set: MessageSet,
+        link_session: int | None = None,
+        rng_backoff: Any = None,
+    ) -> None:
+        config.validate()
+        self.config = config
+        self.ms = message_set
+        inter = config.intersection
+        self.intersection = inter if isinstance(inter, Intersection) else Intersection.load(inter)
+        self.identity = VehicleIdentity(config.whoami, vehicle_type(config.vehicle_type),
+                                        automation(config.automation), float(config.length))  # fmt: skip
+        self.builder = StatusBuilder(self.ms, self.intersection, self.identity, path_name=config.path_name,
+                                     input_max_age=config.stale_input_ms / 1e3)  # fmt: skip
+        self.filter = SequenceFilter(failover_after=config.failover_after_s)
+        self.replayer = Replayer(self.ms, config.whoami, config.sender_stamp)
+        self.rtt = StateRttTracker(window=config.rtt_log_period_s)
+        self.links = [LinkInfo(url, i) for i, url in enumerate(config.hermes_urls)]
+        self._backoff = [Backoff(config.backoff_initial_s, config.backoff_max_s, rng=rng_backoff) for _ in self.links]
+        self.counters_ = counter_dict(COUNTERS)
+        #: sent in the Subscribe of every link: a Hermes takes the links of one linkSession as one subscription
+        self.link_session = link_session if link_session is not None else secrets.randbits(63) | 1
+        self.subscribe_frame = subscribe_frame(
+            self.ms, whoami=config.whoami, vehicle_type=self.identity.vehicle_type,
+            automation=self.identity.automation, length=self.identity.length, intersection=self.intersection.name,
+            token=config.token, link_session=self.link_session, sender_stamp=config.sender_stamp,
+        )  # fmt: skip
+        self._ls_cls = self.ms.cls("cic.LinkStatus")
+        self.link_timeout = config.link_timeout_ms / 1e3
+        self.connection_timeout = config.connection_timeout_ms / 1e3
+        self.next_sequence = 0  # localSequence of the next status
+        self.started = False
+        self._last_ts = 0
+        self._any_active = False
+        self._last_inactive = -math.inf
+        self._last_rtt_log = -math.inf
+        self._warn = LogOnce(log)
+
+    # --- introspection ----------------------------------------------------------------------------
+    def active_links(self, now: float) -> int:
+        return sum(1 for info in self.links if info.active(now, self.link_timeout))
+
+    def state_rtt(self, now: float) -> dict[str, float]:
+        """Latest state RTT and p50/p99 over the window (ms), and the software share (RTT minus tick wait)."""
+        n, p50, p99 = self.rtt.stats(now)
+        _, s50, s99 = self.rtt.software_stats(now)
+        return {"samples": n, "latest_ms": self.rtt.latest_ms, "p50_ms": p50, "p99_ms": p99,
+                "software_p50_ms": s50, "software_p99_ms": s99, "total_samples": self.rtt.count}  # fmt: skip
+
+    def counters(self, now: float) -> dict[str, Any]:
+        """Every counter (for the health record and the metrics)."""
+        out: dict[str, Any] = dict(self.counters_)
+        f = self.filter
+        out["dropped_out_of_sequence"] = f.dropped_out_of_sequence
+        out["dropped_duplicate"] = f.dropped_duplicate
+        out["dropped_implausible"] = f.dropped_implausible
+        out["resyncs"] = f.counts[Verdict.RESYNC]
+        out["updates_accepted"] = sum(f.counts[v] for v in Verdict if v.accepted)
+        out["epoch_changes"] = f.counts[Verdict.NEW_EPOCH] + f.counts[Verdict.FAILOVER]
+        out["dropped_older_neighbour"] = self.replayer.dropped_older_neighbour
+        out["skipped_repeated_neighbour"] = self.replayer.skipped_repeated_neighbour
+        out["dropped_duplicate_relay"] = self.replayer.dropped_duplicate_relay
+        out["reconnects"] = sum(max(0, info.counters["subscriptions"] - 1) for info in self.links)
+        for info in self.links:
+            for k, v in info.counters.items():
+                out[k] = out.get(k, 0) + v
+        out["active_links"] = self.active_links(now)
+        out["links_connected"] = sum(1 for info in self.links if info.state == "subscribed")
+        for info in self.links:
+            out[f"link{info.index}_updates"] = info.counters["updates"]
+            out[f"link{info.index}_duplicates"] = info.counters["duplicates"]
+        out["state_rtt_ms"] = round(self.rtt.latest_ms, 3)
+        n, p50, p99 = self.rtt.stats(now)
+        out["state_rtt_p50_ms"] = round(p50, 3) if n else None
+        out["state_rtt_p99_ms"] = round(p99, 3) if n else None
+        out["state_rtt_samples"] = self.rtt.count
         return out
 
-    def relay(self, rs: RemoteStatus, now_ts: TimeStamp) -> Envelope | None:
-        """The LAN Envelope for a relayed status (None: the own one, or not newer than already replayed)."""
-        if rs.status.whoami == self.own:
+    # --- lifecycle --------------------------------------------------------------------------------
+    def start(self, now: float, now_ts: TimeStamp) -> Output:
+        """The service is up: the first LinkStatus (inactive: no link yet)."""
+        self.started = True
+        self._last_rtt_log = now
+        return Output([self._link_status(now, now_ts)])
+
+    def stop(self, now: float, now_ts: TimeStamp) -> Output:
+        """The service is stopping: every link is closed, and the LAN is told the link is down."""
+        self.started = False
+        for info in self.links:
+            info.state = "closed"
+        return Output([self._link_status(now, now_ts, force_inactive=True)])
+
+    # --- LAN inputs -------------------------------------------------------------------------------
+    def _wants(self, want: int | None, sender: int) -> bool:
+        return want is None or sender == want
+
+    def _bad_input(self, what: str, exc: Exception) -> None:
+        self.counters_["dropped_bad_input"] += 1
+        self._warn(f"input:{what}", logging.WARNING, "dropped a bad %s input: %s", what, exc)
+
+    def on_position(self, sender: int, lat: float, lon: float, sample_us: int, now: float) -> None:
+        if self._wants(self.config.gnss_id, sender):
+            try:
+                self.builder.on_position(lat, lon, sample_us, now)
+            except ValueError as exc:
+                self._bad_input("position", exc)
+
+    def on_heading(self, sender: int, north_heading: float, now: float) -> None:
+        if self._wants(self.config.gnss_id, sender):
+            try:
+                self.builder.on_heading(north_heading, now)
+            except ValueError as exc:
+                self._bad_input("heading", exc)
+
+    def on_speed(self, sender: int, speed: float, now: float) -> None:
+        if self._wants(self.config.speed_id, sender):
+            try:
+                self.builder.on_speed(speed, now)
+            except ValueError as exc:
+                self._bad_input("speed", exc)
+
+    def on_acceleration(self, sender: int, acceleration: float, now: float) -> None:
+        if self._wants(self.config.accel_id, sender):
+            try:
+                self.builder.on_acceleration(acceleration, now)
+            except ValueError as exc:
+                self._bad_input("acceleration", exc)
+
+    def on_controller(self, sender: int, path_position: float, mode: int, now: float) -> None:
+        if self._wants(self.config.controller_id, sender):
+            try:
+                self.builder.on_controller(path_position, mode, now)
+            except ValueError as exc:
+                self._bad_input("controller", exc)
+
+    # --- the status sender (time-triggered) -------------------------------------------------------
+    def tick(self, now: float, now_us: int) -> tuple[bytes, list[int]] | None:
+        """The status to send now and the links to send it on (None: no subscribed link, or no position)."""
+        links = [info.index for info in self.links if info.state == "subscribed"]
+        if not links:
             return None
-        verdict = self.neighbours.check(rs.node_id, rs.status, relay=True)
-        if verdict != NeighbourFilter.ADMITTED:
-            if verdict == NeighbourFilter.OLDER:
-                self.dropped_older_neighbour += 1
-            else:
-                self.dropped_duplicate_relay += 1
+        ts = self._last_ts = max(now_us, self._last_ts + 1)  # unique and increasing per built status
+        status = self.builder.build(now, ts, latency_ms=self.rtt.latest_ms, connection_status=1)
+        if status is None:
+            self.counters_["statuses_without_position"] += 1
             return None
-        return self._neighbour(rs, now_ts)
+        if status.inputsStale:
+            self.counters_["statuses_inputs_stale"] += 1
+        sample = TimeStamp.from_micros(status.sampleTimestamp) if status.sampleTimestamp > 0 else None
+        # one status, the same bytes on every link: one localSequence for the vehicle (0 again only when it
+        # subscribes with no other link up), and connectionStatus 1 while any link brings updates
+        status.localSequence = self.next_sequence
+        status.connectionStatus = max(self.links[i].connection_status(now, self.connection_timeout) for i in links)
+        try:
+            frame = self.ms.frame(status, sender_stamp=self.config.sender_stamp, sent=TimeStamp.from_micros(now_us),
+                                  sample=sample)  # fmt: skip
+        except EncodeError as exc:
+            self.counters_["dropped_unencodable_status"] += 1
+            self._warn("encode", logging.WARNING, "cannot encode the status: %s", exc)
+            return None
+        self.next_sequence += 1
+        self.rtt.sent(ts, now, now_us)
+        self.counters_["statuses_built"] += 1
+        return frame, links
+
+    # --- a link's lifecycle -----------------------------------------------------------------------
+    def link_connecting(self, i: int, now: float) -> None:
+        info = self.links[i]
+        info.state = "connecting"
+        info.last_close_code = None
+        info.rejected = None
+        info.awaiting_ack = False
+        info.counters["connects"] += 1
+
+    def link_connect_failed(self, i: int, error: str) -> None:
+        """TCP, TLS or the WebSocket handshake failed (then call :meth:`link_down`)."""
+        info = self.links[i]
+        info.counters["connect_failures"] += 1
+        info.last_error = error
+        self._warn(f"connect:{i}", logging.WARNING, "link %s: cannot connect: %s (retrying with backoff)", info.url,
+                   error)  # fmt: skip
+
+    def link_open(self, i: int, now: float) -> bytes:
+        """The WebSocket is open: returns the Subscribe frame to send; the SubscribeAck is due in time."""
+        info = self.links[i]
+        info.awaiting_ack = True
+        info.ack_deadline = now + self.config.connect_timeout_s
+        return self.subscribe_frame
+
+    def link_down(self, i: int, now: float, now_ts: TimeStamp, *, close_code: int | None = None,
+                  error: str | None = None) -> tuple[float, Output]:  # fmt: skip
+        """The link's connection ended (closed, failed or aborted): the delay before it tries again, and what
+        goes on the LAN (an inactive LinkStatus when it was the last active link)."""
+        info = self.links[i]
+        if close_code is not None and info.last_close_code is None:
+            info.last_close_code = close_code
+        if error is not None:
+            info.last_error = error
+        code = info.last_close_code
+        if info.rejected is not None:
+            self._rejected(info, code)
+        if code is not None:
+            info.close_codes[code] = info.close_codes.get(code, 0) + 1
+        was = info.state
+        info.state = "backoff"
+        info.awaiting_ack = False
+        if was == "subscribed" and self.started:
+            info.counters["disconnects"] += 1
+            log.info("link %s lost (close code %s)", info.url, code)
+        delay = self._backoff[i].next()
+        if code == CLOSE_DUPLICATE:
+            delay = min(delay, DUPLICATE_RETRY_S)
+        return delay, self._link_changed(now, now_ts)
+
+    def _rejected(self, info: LinkInfo, code: int | None) -> None:
+        info.last_error = f"rejected ({code}): {info.rejected}"
+        self.counters_[f"rejected_{CLOSE_NAMES.get(code or 0, 'other')}"] += 1
+        if code == CLOSE_DUPLICATE and any(o.state == "subscribed" for o in self.links if o is not info):
+            self._warn("standby", logging.WARNING, "link %s: Hermes refused a second link of %s (4409; a Hermes "
+                       "without linkSession?): the link stays a standby that takes over when the other one goes",
+                       info.url, self.config.whoami)  # fmt: skip
+            return
+        level = logging.ERROR if code == CLOSE_AUTH else logging.WARNING
+        self._warn(f"reject:{code}", level, "link %s: Hermes refused the subscription (%s): %s", info.url, code,
+                   info.rejected)  # fmt: skip
+
+    def _subscribed(self, info: LinkInfo, ack: Any, now: float, now_ts: TimeStamp) -> Output:
+        info.state = "subscribed"
+        info.awaiting_ack = False
+        info.node_id = ack.nodeId
+        info.server_epoch = ack.serverEpoch
+        info.subscribed_at = info.last_rx = now
+        info.last_update = -math.inf
+        if not any(other.state == "subscribed" for other in self.links if other is not info):
+            self.next_sequence = 0  # a new subscription of the vehicle: localSequence starts again at 0
+        info.counters["subscriptions"] += 1
+        self._backoff[info.index].reset()
+        self._warn.forget(f"connect:{info.index}")
+        log.info("link %s subscribed as %s: nodeId %d, serverEpoch %d", info.url, self.config.whoami, ack.nodeId,
+                 ack.serverEpoch)  # fmt: skip
+        return self._link_changed(now, now_ts)
+
+    # --- what Hermes sends (event-triggered) ------------------------------------------------------
+    def _malformed(self, info: LinkInfo, why: str, n: int = 1) -> None:
+        self.counters_["dropped_malformed"] += n
+        self._warn(f"malformed:{info.index}", logging.WARNING, "link %s: dropped a malformed message from Hermes: %s",
+                   info.url, why)  # fmt: skip
+        log.debug("link %s: malformed: %s", info.url, why)
+
+    def _count_parse(self, info: LinkInfo, parsed: ParsedMessage) -> None:
+        if parsed.malformed:
+            self._malformed(info, parsed.error or "malformed frame", parsed.malformed)
+        if parsed.unknown:
+            self.counters_["dropped_unexpected"] += parsed.unknown
+
+    def on_message(self, i: int, message: bytes | str, now: float, now_ts: TimeStamp) -> Output:
+        """One WebSocket message from Hermes on link ``i``."""
+        info = self.links[i]
+        info.last_rx = now
+        info.counters["messages"] += 1
+        out = Output()
+        if isinstance(message, str):
+            self._malformed(info, "text message from Hermes")
+            return out
+        try:
+            parsed = parse_server_message(message, self.ms)
+        except Exception as exc:  # a bug, not the peer: count it and keep the link
+            self.counters_["handler_errors"] += 1
+            self._warn("parse-bug", logging.ERROR, "error parsing a message from Hermes: %r", exc)
+            return out
+        self._count_parse(info, parsed)
+        if info.awaiting_ack:
+            if not parsed.acks:
+                return out  # anything before the SubscribeAck is counted above and dropped
+            ack = parsed.acks[0]
+            if not ack.accepted:
+                info.counters["rejected"] += 1
+                info.rejected = ack.reason
+                info.awaiting_ack = False
+                out.close = True  # Hermes closes with its reason code right after the ack
+                return out
+            out.extend(self._subscribed(info, ack, now, now_ts))
+            return out  # an update in the same message as the ack cannot exist: Hermes acks first
+        if parsed.acks:
+            self.counters_["dropped_unexpected"] += len(parsed.acks)
+        if info.state != "subscribed" or not (parsed.updates or parsed.relays):
+            return out
+        lan = out.lan
+        own = self.config.whoami
+        for su in parsed.updates:
+            info.counters["updates"] += 1
+            info.last_update = now
+            tu = su.update
+            for rs in su.statuses:
+                if rs.status.whoami == own:
+                    self.rtt.received(rs.status.localTimestamp, now, tick_us=tu.globalTimestamp)
+            verdict = self.filter.check(tu.serverEpoch, tu.globalSequence, tu.globalTimestamp, now)
+            if not verdict.accepted:
+                if verdict is Verdict.DUPLICATE:
+                    info.counters["duplicates"] += 1
+                log.debug("link %s: %s update (%d, %d)", info.url, verdict.value, tu.serverEpoch, tu.globalSequence)
+                continue
+            if verdict in (Verdict.NEW_EPOCH, Verdict.FAILOVER):
+                log.info("following serverEpoch %d (%s, via %s)", tu.serverEpoch, verdict.value, info.url)
+            elif verdict is Verdict.RESYNC:
+                log.warning("serverEpoch %d: globalSequence went back to %d and stayed there; following it again",
+                            tu.serverEpoch, tu.globalSequence)  # fmt: skip
+            if not su.complete:
+                self.counters_["incomplete_updates"] += 1
+            try:
+                lan.extend(self.replayer.update(su, now_ts))
+            except EncodeError as exc:
+                self.counters_["dropped_unencodable_replay"] += 1
+                self._warn("replay-encode", logging.WARNING, "cannot replay an update: %s", exc)
+            self.counters_["updates_replayed"] += 1
+            lan.append(self._link_status(now, now_ts))
+        for rs in parsed.relays:
+            info.counters["relays"] += 1
+            if rs.status.whoami == own:
+                self.rtt.received(rs.status.localTimestamp, now)
+                continue
+            if self.filter.epoch is not None and info.server_epoch != self.filter.epoch:
+                self.counters_["dropped_relay_other_epoch"] += 1
+                continue
+            try:
+                relayed = self.replayer.relay(rs, now_ts)
+            except EncodeError as exc:
+                self.counters_["dropped_unencodable_replay"] += 1
+                self._warn("relay-encode", logging.WARNING, "cannot replay a relay: %s", exc)
+                continue
+            if relayed is not None:
+                lan.append(relayed)
+                self.counters_["relays_replayed"] += 1
+        return out
+
+    # --- link status ------------------------------------------------------------------------------
+    def _link_changed(self, now: float, now_ts: TimeStamp) -> Output:
+        """A link subscribed or went down: with no active link left, tell the LAN at once."""
+        out = Output()
+        if self.started and self.active_links(now) == 0:
+            self._any_active = False
+            out.lan.append(self._link_status(now, now_ts))
+        return out
+
+    def _link_status(self, now: float, now_ts: TimeStamp, *, force_inactive: bool = False) -> Envelope:
+        active = 0 if force_inactive else self.active_links(now)
+        n, p50, p99 = self.rtt.stats(now)
+        ctx = self.replayer.context
+        msg = self._ls_cls(
+            status=1 if active else 0,
+            stateRtt=self.rtt.latest_ms,
+            stateRttP50=p50 if n else 0.0,
+            stateRttP99=p99 if n else 0.0,
+            connectedNodes=ctx.connected_nodes,
+            serverEpoch=ctx.server_epoch,
+            globalSequence=ctx.global_sequence,
+            activeLinks=active,
+            droppedOutOfSequence=self.filter.dropped_out_of_sequence,
+        )
+        self.counters_["link_status_sent"] += 1
+        if not active:
+            self._last_inactive = now
+            self.counters_["link_status_inactive_sent"] += 1
+        return self.ms.envelope(msg, sender_stamp=self.config.sender_stamp, sent=now_ts)
+
+    def poll(self, now: float, now_ts: TimeStamp) -> Output:
+        """Timeouts: the inactive LinkStatus repeated, silent links and late SubscribeAcks to drop."""
+        cfg = self.config
+        out = Output()
+        active = self.active_links(now)
+        if active == 0:
+            if self._any_active or now - self._last_inactive >= cfg.inactive_period_s:
+                if self._any_active:
+                    log.info("no active Hermes link: LinkStatus inactive")
+                out.lan.append(self._link_status(now, now_ts))
+        elif not self._any_active:
+            log.info("Hermes link active (%d of %d)", active, len(self.links))
+        self._any_active = active > 0
+        for info in self.links:
+            if info.state == "subscribed" and now - info.last_rx > cfg.silence_timeout_s:
+                info.counters["silence_aborts"] += 1
+                log.info("link %s silent for %.1f s: reconnecting", info.url, now - info.last_rx)
+                info.last_rx = now  # once per silence
+                out.abort.append(info.index)
+            elif info.awaiting_ack and now > info.ack_deadline:
+                info.awaiting_ack = False
+                info.last_error = "no SubscribeAck in time"
+                self._warn(f"ack-timeout:{info.index}", logging.WARNING, "link %s: no SubscribeAck within %.1f s",
+                           info.url, cfg.connect_timeout_s)  # fmt: skip
+                out.abort.append(info.index)
+        if now - self._last_rtt_log >= cfg.rtt_log_period_s:
+            self._last_rtt_log = now
+            self._log_rtt(now)
+        return out
+
+    def _log_rtt(self, now: float) -> None:
+        n, p50, p99 = self.rtt.stats(now)
+        if n:
+            _, s50, s99 = self.rtt.software_stats(now)
+            log.info("state RTT over %.0f s: p50 %.1f ms, p99 %.1f ms (%d samples; software share p50 %.1f, "
+                     "p99 %.1f ms)", self.config.rtt_log_period_s, p50, p99, n, s50, s99)  # fmt: skip
+        else:
+            log.info("state RTT: no samples in the last %.0f s", self.config.rtt_log_period_s)

@@ -12,15 +12,16 @@ import gc
 import logging
 from typing import Any
 
-from services.comm_5g.core import AUTOMATION, VEHICLE_TYPES
-from services.comm_5g.link import Comm5G, Comm5GConfig, Comm5GError
+from services.comm_5g.config import Comm5GConfig, Comm5GError
+from services.comm_5g.node import Comm5G
+from services.comm_5g.status import AUTOMATION, VEHICLE_TYPES
 from services.common import lan
 from services.common.geometry import Intersection, IntersectionError
 from services.common.runtime import ConfigError, Health, add_od4_args, positive_float, run_service, service_parser
 
 __all__ = ["build_parser", "config_from_args", "main", "run"]
 
-log = logging.getLogger("services.comm_5g")
+log = logging.getLogger(__name__)
 
 
 def _stamp(text: str) -> int | None:

@@ -43,7 +43,7 @@ __all__ = [
     "square_polygon",
 ]
 
-log = logging.getLogger("cic.geometry")
+log = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 ArrayLike = float | npt.ArrayLike

@@ -46,7 +46,7 @@ __all__ = [
 ]
 
 ENV_PREFIX = "CIC_"
-log = logging.getLogger("services.runtime")
+log = logging.getLogger(__name__)
 
 
 class ConfigError(ValueError):

@@ -69,7 +69,7 @@ __all__ = [
     "virtual_offsets",
 ]
 
-log = logging.getLogger("cic.controller.law")
+log = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 BoolArray = npt.NDArray[np.bool_]

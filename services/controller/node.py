@@ -75,7 +75,7 @@ __all__ = [
     "match_path",
 ]
 
-log = logging.getLogger("services.controller")
+log = logging.getLogger(__name__)
 
 SpeedSource = Literal["auto", "can", "gnss"]
 AgeFrom = Literal["sample", "receipt"]

@@ -30,7 +30,7 @@ __all__ = [
     "virtual_platoon_order",
 ]
 
-log = logging.getLogger("cic.controller.platoon")
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,7 @@ __all__ = [
     "safety_step",
 ]
 
-log = logging.getLogger("cic.controller.safety")
+log = logging.getLogger(__name__)
 
 
 class Mode(IntEnum):

@@ -34,7 +34,7 @@ from services.controller.node import ControllerConfig, ControllerNode
 
 __all__ = ["build_parser", "main", "resolve_config", "run"]
 
-log = logging.getLogger("services.controller")
+log = logging.getLogger(__name__)
 
 _DEFAULTS = ControllerConfig(whoami="-")
 _LAW = LawConfig()

@@ -39,7 +39,7 @@ __all__ = [
     "Speed",
 ]
 
-log = logging.getLogger("services.gnss_proxy.core")
+log = logging.getLogger(__name__)
 
 MIN_COURSE_SPEED = 0.5  # m/s
 HDT_HOLD_S = 2.0  # s of fix time during which an HDT suppresses course-derived headings

@@ -27,7 +27,7 @@ from services.gnss_proxy.sources import FileSource, NmeaSource, SerialSource, So
 
 __all__ = ["GnssProxy", "build_parser", "main", "run"]
 
-log = logging.getLogger("services.gnss_proxy")
+log = logging.getLogger(__name__)
 
 FIX_FRESH_S = 2.0
 

@@ -40,7 +40,7 @@ __all__ = [
     "parse_source",
 ]
 
-log = logging.getLogger("services.gnss_proxy.sources")
+log = logging.getLogger(__name__)
 
 MAX_DATAGRAM = 65535
 READ_CHUNK = 4096

@@ -53,7 +53,7 @@ __all__ = [
     "Vehicle",
 ]
 
-log = logging.getLogger("services.hermes.hub")
+log = logging.getLogger(__name__)
 
 _RECENT = 16  # accepted localSequences remembered per vehicle, to tell a redundant copy from a late status
 

@@ -62,7 +62,9 @@ from services.hermes.metrics import HermesCollector, new_registry, render_metric
 
 __all__ = ["HermesConfig", "HermesServer"]
 
-log = logging.getLogger("services.hermes")
+log = logging.getLogger(__name__)
+#: websockets' connection logger (handshake failures, keepalive): quiet unless the service runs --verbose
+WEBSOCKETS_LOG = logging.getLogger(f"{__name__}.websockets")
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 _STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
                  ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml", ".png": "image/png"}  # fmt: skip
@@ -551,7 +553,7 @@ class HermesServer:
             open_timeout=10,
             ssl=self.ssl_context,
             create_connection=self._conn_cls,
-            logger=logging.getLogger("services.hermes.websockets"),
+            logger=WEBSOCKETS_LOG,
             server_header="cic-hermes",
             backlog=1024,  # a fleet reconnecting at once after an outage
         )

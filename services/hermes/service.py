@@ -8,7 +8,7 @@ import gc
 import logging
 
 from services.common.runtime import ConfigError, Health, port_number, positive_float, run_service, service_parser
-from services.hermes.server import HermesConfig, HermesServer
+from services.hermes.server import WEBSOCKETS_LOG, HermesConfig, HermesServer
 
 __all__ = ["build_parser", "config_from_args", "main", "run"]
 
@@ -55,7 +55,7 @@ def config_from_args(args: argparse.Namespace) -> HermesConfig:
 
 async def run(args: argparse.Namespace, stop: asyncio.Event, health: Health) -> int:
     if not args.verbose:
-        logging.getLogger("services.hermes.websockets").setLevel(logging.WARNING)
+        WEBSOCKETS_LOG.setLevel(logging.WARNING)
     cfg = config_from_args(args)
     try:
         server = HermesServer(cfg)

@@ -27,7 +27,7 @@ from typing import Any, Protocol
 
 __all__ = ["MAX_CLIENTS", "MAX_LINE", "ControlCommand", "ControlError", "ControlServer", "parse_control"]
 
-log = logging.getLogger("services.vehicle_sim.control")
+log = logging.getLogger(__name__)
 
 MAX_LINE = 256
 MAX_CLIENTS = 8

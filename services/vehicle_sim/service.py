@@ -40,7 +40,7 @@ if TYPE_CHECKING:
 
 __all__ = ["NmeaTcpServer", "VehicleSim", "build_parser", "load_vehicle", "main", "run"]
 
-log = logging.getLogger("services.vehicle_sim")
+log = logging.getLogger(__name__)
 
 MAX_CLIENT_BUFFER = 64 * 1024  # bytes queued to a slow NMEA client before it is dropped
 SLOW_FRAME_DIVIDER = 5  # pedals and driver switches go out every 5th CAN tick

@@ -21,7 +21,8 @@ from websockets.exceptions import ConnectionClosed
 
 from odvd import Envelope, decode_frame, default_message_set
 from odvd.session import OD4Session
-from services.comm_5g.link import Comm5G, Comm5GConfig
+from services.comm_5g.config import Comm5GConfig
+from services.comm_5g.node import Comm5G
 from services.common.geometry import Intersection
 from services.hermes import hub as hermes_hub
 from services.hermes.server import HermesConfig, HermesServer

@@ -12,22 +12,14 @@ from hypothesis import strategies as st
 
 from odvd import TimeStamp, default_message_set, encode_frame
 from odvd.codec import Envelope
-from services.comm_5g.core import (
-    Backoff,
-    NeighbourFilter,
-    RemoteStatus,
-    Replayer,
-    SequenceFilter,
-    ServerUpdate,
-    StateRttTracker,
-    StatusBuilder,
-    VehicleIdentity,
-    Verdict,
-    compare_status,
-    percentile,
-)
+from services.comm_5g.replay import Replayer
+from services.comm_5g.rtt import StateRttTracker
+from services.comm_5g.sequence import NeighbourFilter, SequenceFilter, Verdict, compare_status
+from services.comm_5g.status import StatusBuilder, VehicleIdentity
+from services.common.backoff import Backoff
 from services.common.geometry import Intersection, IntersectionError
-from services.common.hermes_protocol import parse_server_message
+from services.common.hermes_protocol import RemoteStatus, ServerUpdate, parse_server_message
+from services.common.stats import percentile
 
 ms = default_message_set()
 ROOT = Path(__file__).resolve().parents[2]

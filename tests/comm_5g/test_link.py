@@ -18,7 +18,7 @@ import time
 import pytest
 
 from odvd import default_message_set
-from services.comm_5g.link import Comm5G
+from services.comm_5g.node import Comm5G
 from services.hermes.server import HermesServer
 from tools.linkemu import LinkEmulator
 

@@ -17,8 +17,9 @@ from pathlib import Path
 import pytest
 
 from odvd import default_message_set
-from services.comm_5g.link import Comm5G, Comm5GConfig, Comm5GError
+from services.comm_5g.config import Comm5GConfig, Comm5GError
 from services.comm_5g.metrics import serve_metrics
+from services.comm_5g.node import Comm5G
 from services.comm_5g.service import build_parser, config_from_args
 from services.common.runtime import ConfigError, parse_args
 

@@ -49,7 +49,7 @@ from tools.demo.timewarp import release as release_start
 
 __all__ = ["DemoPlan", "VehiclePlan", "build_parser", "main", "plan_demo"]
 
-log = logging.getLogger("tools.demo")
+log = logging.getLogger(__name__)
 
 REPO_SCENARIO = Path("scenarios") / "astazero.yaml"
 # The controller engineer's settings for sampled, delayed 5G data (scenarios/astazero.yaml, law notes):

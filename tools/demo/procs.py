@@ -24,7 +24,7 @@ from typing import IO
 
 __all__ = ["Child", "ProcessGroup"]
 
-log = logging.getLogger("tools.demo.procs")
+log = logging.getLogger(__name__)
 
 PR_SET_PDEATHSIG = 1
 

@@ -32,7 +32,7 @@ __all__ = [
     "wait_healthy",
 ]
 
-log = logging.getLogger("tools.deploy.engine")
+log = logging.getLogger(__name__)
 
 LABEL_PROJECT = "com.docker.compose.project"
 LABEL_COMPOSE_SERVICE = "com.docker.compose.service"

@@ -24,7 +24,7 @@ if TYPE_CHECKING:
 
 __all__ = ["LABEL_SWAPPED_FROM", "SwapResult", "replacement_config", "swap_container"]
 
-log = logging.getLogger("tools.deploy.swap")
+log = logging.getLogger(__name__)
 
 LABEL_SWAPPED_FROM = "cic.swapped-from"
 STOP_TIMEOUT_S = 10

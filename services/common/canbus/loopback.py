@@ -26,7 +26,7 @@ from can.interfaces.udp_multicast.utils import pack_message, unpack_message
 
 __all__ = ["UdpLoopbackBus"]
 
-log = logging.getLogger("services.can_loopback")
+log = logging.getLogger(__name__)
 
 DEFAULT_GROUP = "239.74.163.2"
 DEFAULT_PORT = 43113
