@@ -46,6 +46,7 @@ sys.path.insert(0, str(ROOT))
 
 from odvd import Envelope, default_message_set  # noqa: E402
 from odvd.session import OD4Session  # noqa: E402
+from tools.net import free_port  # noqa: E402
 
 INTERSECTION_FILE = ROOT / "scenarios" / "astazero-intersection.yaml"
 MEASURED = [("FH16", "west_east", -220.0), ("XC90", "south_north", -235.0), ("S90", "north_south", -250.0)]
@@ -59,10 +60,6 @@ def pct(values: list[float], q: float) -> float:
     return v[min(len(v) - 1, max(0, math.ceil(q / 100 * len(v)) - 1))]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 # --- role: one measured vehicle -------------------------------------------------------------------

@@ -26,7 +26,7 @@ from odvd.codec import HEADER_SIZE, Envelope, TimeStamp, _lazy_envelope, canonic
 from odvd.errors import EncodeError, FrameError, OdvdError, PayloadError, UnknownMessageError
 from odvd.pool import CLUON_ODVD, build_classes
 from odvd.schema import MessageSpec, Specification, load_odvd, parse_odvd
-from odvd.varint import read_uvarint, skip_field, uvarint
+from odvd.varint import read_uvarint, skip_field, uvarint, zigzag
 
 __all__ = ["MessageSet", "cluon_message_set", "default_message_set", "DEFAULT_ODVD_FILES"]
 
@@ -98,13 +98,9 @@ def _enc_string(s: str) -> bytes:
     return uvarint(len(b)) + b
 
 
-def _zz(v: int) -> int:
-    return (v << 1) ^ (v >> 63)
-
-
 def _compile_encoder(codec: _Codec, codecs: Mapping[str, _Codec]) -> Any:
     """Build ``encode(msg) -> bytes`` for one message type as straight-line code."""
-    ns: dict[str, Any] = {"_uv": uvarint, "_zz": _zz, "_s": _enc_string, "_lp": _len_prefixed,
+    ns: dict[str, Any] = {"_uv": uvarint, "_zz": zigzag, "_s": _enc_string, "_lp": _len_prefixed,
                           "_T": b"\x01", "_F": b"\x00"}  # fmt: skip
     parts: list[str] = []
     fixed_fmt: list[str] = []

@@ -119,7 +119,6 @@ class OD4Session:
         self._local_addrs: frozenset[str] = frozenset()
         self._sender_port = 0
         self._tasks: set[asyncio.Task[Any]] = set()
-        self._logged_errors: set[str] = set()
 
     # --- lifecycle --------------------------------------------------------------------------------
     async def start(self) -> OD4Session:
@@ -192,17 +191,20 @@ class OD4Session:
         """Call ``callback(envelope)`` for every valid Envelope received, whatever its type."""
         self._envelope_callbacks.append(callback)
 
-    def _log_once(self, key: str, msg: str, *args: object, exc_info: bool = False) -> None:
-        if key not in self._logged_errors:
-            self._logged_errors.add(key)
-            log.warning(msg + " (logged once; see counters)", *args, exc_info=exc_info)
+    @staticmethod
+    def _report(count: int, msg: str, *args: object, exc_info: bool = False) -> None:
+        """A fault of a kind the session counts: a warning the first time, then debug (see the counters)."""
+        if count == 1:
+            log.warning(msg + " (further ones are counted; see the session counters)", *args, exc_info=exc_info)
+        else:
+            log.debug(msg, *args, exc_info=exc_info)
 
     def _run_callback(self, fn: Callable[..., Any], *args: Any) -> None:
         try:
             result = fn(*args)
         except Exception:
             self.counters.callback_errors += 1
-            self._log_once(f"cb:{fn!r}", "OD4 callback %r raised", fn, exc_info=True)
+            self._report(self.counters.callback_errors, "OD4 callback %r raised", fn, exc_info=True)
             return
         if inspect.isawaitable(result):
             task = asyncio.ensure_future(result)
@@ -213,7 +215,7 @@ class OD4Session:
         self._tasks.discard(task)
         if not task.cancelled() and task.exception() is not None:
             self.counters.callback_errors += 1
-            self._log_once(f"task:{task.get_coro()!r}", "OD4 callback task failed: %r", task.exception())
+            self._report(self.counters.callback_errors, "OD4 callback task failed: %r", task.exception())
 
     def _on_datagram(self, data: bytes, addr: tuple[Any, int]) -> None:
         received = TimeStamp.now()
@@ -225,12 +227,13 @@ class OD4Session:
         except PayloadError as exc:  # a good Envelope whose payload is not what its dataType says
             env, msg = exc.envelope, None  # type: ignore[assignment]
             self.counters.dropped_malformed += 1
-            self._log_once(f"payload:{env.data_type}", "dropped a malformed payload of dataType %d: %s",
+            self._report(self.counters.dropped_malformed, "dropped a malformed payload of dataType %d: %s",
                            env.data_type, exc)  # fmt: skip
             bad_payload = True
         except FrameError as exc:
             self.counters.dropped_malformed += 1
-            self._log_once("frame", "dropped a malformed OD4 datagram from %s:%d: %s", addr[0], addr[1], exc)
+            self._report(self.counters.dropped_malformed, "dropped a malformed OD4 datagram from %s:%d: %s", addr[0],
+                         addr[1], exc)  # fmt: skip
             return
         else:
             bad_payload = False
@@ -278,7 +281,7 @@ class OD4Session:
             sock.sendto(frame, (self.group, self.port))
         except OSError as exc:  # ENOBUFS, EAGAIN, ENETUNREACH: a lost datagram, as UDP allows
             self.counters.send_errors += 1
-            self._log_once(f"send:{exc.errno}", "OD4 send failed on CID %d: %s", self.cid, exc)
+            self._report(self.counters.send_errors, "OD4 send failed on CID %d: %s", self.cid, exc)
             return
         self.counters.sent += 1
 

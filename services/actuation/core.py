@@ -30,6 +30,8 @@ import math
 from dataclasses import dataclass, field
 from enum import IntEnum
 
+from services.common.counters import Counters
+
 __all__ = [
     "ActuationCore",
     "ActuationLimits",
@@ -95,7 +97,7 @@ class ActuationOutput:
 
 
 @dataclass
-class CoreCounters:
+class CoreCounters(Counters):
     requests: int = 0
     rejected_requests: int = 0
     watchdog_trips: int = 0
@@ -104,8 +106,6 @@ class CoreCounters:
     rearms_refused: int = 0
     steps: int = 0
 
-    def as_dict(self) -> dict[str, int]:
-        return dict(self.__dict__)
 
 
 @dataclass

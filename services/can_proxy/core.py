@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from services.common.canbus.mapping import CanMapping, DecodeFailure
+from services.common.counters import Counters
 
 __all__ = ["CanDecoder", "DecoderCounters", "Publication", "publication_for"]
 
@@ -40,7 +41,7 @@ class Publication:
 
 
 @dataclass
-class DecoderCounters:
+class DecoderCounters(Counters):
     frames: int = 0
     decoded: int = 0
     unknown_ids: int = 0  # not in the mapping: ignored
@@ -50,8 +51,6 @@ class DecoderCounters:
     remote_frames: int = 0
     published: int = 0
 
-    def as_dict(self) -> dict[str, int]:
-        return dict(self.__dict__)
 
 
 def publication_for(kind: str, value: float, sender_id: int, sample: float) -> Publication:

@@ -9,16 +9,24 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Iterable
+from typing import ClassVar
 
 __all__ = ["Counters", "counter_dict"]
 
 
 @dataclasses.dataclass
 class Counters:
-    """Base class of a dataclass of counters (every field an int, default 0)."""
+    """Base class of a dataclass of counters (every field an int, default 0).
 
-    def as_dict(self, prefix: str = "") -> dict[str, int]:
-        """Every counter by name (with ``prefix``), in declaration order."""
+    ``PREFIX`` (a class attribute) goes in front of every name in :meth:`as_dict`, so that the counters of
+    several parts of one service (``can_rx_frames``, ``source_bytes``) can share one health record.
+    """
+
+    PREFIX: ClassVar[str] = ""
+
+    def as_dict(self) -> dict[str, int]:
+        """Every counter by name (with the class's prefix), in declaration order."""
+        prefix = self.PREFIX
         return {prefix + f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
 
     def reset(self) -> None:

@@ -29,6 +29,8 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+from services.common.counters import Counters
+
 __all__ = [
     "MIN_COURSE_SPEED",
     "DecoderCounters",
@@ -70,7 +72,7 @@ Reading = Position | Heading | Speed
 
 
 @dataclass
-class DecoderCounters:
+class DecoderCounters(Counters):
     sentences: int = 0  # lines handed in
     decoded: int = 0  # supported sentences that passed every check
     bad_checksum: int = 0
@@ -82,8 +84,6 @@ class DecoderCounters:
     headings: int = 0
     speeds: int = 0
 
-    def as_dict(self) -> dict[str, int]:
-        return dict(self.__dict__)
 
 
 class _Invalid(ValueError):

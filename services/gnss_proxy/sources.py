@@ -28,6 +28,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
+from services.common.backoff import Backoff
+from services.common.counters import Counters
+
 __all__ = [
     "ChunkSink",
     "FileSource",
@@ -57,15 +60,15 @@ class ChunkSink(Protocol):
 
 
 @dataclass
-class SourceCounters:
+class SourceCounters(Counters):
+    PREFIX = "source_"
+
     bytes: int = 0
     connects: int = 0
     disconnects: int = 0
     open_errors: int = 0
     read_errors: int = 0
 
-    def as_dict(self) -> dict[str, int]:
-        return {f"source_{k}": v for k, v in self.__dict__.items()}
 
 
 class NmeaSource:
@@ -83,20 +86,6 @@ class NmeaSource:
 
     async def run(self, sink: ChunkSink, stop: asyncio.Event) -> None:
         raise NotImplementedError
-
-
-class _Backoff:
-    def __init__(self, lo: float, hi: float) -> None:
-        self.lo, self.hi = lo, hi
-        self.delay = lo
-
-    def next(self) -> float:
-        d = self.delay
-        self.delay = min(self.hi, self.delay * 2.0)
-        return d
-
-    def reset(self) -> None:
-        self.delay = self.lo
 
 
 async def _sleep_or_stop(stop: asyncio.Event, delay: float) -> bool:
@@ -117,7 +106,7 @@ class TcpSource(NmeaSource):
         self.host, self.port = host, port
         self.connect_timeout = connect_timeout
         self.idle_timeout = idle_timeout
-        self._backoff = _Backoff(reconnect_min, reconnect_max)
+        self._backoff = Backoff(reconnect_min, reconnect_max, jitter=0.0)
 
     def describe(self) -> str:
         return f"nmea-tcp:{self.host}:{self.port}"
@@ -241,7 +230,7 @@ class SerialSource(NmeaSource):
     def __init__(self, device: str, baud: int = 9600, *, reopen_min: float = 0.2, reopen_max: float = 5.0) -> None:
         super().__init__()
         self.device, self.baud = device, baud
-        self._backoff = _Backoff(reopen_min, reopen_max)
+        self._backoff = Backoff(reopen_min, reopen_max, jitter=0.0)
         try:
             import serial  # noqa: F401  (fail early with a clear error if pyserial is missing)
         except ImportError as exc:

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from services.common.canbus.mapping import CommandFrame
+from services.common.counters import Counters
 from services.common.nmea import Fix, receiver_sentences
 
 __all__ = [
@@ -206,7 +207,9 @@ class NmeaCorruptor:
 
 
 @dataclass
-class SimCounters:
+class SimCounters(Counters):
+    PREFIX = "sim_"
+
     command_frames: int = 0
     commands_applied: int = 0
     commands_disabled: int = 0  # RequestEnable 0
@@ -223,8 +226,6 @@ class SimCounters:
     can_ticks: int = 0
     can_ticks_silent: int = 0
 
-    def as_dict(self) -> dict[str, int]:
-        return {f"sim_{k}": v for k, v in self.__dict__.items()}
 
 
 @dataclass

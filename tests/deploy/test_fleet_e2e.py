@@ -13,7 +13,6 @@ from __future__ import annotations
 import asyncio
 import io
 import json
-import socket
 import subprocess
 import sys
 import time
@@ -27,6 +26,7 @@ import pytest
 from services.common.scenario import Scenario
 from tools.analysis.recordings import crossing_metrics, load_track
 from tools.deploy.engine import find_containers, health_of, read_health_record
+from tools.net import free_port
 
 from .conftest import REPO
 from .monitor import watch
@@ -58,10 +58,6 @@ class Fleet:
         return f"ws://127.0.0.1:{self.port}/v1/monitor?intersection={SCENARIO.intersection.name}"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _leftovers(cl: Any) -> list[str]:
@@ -74,7 +70,7 @@ def _leftovers(cl: Any) -> list[str]:
 @pytest.fixture(scope="module")
 def fleet(cic_image: str, docker_client: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fleet]:
     out = tmp_path_factory.mktemp("fleet")
-    f = Fleet(PROJECT, out, _free_port())
+    f = Fleet(PROJECT, out, free_port())
     down = [*CIC, "fleet", "down", str(SCENARIO_FILE), "--project", PROJECT]
     subprocess.run(down, cwd=REPO, capture_output=True, timeout=120)  # a run killed half-way left some
     up = [*CIC, "fleet", "up", str(SCENARIO_FILE), "--project", PROJECT, "--image", cic_image,

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import asyncio
 import shutil
-import socket
 import subprocess
 import sys
 import time
@@ -20,6 +19,7 @@ from typing import Any
 import pytest
 
 from tools.deploy.engine import find_containers, health_of, read_health_record
+from tools.net import free_port
 
 from .conftest import REPO
 from .monitor import watch
@@ -29,10 +29,6 @@ pytestmark = [pytest.mark.docker, pytest.mark.timeout(600)]
 PROJECT = "cic-vehicle-test"
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def test_one_simulated_vehicle_with_docker_compose_up(
@@ -43,7 +39,7 @@ def test_one_simulated_vehicle_with_docker_compose_up(
     shutil.copy(REPO / "docker-compose.yml", proj)
     shutil.copy(REPO / "deploy" / "compose.sim.yml", proj / "deploy")
     shutil.copytree(REPO / "scenarios", proj / "scenarios")
-    port = _free_port()
+    port = free_port()
     env = (REPO / ".env.example").read_text()
     env += (
         f"\nCIC_IMAGE={cic_image}\nCOMPOSE_PROJECT_NAME={PROJECT}\nHERMES_URL=ws://hermes:8080/v1/vehicles\n"

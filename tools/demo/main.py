@@ -32,7 +32,6 @@ import logging
 import os
 import re
 import signal
-import socket
 import sys
 import time
 from collections.abc import Sequence
@@ -46,6 +45,7 @@ from tools.demo.procs import ProcessGroup
 from tools.demo.timewarp import ENV as WARP_ENV
 from tools.demo.timewarp import PREIMPORT_ENV, START_ENV, START_FILE_ENV, WarpSpec
 from tools.demo.timewarp import release as release_start
+from tools.net import free_port, port_free
 
 __all__ = ["DemoPlan", "VehiclePlan", "build_parser", "main", "plan_demo"]
 
@@ -130,19 +130,8 @@ class DemoPlan:
         return self.out / f"{v.whoami}.rec"
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
-def _port_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
 
 
 def _intersection_file(scenario_file: Path) -> Path:
@@ -189,7 +178,7 @@ def plan_demo(
         vtype = vs.type if vs.type in ("car", "truck", "bus", "emergency") else "car"
         vehicles.append(
             VehiclePlan(
-                vs.whoami, cid, vtype, vs.automation, vs.length, vs.path, CAN_PORT_BASE + cid, _free_port()
+                vs.whoami, cid, vtype, vs.automation, vs.length, vs.path, CAN_PORT_BASE + cid, free_port()
             )
         )
     inter = _intersection_file(scenario_file)
@@ -543,11 +532,11 @@ def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True)
 def _rtt_summary(values: Sequence[float]) -> dict[str, float | int | None]:
     if not values:
         return {"count": 0, "p50": None, "p99": None, "max": None}
-    import numpy as np
+    from services.common.stats import percentile
 
-    arr = np.asarray(values, dtype=float)
-    return {"count": int(arr.size), "p50": round(float(np.percentile(arr, 50)), 3),
-            "p99": round(float(np.percentile(arr, 99)), 3), "max": round(float(arr.max()), 3)}  # fmt: skip
+    srt = sorted(values)
+    return {"count": len(srt), "p50": round(percentile(srt, 50), 3), "p99": round(percentile(srt, 99), 3),
+            "max": round(srt[-1], 3)}  # fmt: skip
 
 
 def verdict(metrics: dict[str, Any]) -> tuple[bool, str]:
@@ -593,7 +582,7 @@ def main(argv: Sequence[str]) -> int:
         LawConfig.from_mapping(scenario.law, source=scenario.source)  # a bad law section is a config error
         port = args.port
         if port is None:
-            port = 0 if args.no_monitor or not _port_free(MONITOR_DEFAULT_PORT) else MONITOR_DEFAULT_PORT
+            port = 0 if args.no_monitor or not port_free(MONITOR_DEFAULT_PORT) else MONITOR_DEFAULT_PORT
         out = args.out or Path("out") / time.strftime("demo-%Y%m%d-%H%M%S")
         out.mkdir(parents=True, exist_ok=True)
         (out / "hermes.log").unlink(missing_ok=True)  # Hermes appends; a run's log is that run's only

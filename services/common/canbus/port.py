@@ -22,6 +22,9 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     import can
+from services.common.backoff import Backoff
+from services.common.counters import Counters
+from services.common.logs import LogOnce
 
 __all__ = ["CAN_ERR_BUSOFF", "CanBusConfig", "CanConfigError", "CanCounters", "CanPort", "parse_can_options"]
 
@@ -97,7 +100,9 @@ class CanBusConfig:
 
 
 @dataclass
-class CanCounters:
+class CanCounters(Counters):
+    PREFIX = "can_"
+
     rx_frames: int = 0
     tx_frames: int = 0
     error_frames: int = 0
@@ -110,9 +115,6 @@ class CanCounters:
     dropped_closed: int = 0  # sends while the bus was down
     dropped_overload: int = 0  # received frames dropped because the event loop fell behind by MAX_PENDING
     callback_errors: int = 0  # frame callbacks that raised
-
-    def as_dict(self) -> dict[str, int]:
-        return {f"can_{k}": v for k, v in self.__dict__.items()}
 
 
 _DEVICE_GONE = {errno.ENODEV, errno.ENETDOWN, errno.EBADF, errno.ENXIO, errno.EPIPE, errno.EIO, errno.ENOTCONN,
@@ -156,7 +158,7 @@ class CanPort:
         self.on_frame = on_frame
         self.on_error_frame = on_error_frame
         self.name = name
-        self.backoff_min, self.backoff_max = backoff_min, backoff_max
+        self._backoff = Backoff(backoff_min, backoff_max, jitter=0.0)
         self.recv_timeout = recv_timeout
         self.send_timeout = send_timeout
         self.counters = CanCounters()
@@ -167,7 +169,7 @@ class CanPort:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._opened = asyncio.Event()
         self._config_error: BaseException | None = None
-        self._logged: set[str] = set()
+        self._warn = LogOnce(log)
         self._pending = 0
         self._pending_lock = threading.Lock()
         self.last_rx = 0.0
@@ -210,11 +212,6 @@ class CanPort:
             await asyncio.sleep(0.01)
         return True
 
-    def _log_once(self, key: str, msg: str, *args: Any) -> None:
-        if key not in self._logged:
-            self._logged.add(key)
-            log.warning(msg + " (logged once; see counters)", *args)
-
     def _open(self) -> Any:
         import can
 
@@ -234,7 +231,6 @@ class CanPort:
                 bus.shutdown()
 
     def _main(self) -> None:
-        delay = self.backoff_min
         first = True
         consecutive = 0
         while not self._halt.is_set():
@@ -247,10 +243,9 @@ class CanPort:
                     return
                 except Exception as exc:  # CanInitializationError, OSError (no such device), ...
                     self.counters.open_failures += 1
-                    self._log_once("open", "%s: cannot open CAN bus %s: %s (retrying with backoff)", self.name,
-                                   self.config.describe(), exc)  # fmt: skip
-                    self._halt.wait(delay)
-                    delay = min(self.backoff_max, delay * 2)
+                    what = "%s: cannot open CAN bus %s: %s (retrying with backoff)"
+                    self._warn("open", logging.WARNING, what, self.name, self.config.describe(), exc)
+                    self._halt.wait(self._backoff.next())
                     continue
                 with self._lock:
                     self._bus = bus
@@ -270,28 +265,27 @@ class CanPort:
                 consecutive += 1
                 gone = _device_gone(exc, bus)
                 if gone or consecutive >= MAX_CONSECUTIVE_ERRORS:
-                    self._log_once("gone", "%s: CAN bus %s failed: %s (reopening with backoff)", self.name,
+                    self._warn("gone", logging.WARNING, "%s: CAN bus %s failed: %s (reopening with backoff)", self.name,
                                    self.config.describe(), exc)  # fmt: skip
                     self._close_bus()
-                    self._halt.wait(delay)
-                    delay = min(self.backoff_max, delay * 2)
+                    self._halt.wait(self._backoff.next())
                 else:
-                    self._log_once("rx", "%s: CAN receive error on %s: %s", self.name, self.config.describe(), exc)
+                    what = "%s: CAN receive error on %s: %s"
+                    self._warn("rx", logging.WARNING, what, self.name, self.config.describe(), exc)
                 continue
             if msg is None:
                 continue
             consecutive = 0
-            delay = self.backoff_min
+            self._backoff.reset()
             if msg.is_error_frame:
                 self.counters.error_frames += 1
                 self._post(self.on_error_frame, msg)
                 if msg.arbitration_id & CAN_ERR_BUSOFF:
                     self.counters.bus_off += 1
-                    self._log_once("busoff", "%s: CAN bus %s is bus-off (reopening with backoff)", self.name,
-                                   self.config.describe())  # fmt: skip
+                    what = "%s: CAN bus %s is bus-off (reopening with backoff)"
+                    self._warn("busoff", logging.WARNING, what, self.name, self.config.describe())
                     self._close_bus()
-                    self._halt.wait(delay)
-                    delay = min(self.backoff_max, delay * 2)
+                    self._halt.wait(self._backoff.next())
                 continue
             self.counters.rx_frames += 1
             self.last_rx = time.time()
@@ -302,7 +296,9 @@ class CanPort:
             return
         if self._pending >= MAX_PENDING:
             self.counters.dropped_overload += 1
-            self._log_once("overload", "%s: event loop behind by %d frames; dropping", self.name, MAX_PENDING)
+            self._warn(
+                "overload", logging.WARNING, "%s: event loop behind by %d frames; dropping", self.name, MAX_PENDING
+            )
             return
         with self._pending_lock:
             self._pending += 1
@@ -316,7 +312,7 @@ class CanPort:
             fn(msg)
         except Exception:  # a broken callback must not stop the bus; count it and log it once
             self.counters.callback_errors += 1
-            self._log_once("cb", "%s: frame callback %r raised", self.name, fn)
+            self._warn("cb", logging.WARNING, "%s: frame callback %r raised", self.name, fn)
             log.debug("frame callback failed", exc_info=True)
 
     # -- sending -----------------------------------------------------------------------------------------
@@ -334,7 +330,9 @@ class CanPort:
                 bus.send(msg, timeout=self.send_timeout)
             except Exception as exc:
                 self.counters.send_errors += 1
-                self._log_once("tx", "%s: CAN send failed on %s: %s", self.name, self.config.describe(), exc)
+                self._warn(
+                    "tx", logging.WARNING, "%s: CAN send failed on %s: %s", self.name, self.config.describe(), exc
+                )
                 return False
         self.counters.tx_frames += 1
         return True
@@ -350,7 +348,9 @@ class CanPort:
                 bus.send(msg, timeout=self.send_timeout)
             except Exception as exc:
                 self.counters.send_errors += 1
-                self._log_once("tx", "%s: CAN send failed on %s: %s", self.name, self.config.describe(), exc)
+                self._warn(
+                    "tx", logging.WARNING, "%s: CAN send failed on %s: %s", self.name, self.config.describe(), exc
+                )
                 return False
         self.counters.tx_frames += 1
         return True
