@@ -29,8 +29,9 @@ from typing import Any
 from services.common import lan
 from services.common.geometry import Intersection, IntersectionError
 from services.common.runtime import ConfigError, Health, add_od4_args, run_service, service_parser
+from services.controller.core import ControllerConfig
 from services.controller.law import LawConfig, LawError
-from services.controller.node import ControllerConfig, ControllerNode
+from services.controller.node import ControllerNode
 
 __all__ = ["build_parser", "main", "resolve_config", "run"]
 

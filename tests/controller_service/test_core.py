@@ -13,8 +13,8 @@ import pytest
 from odvd import default_message_set
 from services.common.geometry import Intersection
 from services.controller import law
+from services.controller.core import ControllerConfig, ControllerCore, match_path
 from services.controller.law import LawConfig
-from services.controller.node import ControllerConfig, ControllerCore, match_path
 from services.controller.safety import Mode
 from tests.controller_service.lan import INTERSECTION_FILE
 

@@ -4,7 +4,7 @@ Measures :meth:`ControllerCore.step` (platoon update, safety decision, the law w
 spacing error) for the paper's 3 vehicles and for larger platoons, plus the step with its publications
 on a real loopback OD4 session (:meth:`ControllerNode.tick`), and prints the cost against the 50 Hz budget.
 
-Run: ``.venv/bin/python tests/controller_service/bench_node_step.py [--steps N] [--profile]``
+Run: ``.venv/bin/python benchmarks/bench_controller_step.py [--steps N] [--profile]``
 """
 
 from __future__ import annotations
@@ -24,7 +24,8 @@ sys.path.insert(0, str(REPO))
 
 from odvd import default_message_set  # noqa: E402
 from services.common.geometry import Intersection  # noqa: E402
-from services.controller.node import ControllerConfig, ControllerCore, ControllerNode  # noqa: E402
+from services.controller.core import ControllerConfig, ControllerCore  # noqa: E402
+from services.controller.node import ControllerNode  # noqa: E402
 from services.controller.safety import Mode  # noqa: E402
 
 MS = default_message_set()
