@@ -1,13 +1,13 @@
-"""Hermes on the network: a ``websockets`` server around the hub, with HTTP routes, metrics and TLS.
+"""Hermes on the network: the adapter between a ``websockets`` server and the hub (:mod:`services.hermes.hub`).
 
 One port serves everything:
 
-* ``/v1/vehicles`` (WebSocket, binary OD4 frames) and ``/v1/monitor`` (WebSocket, JSON text);
-* ``GET /`` the monitor page and its assets, ``GET /healthz``, ``GET /metrics``, ``GET /v1/intersections``,
-  ``GET /v1/control``;
-* ``POST /v1/control``.  websockets' HTTP parser refuses a request body, so :class:`_HermesConnection` (the
-  server's ``create_connection`` class) looks at the first bytes of every connection: a ``GET`` goes to
-  websockets unchanged, any other request (POST, or a method Hermes answers 405) is read and answered here.
+* ``/v1/vehicles`` (WebSocket, binary OD4 frames) and ``/v1/monitor`` (WebSocket, JSON text), here;
+* the HTTP routes (the monitor page, ``/healthz``, ``/metrics``, ``/v1/intersections``, ``/v1/control``),
+  answered by :mod:`services.hermes.http`.  websockets' HTTP parser refuses a request body, so
+  :class:`_HermesConnection` (the server's ``create_connection`` class) looks at the first bytes of every
+  connection: a ``GET`` goes to websockets unchanged, any other request (POST, or a method Hermes answers
+  405) is parsed by :func:`services.hermes.http.parse_request` and answered there.
 
 Hot path: incoming data frames go straight from the sans-I/O protocol to the hub (``process_event``), with
 no queue and no task switch; every outgoing message is framed once (server frames are never masked and no
@@ -31,13 +31,10 @@ import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from http import HTTPStatus
-from pathlib import Path
 from typing import Any, cast
 from urllib.parse import parse_qs, urlsplit
 
 from websockets.asyncio.server import Server, ServerConnection, serve
-from websockets.datastructures import Headers
 from websockets.frames import CloseCode, Frame, Opcode
 from websockets.http11 import Request, Response
 from websockets.protocol import OPEN
@@ -57,6 +54,15 @@ from services.common.hermes_protocol import (
 )
 from services.common.runtime import ConfigError
 from services.hermes.auth import TokenTable
+from services.hermes.http import (
+    MAX_HTTP_BODY,
+    MAX_HTTP_HEAD,
+    HermesHttp,
+    HttpError,
+    bearer_token,
+    json_response,
+    parse_request,
+)
 from services.hermes.hub import Client, Hub, HubLimits
 from services.hermes.metrics import HermesCollector, new_registry, render_metrics
 
@@ -65,13 +71,8 @@ __all__ = ["HermesConfig", "HermesServer"]
 log = logging.getLogger(__name__)
 #: websockets' connection logger (handshake failures, keepalive): quiet unless the service runs --verbose
 WEBSOCKETS_LOG = logging.getLogger(f"{__name__}.websockets")
-STATIC_DIR = Path(__file__).resolve().parent / "static"
-_STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
-                 ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml", ".png": "image/png"}  # fmt: skip
 #: upper bounds (s) of the tick-duration histogram: how long after globalTimestamp the last client's write is
 TICK_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
-_MAX_HTTP_HEAD = 16 * 1024
-_MAX_HTTP_BODY = 64 * 1024
 _OP_BINARY, _OP_TEXT, _OP_CONT = Opcode.BINARY, Opcode.TEXT, Opcode.CONT
 
 
@@ -124,33 +125,6 @@ def _ws_frame(opcode: int, payload: bytes) -> bytes:
     if n < 65536:
         return struct.pack("!BBH", 0x80 | opcode, 126, n) + payload
     return struct.pack("!BBQ", 0x80 | opcode, 127, n) + payload
-
-
-def _http_response(status: int, body: bytes, content_type: str, extra: dict[str, str] | None = None) -> Response:
-    headers = Headers()
-    headers["Content-Type"] = content_type
-    headers["Content-Length"] = str(len(body))
-    headers["Cache-Control"] = "no-store"
-    headers["X-Content-Type-Options"] = "nosniff"
-    headers["Connection"] = "close"
-    for k, v in (extra or {}).items():
-        headers[k] = v
-    return Response(status, HTTPStatus(status).phrase, headers, body)
-
-
-def _json_response(status: int, doc: Any) -> Response:
-    return _http_response(status, json.dumps(doc).encode(), "application/json")
-
-
-def _bearer(headers: Any, query: dict[str, list[str]]) -> str | None:
-    auth = headers.get("Authorization")
-    if auth:
-        scheme, _, value = str(auth).partition(" ")
-        if scheme.lower() == "bearer":
-            return value.strip()
-        return None
-    vals = query.get("token")
-    return vals[0] if vals else None
 
 
 class _HermesConnection(ServerConnection):
@@ -385,41 +359,17 @@ class _HermesConnection(ServerConnection):
     def _http_data(self, data: bytes) -> None:
         buf = self._http
         assert buf is not None
-        if len(buf) + len(data) > _MAX_HTTP_HEAD + _MAX_HTTP_BODY:
-            self._http_reply(_json_response(413, {"error": "request too large"}))
+        if len(buf) + len(data) > MAX_HTTP_HEAD + 4 + MAX_HTTP_BODY:
+            self._http_reply(json_response(413, {"error": "request too large"}))
             return
         buf += data
-        head_end = buf.find(b"\r\n\r\n")
-        if head_end < 0:
-            if len(buf) > _MAX_HTTP_HEAD:
-                self._http_reply(_json_response(431, {"error": "request head too large"}))
-            return
         try:
-            lines = bytes(buf[:head_end]).decode("latin-1").split("\r\n")
-            method, target, version = lines[0].split(" ", 2)
-            headers = Headers()
-            for line in lines[1:]:
-                name, sep, value = line.partition(":")
-                if not sep:
-                    raise ValueError(f"bad header line {line!r}")
-                headers[name.strip()] = value.strip()
-        except ValueError:
-            self._http_reply(_json_response(400, {"error": "malformed HTTP request"}))
+            request = parse_request(buf)
+        except HttpError as exc:
+            self._http_reply(json_response(exc.status, {"error": exc.message}))
             return
-        if "Transfer-Encoding" in headers:
-            self._http_reply(_json_response(411, {"error": "send a Content-Length, not a transfer coding"}))
-            return
-        try:
-            length = int(headers.get("Content-Length", "0"))
-        except ValueError:
-            length = -1
-        if not 0 <= length <= _MAX_HTTP_BODY:
-            self._http_reply(_json_response(413 if length > 0 else 400, {"error": "bad Content-Length"}))
-            return
-        body = buf[head_end + 4 :]
-        if len(body) < length:
-            return  # wait for the rest
-        self._http_reply(self.hermes.handle_post(method, target, headers, bytes(body[:length])))
+        if request is not None:
+            self._http_reply(self.hermes.http.post(request))
 
     def _http_reply(self, response: Response) -> None:
         self._http = bytearray()  # ignore whatever else arrives
@@ -495,8 +445,6 @@ class HermesServer:
         self.tick_seconds_last = 0.0
         self.tick_seconds_max = 0.0
         self.port = 0
-        self._static = {p.name: p for p in STATIC_DIR.iterdir() if p.suffix in _STATIC_TYPES} \
-            if STATIC_DIR.is_dir() else {}  # fmt: skip
         self._conn_cls = type("HermesConnection", (_HermesConnection,), {"hermes": self})
         self._metrics_registry: Any = None
 
@@ -534,6 +482,9 @@ class HermesServer:
                        groups=[i.name for i in self.intersections], on_event=self._event)  # fmt: skip
         self._metrics_registry = new_registry(HermesCollector(self.hub, self._client_queues, self._extra_metrics,
                                                               self._tick_histogram))  # fmt: skip
+        self.http = HermesHttp(self.hub, self.tokens, rate=cfg.rate, intersections=self.intersections,
+                               metrics_text=self.metrics_text, last_tick=lambda: self._last_tick_mono,
+                               started=time.monotonic())  # fmt: skip
         if not self.tokens.enabled:
             log.warning("Hermes runs OPEN (no --auth file): any client may subscribe as any vehicle, "
                         "monitor and set control-side info")  # fmt: skip
@@ -638,17 +589,21 @@ class HermesServer:
         path = parts.path
         query = parse_qs(parts.query)
         if request.method != "GET":
-            return _json_response(405, {"error": f"{request.method} not allowed on {path}"})
+            return json_response(405, {"error": f"{request.method} not allowed on {path}"})
         if path == PATH_VEHICLES or path == PATH_MONITOR:
             if len(self.hub.clients) >= self.config.max_clients:
-                return _json_response(503, {"error": "too many connections"})
+                return json_response(503, {"error": "too many connections"})
             peer = _peer(ws)
             if path == PATH_VEHICLES:
                 client = Client("vehicle", ws, peer=peer)
             else:
                 inter = query.get("intersection", [""])[0] or None
                 client = Client("monitor", ws, peer=peer, intersection=inter)
-                if not self.tokens.allows_monitor(_bearer(request.headers, query)):
+                try:
+                    token = bearer_token(request.headers, query)
+                except HttpError as exc:
+                    return json_response(exc.status, {"error": exc.message})
+                if not self.tokens.allows_monitor(token):
                     ws.hermes_reject = (CLOSE_AUTH, "bad or missing token")
                     self.hub.counters["rejected_bad_token"] += 1
                     return None
@@ -661,24 +616,7 @@ class HermesServer:
             ws.hermes_client = client
             self.hub.connect(client)
             return None
-        if path == "/healthz":
-            return self._healthz()
-        if path == "/" or path == "/index.html":
-            return self._static_file("index.html")
-        if path == "/favicon.ico":
-            return _http_response(204, b"", "text/plain")
-        if path.startswith("/static/"):
-            return self._static_file(path[len("/static/") :])
-        token = _bearer(request.headers, query)
-        if path in ("/metrics", "/v1/intersections", "/v1/control"):
-            if not self.tokens.allows_monitor(token):
-                return _json_response(401, {"error": "bad or missing token"})
-            if path == "/metrics":
-                return _http_response(200, self.metrics_text(), "text/plain; version=0.0.4; charset=utf-8")
-            if path == "/v1/intersections":
-                return _json_response(200, {"intersections": [_intersection_json(i) for i in self.intersections]})
-            return _json_response(200, {"controls": [self.hub.control_of(n) for n in sorted(self.hub.controls)]})
-        return _json_response(404, {"error": f"no such path {path}"})
+        return self.http.get(path, request.headers, query)
 
     def _process_response(self, conn: ServerConnection, request: Request, response: Response) -> None:
         ws = cast(_HermesConnection, conn)
@@ -714,42 +652,6 @@ class HermesServer:
     def _subscribe_timeout(self, client: Client) -> None:
         if client.vehicle is None and client in self.hub.clients:
             self.hub.close(client, CLOSE_PROTOCOL, "no cic.Subscribe in time", "closed_subscribe_timeout")
-
-    # -- HTTP -------------------------------------------------------------------------------------
-    def handle_post(self, method: str, target: str, headers: Headers, body: bytes) -> Response:
-        parts = urlsplit(target)
-        if method != "POST":
-            return _json_response(405, {"error": f"{method} not allowed"})
-        if parts.path != "/v1/control":
-            return _json_response(404, {"error": f"no such path {parts.path}"})
-        if not self.tokens.allows_operator(_bearer(headers, parse_qs(parts.query))):
-            return _json_response(401, {"error": "operator token required"})
-        try:
-            doc = json.loads(body.decode("utf-8"))
-        except (UnicodeDecodeError, ValueError) as exc:
-            return _json_response(400, {"error": f"bad JSON: {exc}"})
-        from services.hermes.hub import ControlError
-
-        try:
-            result = self.hub.set_control(doc)
-        except ControlError as exc:
-            return _json_response(400, {"error": str(exc)})
-        return _json_response(200, result)
-
-    def _healthz(self) -> Response:
-        age = time.monotonic() - (self._last_tick_mono or self._started_mono)
-        ok = age < 5.0 / self.config.rate + 1.0
-        doc = {"ok": ok, "serverEpoch": self.hub.server_epoch, "globalSequence": self.hub.global_sequence,
-               "uptimeSeconds": round(time.monotonic() - self._started_mono, 3), **self.hub.snapshot()}  # fmt: skip
-        return _json_response(200 if ok else 503, doc)
-
-    def _static_file(self, name: str) -> Response:
-        p = self._static.get(name)
-        if p is None:
-            return _json_response(404, {"error": "no such file"})
-        headers = {"Content-Security-Policy": "default-src 'self'; connect-src 'self'; img-src 'self' data:; "
-                   "style-src 'self'; script-src 'self'; frame-ancestors 'none'"}  # fmt: skip
-        return _http_response(200, p.read_bytes(), _STATIC_TYPES[p.suffix], headers)
 
     # -- helpers ----------------------------------------------------------------------------------
     def _client_queues(self) -> list[tuple[str, str, int, int, int]]:
@@ -816,20 +718,3 @@ def _peer(ws: ServerConnection) -> str:
     if isinstance(addr, tuple) and len(addr) >= 2:
         return f"{addr[0]}:{addr[1]}"
     return str(addr)
-
-
-def _intersection_json(inter: Any) -> dict[str, Any]:
-    return {
-        "name": inter.name,
-        "centre": {"lat": inter.centre.lat, "lon": inter.centre.lon, "alt": inter.centre.alt},
-        "cooperationZoneRadius": inter.r_cz,
-        "conflictArea": [[round(float(e), 3), round(float(n), 3)] for e, n in inter.conflict_area],
-        "paths": {
-            name: {
-                "points": [[round(float(e), 3), round(float(n), 3)] for e, n in p.points],
-                "caEntry": None if math.isnan(p.ca_entry) else round(p.ca_entry, 3),
-                "caExit": None if math.isnan(p.ca_exit) else round(p.ca_exit, 3),
-            }
-            for name, p in inter.paths.items()
-        },
-    }
