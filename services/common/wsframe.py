@@ -16,21 +16,36 @@ Parsing: a :class:`FrameParser` is fed bytes as they arrive and returns the even
   also carries its code and reason.
 
 A partial frame is kept until the rest arrives.  A frame is checked as soon as the bytes that decide a check
-are there: the first byte (reserved bits, opcode, fragmentation state, fragment cap), the second (mask bit,
-control frame length), the extended length (its top bit, the message size limit).  So a hostile length fails
-on its header, before any of its payload is buffered, and the error for a given byte stream is the same
-however the stream is split into :meth:`FrameParser.feed` calls.
+are there: the first byte (reserved bits, opcode, fragmentation state, fragment cap), the second (mask bit),
+the length (its top bit, then the control frame or message size limit).  So a hostile length fails on its
+header, before any of its payload is buffered, and the error for a given byte stream is the same however the
+stream is split into :meth:`FrameParser.feed` calls.  Non-minimal length encodings are accepted (websockets
+accepts them too).
 
 Errors: the peer breaking the protocol raises :class:`WebSocketProtocolError` with the close code to fail the
 connection with (1002 protocol error, 1007 invalid UTF-8, 1009 too big).  Frames that came before the faulty
 one in the same ``feed`` are not lost: they are in the exception's ``events``, in order, and the counters
-include them.  After an error the parser is dead: every later ``feed`` raises the same code and reason again
+include them; the bytes after the faulty frame are never looked at.  Trailing bytes that could still begin a
+valid frame are kept until they complete it or fail a check; a byte that cannot begin one fails at once, even
+alone.  After an error the parser is dead: every later ``feed`` raises the same code and reason again
 (with empty ``events``) and nothing more is parsed.  Local misuse (a bad option, a mask that is not 4 bytes)
 raises :class:`ValueError` instead.
 
 Close: after a close frame the peer may send nothing more (RFC 6455 §5.5.1), so, like websockets, the parser
 stops there: the rest of that ``feed`` and all later input are discarded and counted in
-``counters.discarded_bytes``; ``feed`` then returns no events and raises nothing.
+``counters.discarded_bytes``; ``feed`` then returns no events and raises nothing.  A close frame in the middle
+of a fragmented message is accepted (RFC 6455 §5.4 lets control frames come between fragments) and the
+unfinished message is dropped; websockets' own protocol fails the connection with 1002 there instead.
+
+A server's read path, in short::
+
+    try:
+        events = parser.feed(data)
+    except WebSocketProtocolError as exc:
+        handle(exc.events)  # what came before the fault, then
+        fail_connection(exc.code, exc.reason)
+    else:
+        handle(events)  # DataMessage: deliver; ControlFrame: hand .raw to websockets' protocol
 
 Hermes' hot path is many small masked binary frames, so the common case is kept cheap: a feed that holds
 whole frames is parsed in place (no copy into a buffer), each payload is one slice plus websockets' C
@@ -369,8 +384,6 @@ class FrameParser:
         op = b0 & 0x0F
         if n < 126:
             hl = 2
-        elif op >= 8:
-            raise WebSocketProtocolError(_PROTOCOL_ERROR, "control frame payload over 125 bytes")
         elif n == 126:
             if left < 4:
                 self._need = 4
@@ -385,7 +398,10 @@ class FrameParser:
             if n >> 63:
                 raise WebSocketProtocolError(_PROTOCOL_ERROR, "payload length with the top bit set")
             hl = 10
-        if op < 8 and n + self._frag_size > self.max_message_size:
+        if op >= 8:
+            if n > MAX_CONTROL_PAYLOAD:  # a non-minimal length encoding of a shorter payload is accepted
+                raise WebSocketProtocolError(_PROTOCOL_ERROR, "control frame payload over 125 bytes")
+        elif n + self._frag_size > self.max_message_size:
             raise WebSocketProtocolError(
                 _MESSAGE_TOO_BIG, f"message over {self.max_message_size} bytes ({n + self._frag_size} announced)"
             )
@@ -445,7 +461,7 @@ class FrameParser:
             if self._frag is None:
                 raise WebSocketProtocolError(_PROTOCOL_ERROR, "unexpected continuation frame")
             if self._frag_count >= self.max_fragments:
-                raise WebSocketProtocolError(_MESSAGE_TOO_BIG, f"message in over {self.max_fragments} fragments")
+                raise WebSocketProtocolError(_MESSAGE_TOO_BIG, f"message in more than {self.max_fragments} frames")
         elif op <= OP_BINARY:
             if self._frag is not None:
                 raise WebSocketProtocolError(_PROTOCOL_ERROR, "expected a continuation frame")
