@@ -1,8 +1,8 @@
 """WebSocket frame parsing: ours (services.common.wsframe) against websockets' own parser, in the same run.
 
-The load is what Hermes reads from vehicles: masked binary frames with a 60-byte payload (a VehicleStatus
-envelope is about that size), each with its own random masking key, handed to the parser one frame per
-``feed`` and 20 frames per ``feed`` (a busy connection's reads).
+The load is the kind Hermes reads from vehicles: small masked binary frames (a 60-byte payload by default;
+``--payload`` changes it), each with its own random masking key, handed to the parser one frame per ``feed``
+and 20 frames per ``feed`` (a busy connection's reads).
 
 * ours: ``FrameParser(require_mask=True).feed(chunk)``, events included;
 * websockets: ``Frame.parse`` driven as ``websockets.protocol.Protocol.parse`` drives it (a generator loop
@@ -14,7 +14,8 @@ envelope is about that size), each with its own random masking key, handed to th
 All see the same bytes; every run checks that each parsed every frame.  Numbers are messages per second, best
 of ``--repeat`` runs; the ratio is ours over ``Frame.parse``.
 
-Run from the repository root: ``.venv/bin/python -m benchmarks.bench_wsframe [--frames N] [--repeat R]``
+Run from the repository root: ``.venv/bin/python -m benchmarks.bench_wsframe [--frames N] [--repeat R]
+[--payload BYTES]``
 (or ``PYTHONPATH=. .venv/bin/python benchmarks/bench_wsframe.py``).
 """
 
@@ -31,12 +32,11 @@ from websockets.streams import StreamReader
 
 from services.common.wsframe import OP_BINARY, FrameParser, encode_frame
 
-PAYLOAD = 60
 BATCHES = (1, 20)
 
 
-def chunks(n_frames: int, batch: int) -> list[bytes]:
-    frames = [encode_frame(OP_BINARY, os.urandom(PAYLOAD), mask=os.urandom(4)) for _ in range(n_frames)]
+def chunks(n_frames: int, batch: int, payload: int) -> list[bytes]:
+    frames = [encode_frame(OP_BINARY, os.urandom(payload), mask=os.urandom(4)) for _ in range(n_frames)]
     return [b"".join(frames[i : i + batch]) for i in range(0, n_frames, batch)]
 
 
@@ -91,11 +91,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=200_000, help="frames per run (default 200000)")
     ap.add_argument("--repeat", type=int, default=5, help="runs per case, best kept (default 5)")
+    ap.add_argument("--payload", type=int, default=60, help="payload bytes per frame (default 60)")
     args = ap.parse_args()
-    print(f"masked binary frames, {PAYLOAD}-byte payload, {args.frames} per run, best of {args.repeat}")
+    print(f"masked binary frames, {args.payload}-byte payload, {args.frames} per run, best of {args.repeat}")
     print(f"{'frames/feed':>11}  {'ours msg/s':>12}  {'Frame.parse msg/s':>17}  {'ratio':>6}  {'Protocol msg/s':>14}")
     for batch in BATCHES:
-        data = chunks(args.frames, batch)
+        data = chunks(args.frames, batch, args.payload)
         ours = best_rate(run_ours, data, args.frames, args.repeat)
         theirs = best_rate(run_websockets, data, args.frames, args.repeat)
         protocol = best_rate(run_websockets_protocol, data, args.frames, args.repeat)

@@ -320,18 +320,24 @@ class FrameParser:
                     self._need = 2
                     break
                 b0 = view[pos]
-                n = view[pos + 1] ^ mask_bit  # < 126: the mask bit is as required and the length fits in it
-                if n < 126 and (b0 == 0x82 or b0 == 0x81) and not in_message:
-                    # the common case: a whole text or binary message in one short frame
+                n = view[pos + 1] ^ mask_bit  # < 127: the mask bit is as required, a 7- or 16-bit length
+                if n < 127 and (b0 == 0x82 or b0 == 0x81) and not in_message:
+                    # the common case: a whole text or binary message in one frame of up to 64 KiB
+                    start = pos + head
+                    if n == 126:
+                        if end - pos < 4:
+                            self._need = 4
+                            break
+                        n = (view[pos + 2] << 8) | view[pos + 3]
+                        start += 2
                     if n > max_size:
                         raise WebSocketProtocolError(_MESSAGE_TOO_BIG, f"message over {max_size} bytes ({n} announced)")
-                    start = pos + head
                     stop = start + n
                     if stop > end:
-                        self._need = head + n
+                        self._need = stop - pos
                         break
                     if mask_bit:
-                        payload = apply_mask(view[start:stop], view[pos + 2 : start])
+                        payload = apply_mask(view[start:stop], view[start - 4 : start])
                     else:
                         payload = bytes(view[start:stop])  # no copy of a bytes slice
                     if b0 == 0x81:
