@@ -251,7 +251,7 @@ class FrameParser:
             raise ValueError(f"max_message_size must be >= 0, got {max_message_size}")
         if max_fragments < 1:
             raise ValueError(f"max_fragments must be >= 1, got {max_fragments}")
-        self.require_mask = require_mask
+        self._require_mask = require_mask
         self.max_message_size = max_message_size
         self.max_fragments = max_fragments
         self.validate_utf8 = validate_utf8
@@ -266,6 +266,11 @@ class FrameParser:
         self._decoder: codecs.IncrementalDecoder | None = None  # the open text message's UTF-8 check
         self._closed = False
         self._error: WebSocketProtocolError | None = None
+
+    @property
+    def require_mask(self) -> bool:
+        """True on a server (client frames must be masked), False on a client (server frames must not be)."""
+        return self._require_mask
 
     @property
     def closed(self) -> bool:
@@ -444,6 +449,9 @@ class FrameParser:
                 counters.close += 1
                 append(_new(ControlFrame, (op, payload, raw, code, reason)))
                 self._closed = True
+                self._frag = None  # an unfinished message is dropped
+                self._frag_size = 0
+                self._decoder = None
                 counters.discarded_bytes += len(view) - stop
                 return len(view)
             if op == OP_PING:

@@ -462,6 +462,14 @@ def test_input_after_a_close_frame_is_discarded_and_counted() -> None:
     assert (parser.counters.data, parser.counters.close) == (0, 1)
 
 
+def test_a_close_between_fragments_drops_the_unfinished_message() -> None:
+    parser = FrameParser(require_mask=True)
+    assert parser.feed(raw(0x01, b"half") + raw(0x00, b" a message")) == []
+    assert parser.buffered == 14
+    assert parser.feed(CLOSE + raw(0x80, b"!")) == [ctl(OP_CLOSE, b"\x03\xe8bye", CLOSE, 1000, "bye")]
+    assert (parser.buffered, parser.closed, parser.counters.continuation) == (0, True, 1)
+
+
 def test_counters_count_each_kind_of_frame() -> None:
     stream = (
         OK * 3
