@@ -84,7 +84,8 @@ def hub_costs(group_sizes: tuple[int, ...] = (5, 10, 20, 50)) -> dict[str, float
 def parse_costs() -> dict[str, float]:
     from websockets.frames import Frame, Opcode
     from websockets.server import ServerProtocol
-    from websockets.speedups import apply_mask
+
+    from services.common.wsframe import FrameParser
 
     p = ServerProtocol(max_size=65536)
     p.receive_data(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
@@ -97,10 +98,12 @@ def parse_costs() -> dict[str, float]:
             p.receive_data(f)
             p.events_received()
 
+    parser = FrameParser(require_mask=True)
+
     def own() -> None:
+        feed = parser.feed
         for f in frames:
-            n = f[1] & 0x7F
-            apply_mask(f[6 : 6 + n], f[2:6])
+            feed(f)
 
     return {"ws_parse_websockets": _best(ws, len(frames)), "ws_parse_hermes": _best(own, len(frames))}
 

@@ -18,13 +18,22 @@ from __future__ import annotations
 import asyncio
 import base64
 import os
-import struct
 import time
 from array import array
 from collections import deque
 from typing import Any
 
 from odvd import FrameError, TimeStamp, default_message_set, frame_payload
+from services.common.wsframe import (
+    OP_BINARY,
+    OP_CLOSE,
+    OP_PING,
+    OP_PONG,
+    DataMessage,
+    FrameParser,
+    WebSocketProtocolError,
+    encode_frame,
+)
 
 MS = default_message_set()
 ID_TU = MS.id_of("cic.TrafficUpdate")
@@ -34,13 +43,8 @@ STATUS = MS.cls("cic.VehicleStatus")
 _ZERO_MASK = b"\x00\x00\x00\x00"
 
 
-def client_frame(payload: bytes, opcode: int = 0x2) -> bytes:
-    n = len(payload)
-    if n < 126:
-        return bytes((0x80 | opcode, 0x80 | n)) + _ZERO_MASK + payload
-    if n < 65536:
-        return struct.pack("!BBH", 0x80 | opcode, 0x80 | 126, n) + _ZERO_MASK + payload
-    return struct.pack("!BBQ", 0x80 | opcode, 0x80 | 127, n) + _ZERO_MASK + payload
+def client_frame(payload: bytes, opcode: int = OP_BINARY) -> bytes:
+    return encode_frame(opcode, payload, mask=_ZERO_MASK)
 
 
 class Stats:
@@ -64,6 +68,7 @@ class SimVehicle(asyncio.Protocol):
         self.relay = relay
         self.transport: asyncio.Transport | None = None
         self.buf = bytearray()
+        self.parser = FrameParser(require_mask=False)
         self.state = "handshake"
         self.node_id = 0
         self.accepted = asyncio.get_running_loop().create_future()
@@ -105,38 +110,21 @@ class SimVehicle(asyncio.Protocol):
                          intersection=self.group)  # fmt: skip
             assert self.transport is not None
             self.transport.write(client_frame(MS.frame(sub)))
-        pos = 0
-        n_buf = len(buf)
-        while n_buf - pos >= 2:
-            b0, b1 = buf[pos], buf[pos + 1]
-            n = b1 & 0x7F
-            hdr = 2
-            if n == 126:
-                if n_buf - pos < 4:
-                    break
-                n = (buf[pos + 2] << 8) | buf[pos + 3]
-                hdr = 4
-            elif n == 127:
-                if n_buf - pos < 10:
-                    break
-                n = struct.unpack_from("!Q", buf, pos + 2)[0]
-                hdr = 10
-            if n_buf - pos < hdr + n:
-                break
-            start = pos + hdr
-            opcode = b0 & 0x0F
-            if opcode == 0x2:
-                self.on_message(bytes(buf[start : start + n]))
-            elif opcode == 0x9 and self.transport is not None:  # ping
-                self.transport.write(client_frame(bytes(buf[start : start + n]), 0xA))
-            elif opcode == 0x8:
-                code = (buf[start] << 8) | buf[start + 1] if n >= 2 else 1005
-                self.stats.errors.append(f"{self.whoami}: closed {code}")
+        try:
+            events = self.parser.feed(bytes(buf))
+        except WebSocketProtocolError as exc:
+            events = exc.events
+            self.stats.errors.append(f"{self.whoami}: {exc.reason}")
+        buf.clear()
+        for ev in events:
+            if isinstance(ev, DataMessage):
+                self.on_message(ev.payload)
+            elif ev.opcode == OP_PING and self.transport is not None:
+                self.transport.write(client_frame(ev.payload, OP_PONG))
+            elif ev.opcode == OP_CLOSE:
+                self.stats.errors.append(f"{self.whoami}: closed {ev.close_code}")
                 if self.transport is not None:
                     self.transport.close()
-            pos = start + n
-        if pos:
-            del buf[:pos]
 
     # -- messages -----------------------------------------------------------------------------------
     def on_message(self, m: bytes) -> None:

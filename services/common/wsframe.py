@@ -81,6 +81,7 @@ __all__ = [
     "FrameCounters",
     "FrameParser",
     "WebSocketProtocolError",
+    "close_reason",
     "encode_close",
     "encode_frame",
 ]
@@ -201,11 +202,16 @@ def encode_close(code: int, reason: str = "", *, mask: bytes | None = None) -> b
     (1000-1003, 1007-1014, 3000-4999)."""
     if not (code in _CLOSE_CODES or 3000 <= code < 5000):
         raise ValueError(f"close code {code} cannot be sent in a close frame")
+    return encode_frame(OP_CLOSE, code.to_bytes(2, "big") + close_reason(reason).encode("utf-8"), mask=mask)
+
+
+def close_reason(reason: str) -> str:
+    """``reason`` cut to the 123 bytes a close frame holds beside its code, at a whole UTF-8 character."""
     b = reason.encode("utf-8")
     limit = MAX_CONTROL_PAYLOAD - 2
-    if len(b) > limit:
-        b = b[:limit].decode("utf-8", "ignore").encode("utf-8")  # drops a character cut in half
-    return encode_frame(OP_CLOSE, code.to_bytes(2, "big") + b, mask=mask)
+    if len(b) <= limit:
+        return reason
+    return b[:limit].decode("utf-8", "ignore")  # drops a character cut in half
 
 
 def _parse_close(payload: bytes) -> tuple[int, str]:

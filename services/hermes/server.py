@@ -26,7 +26,6 @@ import logging
 import math
 import socket
 import ssl
-import struct
 import time
 from collections import deque
 from collections.abc import Sequence
@@ -35,14 +34,9 @@ from typing import Any, cast
 from urllib.parse import parse_qs, urlsplit
 
 from websockets.asyncio.server import Server, ServerConnection, serve
-from websockets.frames import CloseCode, Frame, Opcode
+from websockets.frames import Frame, Opcode
 from websockets.http11 import Request, Response
 from websockets.protocol import OPEN
-
-try:  # websockets' C helper (it ships compiled); the pure-Python one is the fallback
-    from websockets.speedups import apply_mask
-except ImportError:  # pragma: no cover
-    from websockets.utils import apply_mask
 
 from services.common.hermes_protocol import (
     CLOSE_AUTH,
@@ -53,6 +47,16 @@ from services.common.hermes_protocol import (
     normalise_name,
 )
 from services.common.runtime import ConfigError
+from services.common.wsframe import (
+    OP_BINARY,
+    OP_TEXT,
+    DataMessage,
+    Event,
+    FrameParser,
+    WebSocketProtocolError,
+    close_reason,
+    encode_frame,
+)
 from services.hermes.auth import TokenTable
 from services.hermes.http import (
     MAX_HTTP_BODY,
@@ -117,16 +121,6 @@ class HermesConfig:
             raise ConfigError("queue size must be at least 1")
 
 
-def _ws_frame(opcode: int, payload: bytes) -> bytes:
-    """An unmasked, unfragmented WebSocket frame (RFC 6455 §5.2): what a server sends."""
-    n = len(payload)
-    if n < 126:
-        return bytes((0x80 | opcode, n)) + payload
-    if n < 65536:
-        return struct.pack("!BBH", 0x80 | opcode, 126, n) + payload
-    return struct.pack("!BBQ", 0x80 | opcode, 127, n) + payload
-
-
 class _HermesConnection(ServerConnection):
     """websockets' server connection, with Hermes' hooks (see the module doc).  ``hermes`` is set on a
     per-server subclass."""
@@ -141,12 +135,11 @@ class _HermesConnection(ServerConnection):
         self.queue_dropped = 0
         self._sniff: bytearray | None = bytearray()
         self._http: bytearray | None = None
-        self._frag: list[bytes] | None = None
+        self._frag: list[bytes] | None = None  # websockets' frames of a fragmented message (fast_parser off)
         self._frag_text = False
-        self._frag_size = 0
         self.fast = False  # Hermes parses this connection's frames itself (see data_received)
+        self.parser: FrameParser | None = None  # the frame parser once fast is on
         self.early: list[tuple[Any, bool]] | None = []  # messages before the handler runs, replayed in order
-        self._fbuf = bytearray()
 
     # -- transport callbacks ----------------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -236,93 +229,40 @@ class _HermesConnection(ServerConnection):
         super().process_event(event)
 
     # -- incoming frames, fast path ------------------------------------------------------------------
-    # Once the handshake is answered, Hermes parses client frames itself: websockets' generator-based
-    # parser costs about 25 times more per frame, and data frames are all a vehicle sends.  Control
-    # frames (ping, pong, close) are handed to the protocol object whole, at a frame boundary, so it
+    # Once the handshake is answered, Hermes parses client frames itself (services.common.wsframe): websockets'
+    # generator-based parser costs several times more per frame, and data frames are all a vehicle sends.
+    # Control frames (ping, pong, close) are handed to the protocol object whole, at a frame boundary, so it
     # keeps answering pings, tracking pongs and running the closing handshake.
+    def start_fast(self, max_message_size: int) -> None:
+        self.parser = FrameParser(require_mask=True, max_message_size=max_message_size)
+        self.fast = True
+
     def _fast_data(self, data: bytes) -> None:
-        buf = self._fbuf
-        if buf:
-            buf += data
-            view: Any = buf
-        else:
-            view = data
-        end = len(view)
-        pos = 0
-        max_size = self.hermes.config.max_message_size
-        while end - pos >= 2:
-            b0 = view[pos]
-            b1 = view[pos + 1]
-            n = b1 & 0x7F
-            hl = 6
-            if n == 126:
-                if end - pos < 4:
-                    break
-                n = (view[pos + 2] << 8) | view[pos + 3]
-                hl = 8
-            elif n == 127:
-                if end - pos < 10:
-                    break
-                n = int.from_bytes(view[pos + 2 : pos + 10], "big")
-                hl = 14
-            if not b1 & 0x80 or b0 & 0x70:
-                self._fail(CloseCode.PROTOCOL_ERROR, "unmasked frame" if not b1 & 0x80 else "reserved bits set")
-                return
-            op = b0 & 0x0F
-            if op < 8 and n + self._frag_size > max_size:
-                self._fail(CloseCode.MESSAGE_TOO_BIG, f"over size limit ({n + self._frag_size} > {max_size} bytes)")
-                return
-            stop = pos + hl + n
-            if stop > end:
-                break
-            if op >= 8:
-                super().data_received(bytes(view[pos:stop]))  # the protocol handles control frames
-                pos = stop
-                if not self.fast or self.protocol.state is not OPEN:
-                    self._fbuf = bytearray()
-                    return
-                continue
-            payload = apply_mask(view[pos + hl : stop], view[pos + hl - 4 : pos + hl])
-            pos = stop
-            fin = b0 & 0x80
-            if op == 0x2 or op == 0x1:
-                if self._frag is not None:
-                    self._fail(CloseCode.PROTOCOL_ERROR, "expected a continuation frame")
-                    return
-                if fin:
-                    self._deliver(payload, op == 0x1)
-                else:
-                    self._frag = [payload]
-                    self._frag_text = op == 0x1
-                    self._frag_size = n
-            elif op == 0x0:
-                frag = self._frag
-                if frag is None:
-                    self._fail(CloseCode.PROTOCOL_ERROR, "unexpected continuation frame")
-                    return
-                frag.append(payload)
-                self._frag_size += n
-                if fin:
-                    self._frag = None
-                    self._frag_size = 0
-                    self._deliver(b"".join(frag), self._frag_text)
+        parser = self.parser
+        assert parser is not None
+        try:
+            events = parser.feed(data)
+        except WebSocketProtocolError as exc:
+            self._handle_events(exc.events)
+            if self.fast:
+                self._fail(exc.code, exc.reason)
+            return
+        self._handle_events(events)
+
+    def _handle_events(self, events: list[Event]) -> None:
+        for ev in events:
+            if ev.__class__ is DataMessage:
+                self._deliver(ev.payload, ev.text)  # type: ignore[union-attr]
             else:
-                self._fail(CloseCode.PROTOCOL_ERROR, f"invalid opcode {op}")
+                super().data_received(ev.raw)  # type: ignore[union-attr]
+                if not self.fast:
+                    return
+            if self.protocol.state is not OPEN:  # the hub or the protocol closed it
                 return
-            if self.protocol.state is not OPEN:  # the hub closed it
-                break
-        if pos == end:
-            if buf:
-                self._fbuf = bytearray()
-        elif buf:
-            del buf[:pos]
-        else:
-            self._fbuf = bytearray(view[pos:])
 
     def _fail(self, code: int, reason: str) -> None:
         """Fail the connection as websockets would (close frame, then TCP close)."""
         self.fast = False
-        self._fbuf = bytearray()
         log.debug("failing %r: %d %s", self.hermes_client, code, reason)
         self.protocol.fail(code, reason)
         self.send_data()
@@ -386,9 +326,9 @@ class _Transport:
 
     def fanout(self, clients: Sequence[Client], message: bytes | str) -> None:
         if isinstance(message, str):
-            frame = _ws_frame(0x1, message.encode())
+            frame = encode_frame(OP_TEXT, message.encode())
         else:
-            frame = _ws_frame(0x2, message)
+            frame = encode_frame(OP_BINARY, message)
         for c in clients:
             ws: _HermesConnection = c.link
             if ws.protocol.state is not OPEN:
@@ -403,7 +343,7 @@ class _Transport:
 
     def close(self, client: Client, code: int, reason: str) -> None:
         ws: _HermesConnection = client.link
-        task = asyncio.get_running_loop().create_task(ws.close(code, _close_reason(reason)))
+        task = asyncio.get_running_loop().create_task(ws.close(code, close_reason(reason)))
         self.tasks.add(task)
         task.add_done_callback(self._closed)
 
@@ -411,14 +351,6 @@ class _Transport:
         self.tasks.discard(task)
         if not task.cancelled() and task.exception() is not None:
             log.debug("closing a connection failed: %s", task.exception())
-
-
-def _close_reason(reason: str) -> str:
-    """A close reason that fits a control frame (125 bytes with the 2-byte code)."""
-    b = reason.encode("utf-8")
-    if len(b) <= 123:
-        return reason
-    return b[:120].decode("utf-8", "ignore") + "..."
 
 
 class HermesServer:
@@ -625,7 +557,7 @@ class HermesServer:
         ok = ws.hermes_client is not None and ws.hermes_reject is None and self.config.fast_parser
         if response.status_code == 101 and ok:
             if not ws.protocol.reader.buffer:
-                ws.fast = True
+                ws.start_fast(self.config.max_message_size)
         return None
 
     async def _handler(self, conn: ServerConnection) -> None:

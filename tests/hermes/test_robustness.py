@@ -14,6 +14,7 @@ from websockets.asyncio.client import connect
 from websockets.exceptions import ConnectionClosed
 
 from odvd import Envelope, TimeStamp, encode_frame, iter_frames
+from services.common.wsframe import encode_frame as ws_frame
 from services.hermes.hub import HubLimits
 
 from .helpers import ID_STATUS, MS, VehicleLink, status_frame, subscribe_frame
@@ -231,11 +232,7 @@ def test_random_bytes_on_live_links_never_break_the_server() -> None:
 
 
 def _masked(payload: bytes, opcode: int = 0x2, mask: bytes = b"\x11\x22\x33\x44", masked: bool = True) -> bytes:
-    from websockets.utils import apply_mask
-
-    n = len(payload)
-    head = bytes((0x80 | opcode,)) + (bytes((0x80 | n,)) if masked else bytes((n,)))
-    return head + (mask + apply_mask(payload, mask) if masked else payload)
+    return ws_frame(opcode, payload, mask=mask if masked else None)
 
 
 async def _raw(port: int, first: bytes) -> tuple[asyncio.StreamReader, asyncio.StreamWriter, bytes]:
