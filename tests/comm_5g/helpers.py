@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import inspect
 import time
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
@@ -24,7 +23,6 @@ from odvd.session import OD4Session
 from services.comm_5g.config import Comm5GConfig
 from services.comm_5g.node import Comm5G
 from services.common.geometry import Intersection
-from services.hermes import hub as hermes_hub
 from services.hermes.server import HermesConfig, HermesServer
 
 ms = default_message_set()
@@ -285,7 +283,3 @@ def without_link_session(message: bytes) -> bytes:
     return ms.frame(sub, sender_stamp=env.sender_stamp)
 
 
-def hermes_has_link_session() -> bool:
-    """The Hermes of this checkout takes a second link of a vehicle into its subscription (cic.Subscribe
-    linkSession); until that change is in, the tests of two links to one Hermes skip."""
-    return "linkSession" in inspect.getsource(hermes_hub)

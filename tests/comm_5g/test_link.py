@@ -32,7 +32,6 @@ from .helpers import (
     fleet,
     hermes,
     hermes_config,
-    hermes_has_link_session,
     link_active,
     link_inactive,
     subscribes,
@@ -359,8 +358,6 @@ def test_two_links_to_one_hermes_both_stay_connected(run, cids, relay) -> None:
     delays, the faster link's copies win and nothing reaches the LAN twice or out of order; one link cut:
     updates keep flowing, no LinkStatus inactive, and the link rejoins (same nodeId, no sequence restart);
     both cut: inactive within 200 ms."""
-    if not hermes_has_link_session():
-        pytest.skip("this checkout's Hermes does not take a second link into a subscription (no linkSession)")
 
     async def main() -> None:
         async with hermes(relay=relay) as h, LinkEmulator(target_port=h.port, delay_ms=2) as ea, \

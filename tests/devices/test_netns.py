@@ -14,7 +14,8 @@ import sys
 from pathlib import Path
 
 import pytest
-from support.netns import netns_available, run_in_netns
+from support.netns import run_in_netns
+from support.require import require_netns
 
 from .conftest import IN_NETNS
 
@@ -24,9 +25,7 @@ MIN_CASES = 10  # udp_multicast back-to-back cases plus the closed loop
 
 @pytest.mark.skipif(IN_NETNS, reason="this is the wrapper; it does not run inside the namespace itself")
 def test_udp_multicast_cases_in_a_private_network_namespace() -> None:
-    ok, why = netns_available()
-    if not ok:
-        pytest.skip(f"no private network namespace here ({why}); udp_multicast must not run on the host network")
+    require_netns()
     r = run_in_netns(
         [sys.executable, "-m", "pytest", "tests/devices", "-q", "-m", "not vcan", "-p", "no:cacheprovider",
          "-o", "addopts=", "-rfE"],

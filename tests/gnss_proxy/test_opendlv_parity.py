@@ -31,10 +31,11 @@ from collections import defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 import pytest
-from support.netns import netns_available, run_in_netns
+from support.netns import run_in_netns
+from support.require import require_netns, skip_or_fail
 
 REPO = Path(__file__).resolve().parents[2]
 BUILD = REPO / "scripts" / "build-opendlv-gps-nmea"
@@ -79,10 +80,6 @@ DOCUMENTED = {
 }
 
 
-def _skip_or_fail(reason: str) -> NoReturn:
-    if os.environ.get("CI") == "true":
-        pytest.fail(f"CI=true requires the OpenDLV parity test: {reason}")
-    pytest.skip(reason)
 
 
 # --- the NMEA stream ------------------------------------------------------------------------------------
@@ -211,7 +208,7 @@ def opendlv_gps_nmea() -> Path:
     """The real binary, built once and cached (scripts/build-opendlv-gps-nmea)."""
     r = subprocess.run([str(BUILD)], capture_output=True, text=True, timeout=900)
     if r.returncode in (2, 3):  # no source tarball / no cmake, g++ or make
-        _skip_or_fail(f"cannot build opendlv-device-gps-nmea: {r.stderr.strip()}")
+        skip_or_fail(f"cannot build opendlv-device-gps-nmea: {r.stderr.strip()}")
     assert r.returncode == 0, f"scripts/build-opendlv-gps-nmea failed:\n{r.stderr}"
     path = Path(r.stdout.strip().splitlines()[-1])
     assert path.is_file() and os.access(path, os.X_OK), path
@@ -227,9 +224,7 @@ class Run:
 
 @pytest.fixture(scope="module")
 def parity_run(opendlv_gps_nmea: Path, tmp_path_factory: pytest.TempPathFactory) -> Run:
-    ok, why = netns_available()
-    if not ok:
-        _skip_or_fail(f"the real opendlv-device-gps-nmea may only run in a private network namespace: {why}")
+    require_netns()
     work = tmp_path_factory.mktemp("opendlv-parity")
     fix0_cs = int((time.time() - LATENCY_S) * 10) * 10
     epochs = build_stream(fix0_cs)

@@ -7,11 +7,11 @@ import time
 from pathlib import Path
 
 import pytest
+from support.require import require_chromium
 
 from .helpers import FLEET, run_fleet
 from .test_protocol import arun, hermes
 
-CHROMIUM = Path("/usr/bin/chromium")
 ROOT = Path(__file__).resolve().parents[2]
 INTERSECTION = str(ROOT / "scenarios" / "astazero-intersection.yaml")
 ARTIFACT = ROOT / "artifacts" / "hermes-monitor.png"
@@ -21,12 +21,13 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-net
 pytestmark = [
     pytest.mark.browser,
     pytest.mark.timeout(90),
-    pytest.mark.skipif(not CHROMIUM.exists(), reason="headless Chromium (/usr/bin/chromium) is not installed"),
 ]
 
 
 def test_monitor_page_shows_the_fleet_within_two_seconds() -> None:
     from playwright.async_api import async_playwright
+
+    chromium = require_chromium()
 
     async def main() -> None:
         async with hermes(intersections=(INTERSECTION,)) as h:
@@ -34,7 +35,7 @@ def test_monitor_page_shows_the_fleet_within_two_seconds() -> None:
             fleet = asyncio.create_task(run_fleet(h.url, INTERSECTION, stop, speedup=6.0))
             try:
                 async with async_playwright() as pw:
-                    browser = await pw.chromium.launch(executable_path=str(CHROMIUM), args=ARGS)
+                    browser = await pw.chromium.launch(executable_path=str(chromium), args=ARGS)
                     # Warm-up: the first page of a fresh browser profile pays one-off start-up costs (font
                     # cache, code caches) that are not the monitor's; the 2 s budget is measured on a second page.
                     warm = await browser.new_page()

@@ -6,6 +6,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
+from support.require import shared_file
 
 from odvd import DEFAULT_ODVD_FILES, MessageSet, OdvdError, parse_odvd, to_proto
 from odvd.schema import load_odvd
@@ -99,12 +100,7 @@ def test_message_sets_reject_ids_clashing_across_files() -> None:
 
 
 def test_extension_ids_collide_with_nothing_in_the_standard_set() -> None:
-    standard = Path("/work/shared/opendlv-standard-message-set-v0.9.10.odvd")
-    if not standard.exists():
-        standard = Path(__file__).resolve().parents[3] / "shared" / "opendlv-standard-message-set-v0.9.10.odvd"
-    if not standard.exists():
-        pytest.skip(f"the full standard message set is not beside the repository ({standard})")
-    full = load_odvd(standard)
+    full = load_odvd(shared_file("opendlv-standard-message-set-v0.9.10.odvd"))
     ours = load_odvd(DEFAULT_ODVD_FILES[1])
     assert {m.id for m in full.messages}.isdisjoint({m.id for m in ours.messages})
     # Our subset of the standard set carries the standard names, ids and field layouts.
