@@ -8,6 +8,9 @@ from pathlib import Path
 
 import pytest
 
+#: the CAN back-ends, CIDs and OD4 collectors of the device-service tests
+pytest_plugins = ["tests.support.devices"]
+
 REPO = Path(__file__).resolve().parent.parent
 ARTIFACTS = REPO / "artifacts"
 

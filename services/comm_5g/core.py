@@ -516,7 +516,7 @@ class Comm5GCore:
         out = Output()
         active = self.active_links(now)
         if active == 0:
-            if self._any_active or now - self._last_inactive >= cfg.inactive_period_s:
+            if self._any_active or now - self._last_inactive >= cfg.inactive_period_s - 1e-6:
                 if self._any_active:
                     log.info("no active Hermes link: LinkStatus inactive")
                 out.lan.append(self._link_status(now, now_ts))

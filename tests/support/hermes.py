@@ -5,7 +5,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+from odvd import default_message_set
 from services.hermes.hub import Client
+
+MS = default_message_set()
 
 
 @dataclass
@@ -21,3 +24,22 @@ class RecordingTransport:
 
     def close(self, client: Client, code: int, reason: str) -> None:
         self.closed.append((client, code, reason))
+
+
+# --- frames Hermes sends, built for tests ------------------------------------------------------------
+def vehicle_status(whoami: str = "XC90", seq: int = 0, ts: int = 1_000_000, **kw: object) -> object:
+    """A cic.VehicleStatus (localSequence ``seq``, localTimestamp ``ts``), active unless told otherwise."""
+    return MS.new("cic.VehicleStatus", whoami=whoami, localSequence=seq, localTimestamp=ts,
+                  connectionStatus=kw.pop("connectionStatus", 1), **kw)  # fmt: skip
+
+
+def forwarded_status_frame(node: int, st_msg: object) -> bytes:
+    """A status as Hermes forwards it (senderStamp = the vehicle's nodeId)."""
+    return MS.frame(st_msg, sender_stamp=node)
+
+
+def update_frame(gseq: int, epoch: int = 1000, count: int = 0, connected: int = 0, gts: int = 5_000_000) -> bytes:
+    """A cic.TrafficUpdate frame (count: how many status frames follow it)."""
+    tu = MS.new("cic.TrafficUpdate", connectedNodes=connected, globalSequence=gseq, globalTimestamp=gts,
+                serverEpoch=epoch, vehicleCount=count, intersection="astazero")  # fmt: skip
+    return MS.frame(tu)

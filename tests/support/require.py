@@ -42,7 +42,7 @@ def require_chromium() -> Path:
 
 
 def require_netns() -> None:
-    from support.netns import netns_available
+    from tests.support.netns import netns_available
 
     ok, why = netns_available()
     if not ok:

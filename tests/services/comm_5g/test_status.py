@@ -1,0 +1,100 @@
+"""The vehicle's status from its LAN inputs (StatusBuilder)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from odvd import default_message_set
+from services.comm_5g.status import StatusBuilder, VehicleIdentity
+from services.common.geometry import Intersection, IntersectionError
+
+ms = default_message_set()
+ROOT = Path(__file__).resolve().parents[3]
+INTERSECTION = ROOT / "scenarios" / "astazero-intersection.yaml"
+
+
+# --- StatusBuilder ----------------------------------------------------------------------------------
+@pytest.fixture
+def inter() -> Intersection:
+    return Intersection.load(INTERSECTION)
+
+
+def builder(inter: Intersection, **kw: object) -> StatusBuilder:
+    return StatusBuilder(ms, inter, VehicleIdentity("XC90", 1, 1, 4.6), **kw)  # type: ignore[arg-type]
+
+
+def test_status_from_inputs(inter: Intersection) -> None:
+    b = builder(inter, input_max_age=0.5)
+    assert b.build(0.0, 1, latency_ms=0, connection_status=1) is None  # no position yet: nothing to say
+    lat, lon = inter.wgs84_at("south_north", -220.0)
+    b.on_position(lat, lon, 1_700_000_000_000_000, now=10.0)
+    b.on_heading(0.01, now=10.0)
+    b.on_speed(9.7, now=10.0)
+    b.on_acceleration(0.3, now=10.0)
+    s = b.build(10.1, 1_700_000_000_100_000, latency_ms=42.5, connection_status=1)
+    assert s.whoami == "XC90" and s.vehicleType == 1 and s.automation == 1 and s.length == pytest.approx(4.6)
+    assert s.latitude == lat and s.longitude == lon
+    assert s.proximity == pytest.approx(220.0, abs=0.05)
+    assert s.pathPosition == pytest.approx(-220.0, abs=0.05)
+    assert b.path_name == "south_north"  # the nearest path whose heading matches (not north_south)
+    assert s.heading == pytest.approx(0.01) and s.speedLongitudinal == pytest.approx(9.7)
+    assert s.acceleration == pytest.approx(0.3) and s.latency == pytest.approx(42.5)
+    assert s.localTimestamp == 1_700_000_000_100_000 and s.sampleTimestamp == 1_700_000_000_000_000
+    assert not s.inputsStale and s.connectionStatus == 1
+    ms.encode(s)  # encodable
+
+
+def test_stale_inputs_are_flagged(inter: Intersection) -> None:
+    b = builder(inter, input_max_age=0.5)
+    lat, lon = inter.wgs84_at("west_east", -100.0)
+    b.on_position(lat, lon, 1, now=0.0)
+    b.on_speed(5.0, now=0.0)
+    assert not b.build(0.5, 2, latency_ms=0, connection_status=1).inputsStale
+    assert b.build(0.6, 3, latency_ms=0, connection_status=1).inputsStale  # both too old
+    b.on_position(lat, lon, 2, now=0.6)
+    assert b.build(0.7, 4, latency_ms=0, connection_status=1).inputsStale  # speed still too old
+    b.on_speed(5.0, now=0.7)
+    assert not b.build(0.7, 5, latency_ms=0, connection_status=0).inputsStale
+    b2 = builder(inter)
+    b2.on_position(lat, lon, 1, now=0.0)
+    assert b2.build(0.0, 1, latency_ms=0, connection_status=1).inputsStale  # no speed ever
+
+
+def test_nearest_path_follows_the_heading(inter: Intersection) -> None:
+    b = builder(inter)
+    lat, lon = inter.wgs84_at("north_south", -150.0)  # on the north approach, heading south
+    b.on_heading(math.pi, now=0.0)
+    b.on_position(lat, lon, 1, now=0.0)
+    assert b.path_name == "north_south"
+    b.on_speed(1, now=0)
+    assert b.build(0.0, 1, latency_ms=0, connection_status=1).pathPosition == pytest.approx(-150.0, abs=0.05)
+    fixed = builder(inter, path_name="south_north")
+    fixed.on_position(lat, lon, 1, now=0.0)
+    assert fixed._geo[1] == pytest.approx(150.0, abs=0.05)  # on south_north that point is past the centre
+    with pytest.raises(IntersectionError):
+        builder(inter, path_name="nowhere")
+
+
+def test_controller_path_position_wins_while_fresh(inter: Intersection) -> None:
+    b = builder(inter, input_max_age=0.5)
+    lat, lon = inter.wgs84_at("south_north", -100.0)
+    b.on_position(lat, lon, 1, now=0.0)
+    b.on_speed(1.0, now=0.0)
+    b.on_controller(-99.0, 1, now=0.0)
+    s = b.build(0.2, 1, latency_ms=0, connection_status=1)
+    assert s.pathPosition == pytest.approx(-99.0) and s.controlMode == 1
+    s = b.build(0.8, 2, latency_ms=0, connection_status=1)
+    assert s.pathPosition == pytest.approx(-100.0, abs=0.05) and s.controlMode == 0
+
+
+def test_bad_inputs_are_refused(inter: Intersection) -> None:
+    b = builder(inter)
+    for call in (lambda: b.on_position(math.nan, 0, 1, 0), lambda: b.on_position(91, 0, 1, 0),
+                 lambda: b.on_speed(math.inf, 0), lambda: b.on_heading(math.nan, 0),
+                 lambda: b.on_acceleration(math.nan, 0), lambda: b.on_controller(math.nan, 1, 0)):  # fmt: skip
+        with pytest.raises(ValueError):
+            call()
+    assert not b.has_position

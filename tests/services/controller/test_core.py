@@ -1,0 +1,224 @@
+"""The controller's pure core (no sockets): the cached-graph law against law.step_one, path matching, dead
+reckoning, forgetting a silent member and the state before the first fix.  Time is passed in explicitly."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import pytest
+
+from odvd import default_message_set
+from services.common.geometry import Intersection
+from services.controller import law
+from services.controller.core import ControllerConfig, ControllerCore, match_path
+from services.controller.law import LawConfig
+from services.controller.safety import Mode
+from tests.services.controller.lan import INTERSECTION_FILE
+
+MS = default_message_set()
+INTER = Intersection.load(INTERSECTION_FILE)
+T0 = 1_800_000_000.0
+
+
+def neighbour_msg(whoami: str, path: str, p: float, v: float, t: float, *, node: int, seq: int,
+                  length: float = 4.6, automation: int = 1, active: bool = True) -> Any:  # fmt: skip
+    lat, lon = INTER.wgs84_at(path, p)
+    us = int(t * 1e6)
+    return MS.new(
+        "cic.NeighbourState",
+        status=dict(
+            whoami=whoami,
+            automation=automation,
+            latitude=lat,
+            longitude=lon,
+            heading=INTER.path(path).heading_at(p) % (2 * math.pi),
+            speedLongitudinal=v,
+            pathPosition=p,
+            length=length,
+            localSequence=seq,
+            sampleTimestamp=us,
+            localTimestamp=us,
+        ),  # fmt: skip
+        nodeId=node,
+        globalSequence=seq,
+        serverEpoch=1,
+        active=active,
+    )
+
+
+Own = tuple[str, float, float]  # path, path position, speed
+
+
+def feed(core: ControllerCore, t: float, own: Own, others: dict[str, Own], seq: int, link: int = 1) -> None:
+    path, p, v = own
+    lat, lon = INTER.wgs84_at(path, p)
+    core.on_heading(INTER.path(path).heading_at(p) % (2 * math.pi), t, t)
+    core.on_wgs84(lat, lon, t, t)
+    core.on_speed("can", v, t, t)
+    core.on_link_status(link, t)
+    for k, (w, (op, pp, vv)) in enumerate(sorted(others.items())):
+        core.on_neighbour(neighbour_msg(w, op, pp, vv, t, node=10 + k, seq=seq), 10 + k, t, t)
+
+
+@pytest.mark.parametrize(
+    "cfg", [LawConfig(), LawConfig(topology="chain", eps_p=0.5, eps_v=0.2, predict=True)]
+)
+def test_cached_graph_command_equals_step_one(cfg: LawConfig) -> None:
+    rng = np.random.default_rng(1)
+    for trial in range(20):
+        n = int(rng.integers(2, 6))
+        names = [f"V{i}" for i in range(n)]
+        ps = np.sort(rng.uniform(-280, -40, n))[::-1]
+        vs = rng.uniform(5, 14, n)
+        lens = rng.choice([4.6, 7.8], n)
+        own_k = int(rng.integers(0, n))
+        own_cfg = ControllerConfig(whoami=names[own_k], path="west_east", length=float(lens[own_k]), law=cfg)
+        core = ControllerCore(own_cfg, INTER)
+        paths = ["south_north", "north_south"]
+        t = T0 + trial
+        for k, w in enumerate(names):
+            if k == own_k:
+                continue
+            msg = neighbour_msg(w, paths[k % 2], float(ps[k]), float(vs[k]), t - 0.05, node=k + 1, seq=1,
+                                length=float(lens[k]))  # fmt: skip
+            assert core.on_neighbour(msg, k + 1, t - 0.05, t - 0.05)
+        lat, lon = INTER.wgs84_at("west_east", float(ps[own_k]))
+        core.on_wgs84(lat, lon, t, t)
+        core.on_speed("can", float(vs[own_k]), t, t)
+        core.on_link_status(1, t)
+        res = core.step(t)
+        assert res.mode == Mode.COOPERATIVE and res.order == tuple(names) and res.rank == own_k
+        nb = core.neighbours
+        members = law.NeighbourStates.from_lists(
+            [res.p if w == names[own_k] else nb[w].p for w in names],
+            [res.v if w == names[own_k] else nb[w].v for w in names],
+            [0.0 if w == names[own_k] else nb[w].a for w in names],
+            [t if w == names[own_k] else nb[w].t_valid for w in names],
+            [float(x) for x in np.float32(lens)],
+        )
+        want = law.step_one(own_k, res.p, res.v, members, t, cfg, 2.0, 4.0)
+        assert res.u == pytest.approx(want, abs=1e-7)
+        if own_k > 0:
+            e = law.spacing_errors(members.p, members.v, members.length, cfg)[own_k - 1]
+            assert res.spacing_error == pytest.approx(float(e), abs=1e-7)
+
+
+def test_match_path_uses_heading_on_a_shared_line() -> None:
+    e, n = INTER.path("north_south").position_at(-100.0)  # 100 m north of the centre
+    m = match_path(INTER, e, n, math.pi)
+    assert m is not None and m.name == "north_south" and not m.ambiguous
+    m = match_path(INTER, e, n, 0.0)
+    assert m is not None and m.name == "south_north" and m.p == pytest.approx(100.0)
+    m = match_path(INTER, e, n, None)  # one road, two directions, no heading: cannot tell
+    assert m is not None and m.ambiguous
+    e, n = INTER.path("west_east").position_at(-50.0)
+    m = match_path(INTER, e + 1.0, n + 2.0, None)
+    assert m is not None and (m.name, m.ambiguous) == ("west_east", False)
+    assert m.p == pytest.approx(-49.0) and m.distance == pytest.approx(2.0)
+    m = match_path(INTER, 0.5, 0.5, math.pi / 2)  # at the centre, heading east
+    assert m is not None and m.name == "west_east" and not m.ambiguous
+
+
+def test_own_path_chosen_by_projection_and_heading() -> None:
+    core = ControllerCore(ControllerConfig(whoami="S90"), INTER)
+    feed(core, T0, ("north_south", -250.0, 9.8), {}, 1)
+    assert core.path_name == "north_south"
+    res = core.step(T0)
+    assert res.p == pytest.approx(-250.0, abs=1e-6) and res.rank == 0
+
+
+def test_own_path_without_heading_waits_then_uses_the_direction_of_motion() -> None:
+    core = ControllerCore(ControllerConfig(whoami="S90"), INTER)
+    core.on_link_status(1, T0)
+    for k in range(6):  # driving south at 15 m/s, fixes at 10 Hz, no GNSS heading
+        t = T0 + 0.1 * k
+        lat, lon = INTER.wgs84_at("north_south", -250.0 + 1.5 * k)
+        accepted = core.on_wgs84(lat, lon, t, t)
+        core.on_speed("can", 15.0, t, t)
+        res = core.step(t)
+        if k < 2:  # not yet 2 m of motion: the road's two directions cannot be told apart
+            assert (
+                not accepted and core.path_name is None and res.mode == Mode.IDLE and "waiting" in res.reason
+            )
+    assert core.path_name == "north_south" and core.counters["waiting_for_path"] == 2
+    assert res.p == pytest.approx(-242.5, abs=1e-6)
+
+
+def test_waiting_for_the_first_fix_requests_a_comfortable_stop() -> None:
+    core = ControllerCore(ControllerConfig(whoami="XC90", path="west_east"), INTER)
+    res = core.step(T0)
+    assert res.mode == Mode.IDLE and res.request and res.u == -2.5 and "waiting" in res.reason
+    human = ControllerCore(ControllerConfig(whoami="FH16", automation="human"), INTER)
+    assert not human.step(T0).request
+
+
+def test_stale_speed_is_dead_reckoned_with_the_braking_command() -> None:
+    core = ControllerCore(ControllerConfig(whoami="XC90", path="west_east", speed_source="can"), INTER)
+    others = {"S90": ("north_south", -250.0, 9.8)}
+    feed(core, T0, ("west_east", -235.0, 10.0), others, 1)
+    assert core.step(T0).mode == Mode.COOPERATIVE
+    t, seq = T0, 1
+    lat, lon = INTER.wgs84_at("west_east", -235.0)
+    while t < T0 + 1.0:  # GNSS, link and neighbour keep coming; the CAN speed stops
+        t += 0.02
+        seq += 1
+        core.on_wgs84(lat, lon, t, t)
+        core.on_link_status(1, t)
+        core.on_neighbour(neighbour_msg("S90", "north_south", -250.0, 9.8, t, node=10, seq=seq), 10, t, t)
+        res = core.step(t)
+    assert res.mode == Mode.FALLBACK and "own speed" in res.reason
+    # ~0.7 s of braking at 2.5 m/s^2 since the speed went stale at 0.3 s
+    assert res.v == pytest.approx(10.0 - 2.5 * 0.7, abs=0.15)
+
+
+def test_silent_member_is_forgotten_after_forget_s() -> None:
+    cfg = ControllerConfig(whoami="XC90", path="west_east", forget_s=2.0)
+    core = ControllerCore(cfg, INTER)
+    feed(core, T0, ("west_east", -235.0, 9.7), {"FH16": ("south_north", -220.0, 10.0), "S90": ("north_south",
+         -250.0, 9.8)}, 1)  # fmt: skip
+    assert core.step(T0).platoon_size == 3
+    modes = []
+    t, seq = T0, 1
+    while t < T0 + 2.5:  # S90 falls silent
+        t += 0.05
+        seq += 1
+        feed(core, t, ("west_east", -235.0, 9.7), {"FH16": ("south_north", -220.0, 10.0)}, seq)
+        res = core.step(t)
+        modes.append((round(t - T0, 2), res.mode, res.platoon_size))
+    stale = [m for m in modes if m[1] == Mode.FALLBACK]
+    assert stale and stale[0][0] == pytest.approx(0.35, abs=0.06) and stale[0][2] == 3
+    assert modes[-1][1] == Mode.COOPERATIVE and modes[-1][2] == 2
+    assert core.counters["forgotten"] == 1 and "S90" not in core.neighbours
+    never = ControllerCore(replace(cfg, forget_s=0.0), INTER)
+    feed(never, T0, ("west_east", -235.0, 9.7), {"S90": ("north_south", -250.0, 9.8)}, 1)
+    feed(never, T0 + 100.0, ("west_east", -235.0, 9.7), {}, 2)
+    assert never.step(T0 + 100.0).mode == Mode.FALLBACK
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError, match="whoami"):
+        ControllerConfig(whoami="")
+    with pytest.raises(ValueError, match="comfort_decel"):
+        ControllerConfig(whoami="A", comfort_decel=5.0, b_max=4.0)
+    with pytest.raises(ValueError, match="no path"):
+        ControllerCore(ControllerConfig(whoami="A", path="nowhere"), INTER)
+    with pytest.raises(ValueError, match="stale_ms"):
+        ControllerConfig(whoami="A", stale_ms=math.nan)
+
+
+def test_position_is_dead_reckoned_between_and_after_fixes() -> None:
+    core = ControllerCore(ControllerConfig(whoami="XC90", path="west_east"), INTER)
+    feed(core, T0, ("west_east", -235.0, 10.0), {}, 1)
+    assert core.step(T0).p == pytest.approx(-235.0, abs=1e-6)
+    t = T0
+    for _ in range(10):  # no new fix for 0.2 s, the CAN speed keeps coming
+        t += 0.02
+        core.on_speed("can", 10.0, t, t)
+        res = core.step(t)
+    assert res.p == pytest.approx(-233.0, abs=1e-4)
+    lat, lon = INTER.wgs84_at("west_east", -230.0)
+    core.on_wgs84(lat, lon, t - 0.01, t)  # a fix sampled 10 ms ago, predicted to now
+    assert core.step(t).p == pytest.approx(-229.9, abs=1e-4)

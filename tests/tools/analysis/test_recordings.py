@@ -1,0 +1,124 @@
+"""Metrics from recordings: .rec files written from a simulator run must give the simulator's own metrics."""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from odvd import TimeStamp, default_message_set
+from odvd.rec import RecordingWriter
+from services.common.scenario import Scenario
+from tools.analysis.metrics import SimResult, compute_metrics
+from tools.analysis.recordings import crossing_metrics, load_track
+from tools.sim.ideal import simulate
+
+MS = default_message_set()
+
+
+def _env(name: str, stamp: int, ts: TimeStamp, **fields: float) -> object:
+    return MS.envelope(MS.new(name, **fields), sender_stamp=stamp, sample=ts)
+
+
+REPO = Path(__file__).resolve().parents[3]
+SCENARIO = Scenario.load(REPO / "scenarios" / "astazero.yaml")
+T0 = 1_800_000_000.0  # sample time of t = 0
+
+
+def _write(path: Path, sc: Scenario, name: str, t: np.ndarray, p: np.ndarray, v: np.ndarray, a: np.ndarray,
+           rank: int, *, shift: float = 0.0) -> None:  # fmt: skip
+    vs = next(x for x in sc.vehicles if x.whoami == name)
+    with RecordingWriter(path) as w:
+        for k in range(0, len(t), 2):  # 50 Hz of CAN, 10 Hz of GNSS from a 100 Hz run
+            ts = TimeStamp.from_float(T0 + t[k] + shift)
+            w.write(_env("opendlv.proxy.GroundSpeedReading", 1, ts, groundSpeed=float(v[k])))
+            w.write(_env("opendlv.proxy.AccelerationReading", 1, ts, accelerationX=float(a[k])))
+            w.write(_env("cic.ControllerState", 3, ts, pathPosition=float(p[k]), platoonRank=rank, mode=1))
+            if k % 10 == 0:
+                lat, lon = sc.intersection.wgs84_at(vs.path, float(p[k]))
+                w.write(_env("opendlv.proxy.GeodeticWgs84Reading", 0, ts, latitude=lat, longitude=lon))
+                # someone else's position on the LAN must not count as the vehicle's
+                w.write(_env("opendlv.proxy.GeodeticWgs84Reading", 9, ts, latitude=0.0, longitude=0.0))
+
+
+@functools.cache
+def _run() -> SimResult:
+    return simulate(SCENARIO, duration_s=35.0)
+
+
+def _tracks(tmp: Path, shifts: dict[str, float] | None = None) -> tuple[list, dict]:
+    res = _run()
+    want = compute_metrics(res)[0]
+    ranks = {res.names[j]: r for r, j in enumerate(res.order[0])}
+    tracks = []
+    for i, vs in enumerate(SCENARIO.vehicles):
+        f = tmp / f"{vs.whoami}.rec"
+        p, v, a = res.p[:, 0, i], res.v[:, 0, i], res.a[:, 0, i]
+        _write(
+            f, SCENARIO, vs.whoami, res.t, p, v, a, ranks[vs.whoami], shift=(shifts or {}).get(vs.whoami, 0.0)
+        )
+        tracks.append(
+            load_track(
+                f,
+                vs.whoami,
+                lambda la, lo, pn=vs.path: SCENARIO.intersection.path_position(pn, la, lo),
+                controller_id=3,
+            )  # fmt: skip
+        )
+    return tracks, want
+
+
+def test_recordings_of_a_simulated_run_give_its_metrics(tmp_path: Path) -> None:
+    tracks, want = _tracks(tmp_path)
+    got = crossing_metrics(SCENARIO, tracks, t_start=T0).metrics
+    assert set(want) <= set(got)
+    assert got["crossing_order"] == want["crossing_order"] == ["FH16", "XC90", "S90"]
+    assert got["ca_conflicts"] == want["ca_conflicts"] == 0
+    assert got["virtual_platoon_order"] == want["virtual_platoon_order"]
+    assert got["first_ca_entry_s"] == pytest.approx(want["first_ca_entry_s"], abs=0.11)
+    for g, w in zip(got["ca_occupancy"], want["ca_occupancy"], strict=True):
+        assert g["vehicle"] == w["vehicle"]
+        assert g["enter_s"] == pytest.approx(w["enter_s"], abs=0.11)
+        assert g["exit_s"] == pytest.approx(w["exit_s"], abs=0.11)
+    assert got["min_gap_m"] == pytest.approx(want["min_gap_m"], abs=0.3)
+    assert tracks[0].by_type["opendlv.proxy.GeodeticWgs84Reading"] == 2 * len(tracks[0].pos_t)
+
+
+def test_an_overlap_in_the_recordings_is_a_conflict(tmp_path: Path) -> None:
+    """S90's recording 2.5 s early: it enters the conflict area while XC90 is still inside."""
+    tracks, _ = _tracks(tmp_path, shifts={"S90": -2.5})
+    got = crossing_metrics(SCENARIO, tracks, t_start=T0).metrics
+    assert got["ca_conflicts"] >= 1
+    occ = {o["vehicle"]: o for o in got["ca_occupancy"]}
+    assert occ["S90"]["enter_s"] < occ["XC90"]["exit_s"]
+
+
+def test_a_cut_off_recording_still_reads_and_a_missing_vehicle_is_an_error(tmp_path: Path) -> None:
+    tracks, _ = _tracks(tmp_path)
+    f = tmp_path / "XC90.rec"
+    data = f.read_bytes()
+    f.write_bytes(data[: len(data) - 7])  # the last write was interrupted
+    xc90 = load_track(f, "XC90", lambda la, lo: SCENARIO.intersection.path_position("west_east", la, lo))
+    assert 0 < len(xc90.pos_t) <= len(tracks[1].pos_t)
+    with pytest.raises(ValueError, match="S90"):
+        crossing_metrics(SCENARIO, [tracks[0], tracks[1]])
+
+
+def test_the_demo_verdict_needs_every_vehicle_across_in_order_alone() -> None:
+    from tools.demo.main import verdict
+
+    occ = [
+        {"vehicle": w, "enter_s": t, "exit_s": t + 2.0}
+        for w, t in (("FH16", 20.0), ("XC90", 23.0), ("S90", 26.0))
+    ]
+    good = {"crossing_order": ["FH16", "XC90", "S90"], "expected_order": ["FH16", "XC90", "S90"],
+            "ca_conflicts": 0, "ca_occupancy": occ}  # fmt: skip
+    assert verdict(good)[0]
+    assert not verdict(good | {"ca_conflicts": 1})[0]
+    assert not verdict(good | {"crossing_order": ["FH16", "S90", "XC90"]})[0]
+    stuck = [dict(o) for o in occ]
+    stuck[2]["exit_s"] = None  # S90 entered and stopped inside
+    ok, why = verdict(good | {"ca_occupancy": stuck})
+    assert not ok and "S90" in why

@@ -1,0 +1,131 @@
+"""`cic demo` itself, as a user runs it: Hermes and three vehicles' services as local processes.
+
+Faster than real time (``--time-scale 2``: the whole fleet's clocks are warped together).  Checked the
+same way as the fleet in Docker: every vehicle subscribed at Hermes, the crossing order, no overlap in the
+conflict area -- from the demo's metrics and again, independently, from its recordings -- and no child
+process left behind, also after a Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+from services.common.scenario import Scenario
+from tools.analysis.metrics import compute_metrics
+from tools.analysis.recordings import crossing_metrics, load_track
+from tools.sim.ideal import simulate
+
+REPO = Path(__file__).resolve().parents[3]
+SCENARIO = Scenario.load(REPO / "scenarios" / "astazero.yaml")
+# the order the scenario expects: the vehicle closest to the centre first (FH16 -220 m, XC90 -235, S90 -250)
+EXPECTED = [v.whoami for v in sorted(SCENARIO.vehicles, key=lambda v: -v.p0)]
+
+
+def _processes_naming(text: str) -> list[str]:
+    """Command lines of live processes that mention ``text`` (every demo child names its output folder)."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (d / "stat").read_text().split(")")[-1].split()[0]
+        except OSError:
+            continue
+        if text in cmd and state != "Z":
+            found.append(f"{d.name}: {cmd[:160]}")
+    return found
+
+
+def _demo(out: Path, cid_base: int, *extra: str) -> subprocess.Popen[str]:
+    cmd = [sys.executable, "-m", "tools.cli", "demo", "--out", str(out), "--port", "0",
+           "--cid-base", str(cid_base), "--time-scale", "2", *extra]  # fmt: skip
+    return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=dict(os.environ, PYTHONPATH=str(REPO)))  # fmt: skip
+
+
+@pytest.mark.timeout(240)
+def test_the_demo_crosses_in_order_with_no_conflict(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    t0 = time.monotonic()
+    proc = _demo(out, 200, "--no-monitor")
+    stdout, stderr = proc.communicate(timeout=200)
+    wall = time.monotonic() - t0
+    print(f"cic demo --time-scale 2: {wall:.1f} s wall time")
+    assert proc.returncode == 0, f"exit {proc.returncode}\n{stdout[-3000:]}\n{stderr[-3000:]}"
+    assert f"output folder: {out}" in stdout and "PASS" in stdout
+
+    metrics = json.loads((out / "metrics.json").read_text())
+    sim_keys = set(compute_metrics(simulate(SCENARIO, duration_s=5.0))[0])
+    assert sim_keys <= set(metrics), f"missing {sim_keys - set(metrics)}"
+    assert metrics["crossing_order"] == EXPECTED == metrics["expected_order"]
+    assert metrics["ca_conflicts"] == 0
+    assert metrics["time_scale"] == 2.0
+    assert {p for p in metrics["plots"]} == {"timeseries.png", "phase_plane.png"}
+    for p in metrics["plots"]:
+        assert (out / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+    # Hermes' log: every vehicle subscribed
+    events = [json.loads(line) for line in (out / "hermes.log").read_text().splitlines() if line.strip()]
+    assert sorted(e["whoami"] for e in events if e.get("event") == "subscribe") == sorted(EXPECTED)
+
+    # the recordings, analysed here again: the same order, no overlap, positions all along
+    tracks = []
+    for v in SCENARIO.vehicles:
+        project = lambda la, lo, pn=v.path: SCENARIO.intersection.path_position(pn, la, lo)  # noqa: E731
+        tr = load_track(out / f"{v.whoami}.rec", v.whoami, project)
+        assert len(tr.pos_t) > 100 and tr.by_type.get("cic.NeighbourState", 0) > 100
+        tracks.append(tr)
+    again = crossing_metrics(SCENARIO, tracks).metrics
+    assert again["crossing_order"] == EXPECTED and again["ca_conflicts"] == 0
+    occ = sorted(again["ca_occupancy"], key=lambda o: o["enter_s"])
+    assert all(a["exit_s"] <= b["enter_s"] for a, b in zip(occ, occ[1:], strict=False))
+
+    assert not _processes_naming(str(out)), "children outlived the demo"
+
+
+@pytest.mark.timeout(120)
+def test_ctrl_c_stops_every_child(tmp_path: Path) -> None:
+    out = tmp_path / "demo"
+    proc = _demo(out, 204)
+    lines: list[str] = []
+    up = threading.Event()
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.append(line)
+            if "vehicles up" in line:
+                up.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    try:
+        assert up.wait(90), "the demo did not come up:\n" + "".join(lines[-20:])
+        # the monitor page it announced is served
+        url = next(line.split()[1] for line in lines if line.startswith("monitor: "))
+        assert url.startswith("http://127.0.0.1:")
+        with urllib.request.urlopen(url, timeout=10) as page:
+            assert page.status == 200 and b"<html" in page.read().lower()
+        time.sleep(1.0)
+        children = _processes_naming(str(out))
+        assert len(children) >= 22, children  # Hermes + 3 x 7
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert rc == 130
+    assert "every child process has exited" in (proc.stderr.read() if proc.stderr else "")
+    assert not _processes_naming(str(out)), "children outlived the demo"

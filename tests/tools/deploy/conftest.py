@@ -1,0 +1,88 @@
+"""Docker for the deploy tests: the engine (skip without one, fail under CI=true) and the image, built once.
+
+The image is built by ``scripts/build-image`` (wheelhouse, then ``docker build`` on the offline base when
+it is there) and tagged by a hash of everything that goes into it, so a second run with the same sources
+reuses it; it is also tagged ``cic:test``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[3]
+IMAGE_INPUTS = ("Dockerfile", ".dockerignore", "pyproject.toml", "odvd", "services", "scenarios")
+
+
+def docker_or_skip() -> object:
+    """A docker SDK client of a running engine; without one: skip, or fail when CI=true."""
+    from tools.deploy.engine import DeployError, connect
+
+    try:
+        return connect(timeout=30)
+    except DeployError as exc:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"CI=true and no Docker engine: {exc} (.ci/setup-system.sh starts one)")
+        pytest.skip(f"no Docker engine here: {exc}")
+
+
+def compose_or_skip() -> None:
+    r = subprocess.run(["docker", "compose", "version"], capture_output=True, text=True)
+    if r.returncode != 0:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"CI=true and no docker compose v2: {r.stderr.strip()}")
+        pytest.skip("docker compose v2 is not installed (.ci/setup-system.sh installs it)")
+
+
+@pytest.fixture(scope="session")
+def docker_client() -> object:
+    return docker_or_skip()
+
+
+def image_hash() -> str:
+    h = hashlib.sha256()
+    for name in IMAGE_INPUTS:
+        root = REPO / name
+        files = [root] if root.is_file() else sorted(p for p in root.rglob("*") if p.is_file())
+        for f in files:
+            if "__pycache__" in f.parts or f.suffix == ".pyc":
+                continue
+            h.update(str(f.relative_to(REPO)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+@pytest.fixture(scope="session")
+def cic_image(docker_client: object) -> str:
+    """The service image of this source tree (built once; reused while the sources stay the same)."""
+    compose_or_skip()
+    tag = f"cic:test-{image_hash()}"
+    try:
+        docker_client.images.get(tag)  # type: ignore[attr-defined]
+        print(f"reusing image {tag}")
+    except Exception:
+        t0 = time.monotonic()
+        r = subprocess.run([str(REPO / "scripts" / "build-image"), tag, "cic:test"], cwd=REPO,
+                           capture_output=True, text=True, timeout=1200)  # fmt: skip
+        if r.returncode != 0:
+            pytest.fail(f"scripts/build-image failed:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}")
+        print(f"built image {tag} in {time.monotonic() - t0:.0f} s: {r.stdout.strip().splitlines()[-1]}")
+    _prune_old_test_images(docker_client, tag.split(":")[1])
+    return tag
+
+
+def _prune_old_test_images(cl: object, keep: str) -> None:
+    """Images of earlier source trees (cic:test-<hash>, cic-alt:test-<hash>) that no container uses."""
+    for img in cl.images.list(name="cic*"):  # type: ignore[attr-defined]
+        for t in img.tags:
+            repo, _, ver = t.rpartition(":")
+            if repo in ("cic", "cic-alt") and ver.startswith("test-") and ver != keep:
+                try:
+                    cl.images.remove(t)  # type: ignore[attr-defined]
+                except Exception:  # in use by a container, or already gone: leave it
+                    pass
