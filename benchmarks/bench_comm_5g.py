@@ -1,6 +1,6 @@
 """Benchmark of the 5G link on loopback: LAN -> comm_5g -> Hermes -> comm_5g -> LAN.
 
-    .venv/bin/python benchmarks/bench_comm_5g.py [--vehicles 3,10,50] [--relay periodic,immediate]
+    .venv/bin/python -m benchmarks.bench_comm_5g [--vehicles 3,10,50] [--relay periodic,immediate]
                                                  [--duration 15] [--all-real] [--json out.json]
 
 Per configuration (Hermes relay mode x vehicles in one group) it starts ``cic hermes`` as its own process,
@@ -33,33 +33,18 @@ import json
 import math
 import os
 import random
-import socket
 import subprocess
 import sys
 import time
-import urllib.request
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from benchmarks.support import PY, REPO, free_port, hermes_metrics, pct, proc_cpu, wait_port
+from odvd import Envelope, default_message_set
+from odvd.session import OD4Session
 
-from odvd import Envelope, default_message_set  # noqa: E402
-from odvd.session import OD4Session  # noqa: E402
-from tools.net import free_port  # noqa: E402
-
-INTERSECTION_FILE = ROOT / "scenarios" / "astazero-intersection.yaml"
+INTERSECTION_FILE = REPO / "scenarios" / "astazero-intersection.yaml"
 MEASURED = [("FH16", "west_east", -220.0), ("XC90", "south_north", -235.0), ("S90", "north_south", -250.0)]
-PY = sys.executable
-
-
-def pct(values: list[float], q: float) -> float:
-    if not values:
-        return math.nan
-    v = sorted(values)
-    return v[min(len(v) - 1, max(0, math.ceil(q / 100 * len(v)) - 1))]
-
-
 
 
 # --- role: one measured vehicle -------------------------------------------------------------------
@@ -72,9 +57,18 @@ async def vehicle_main(a: argparse.Namespace) -> dict[str, Any]:
     inter = Intersection.load(INTERSECTION_FILE)
     t_start = a.t0 + a.warmup
     t_end = t_start + a.duration
-    cfg = Comm5GConfig(cid=a.cid, sender_stamp=9, hermes_urls=(a.url,), whoami=a.whoami, vehicle_type="car",
-                       automation="autonomous", length=4.6, intersection=inter, mcast_if="127.0.0.1",
-                       rtt_log_period_s=a.warmup + a.duration + 30)  # fmt: skip
+    cfg = Comm5GConfig(
+        cid=a.cid,
+        sender_stamp=9,
+        hermes_urls=(a.url,),
+        whoami=a.whoami,
+        vehicle_type="car",
+        automation="autonomous",
+        length=4.6,
+        intersection=inter,
+        mcast_if="127.0.0.1",
+        rtt_log_period_s=a.warmup + a.duration + 30,
+    )
     lan2lan: list[tuple[float, float, float]] = []  # (total from sample, from build, hermes tick wait) s
     seen: set[tuple[str, int]] = set()
     ns_id = ms.id_of("cic.NeighbourState")
@@ -143,9 +137,18 @@ async def vehicle_main(a: argparse.Namespace) -> dict[str, Any]:
         "tick_wait": [s.tick_wait for s in samples],
         "lan2lan": lan2lan,
         "handler_cpu": handler_cpu,
-        "counters": {k: counters[k] for k in ("updates_accepted", "dropped_out_of_sequence", "dropped_malformed",
-                                              "reconnects", "od4_trigger_overruns") if k in counters},
-    }  # fmt: skip
+        "counters": {
+            k: counters[k]
+            for k in (
+                "updates_accepted",
+                "dropped_out_of_sequence",
+                "dropped_malformed",
+                "reconnects",
+                "od4_trigger_overruns",
+            )
+            if k in counters
+        },
+    }
 
 
 # --- role: the rest of the group, as lightweight WebSocket clients -------------------------------------
@@ -178,8 +181,9 @@ async def load_main(a: argparse.Namespace) -> dict[str, Any]:
         def frame(msg: Any) -> bytes:
             return Frame(Opcode.BINARY, ms.frame(msg)).serialize(mask=True)
 
-        writer.write(frame(ms.new("cic.Subscribe", whoami=who, vehicleType=1, automation=1, length=4.6,
-                                  intersection=inter.name)))  # fmt: skip
+        writer.write(
+            frame(ms.new("cic.Subscribe", whoami=who, vehicleType=1, automation=1, length=4.6, intersection=inter.name))
+        )
 
         async def drain() -> None:
             nonlocal received
@@ -194,10 +198,26 @@ async def load_main(a: argparse.Namespace) -> dict[str, Any]:
         seq = 0
         while not rt.done():
             now_us = time.time_ns() // 1000
-            writer.write(frame(ms.new("cic.VehicleStatus", whoami=who, vehicleType=1, automation=1, latitude=lat,
-                                      longitude=lon, speedLongitudinal=10.0, proximity=-p0, pathPosition=p0,
-                                      length=4.6, connectionStatus=1, localTimestamp=now_us, localSequence=seq,
-                                      sampleTimestamp=now_us)))  # fmt: skip
+            writer.write(
+                frame(
+                    ms.new(
+                        "cic.VehicleStatus",
+                        whoami=who,
+                        vehicleType=1,
+                        automation=1,
+                        latitude=lat,
+                        longitude=lon,
+                        speedLongitudinal=10.0,
+                        proximity=-p0,
+                        pathPosition=p0,
+                        length=4.6,
+                        connectionStatus=1,
+                        localTimestamp=now_us,
+                        localSequence=seq,
+                        sampleTimestamp=now_us,
+                    )
+                )
+            )
             seq += 1
             await asyncio.sleep(0.05)
 
@@ -223,43 +243,19 @@ def probe_main(a: argparse.Namespace) -> dict[str, Any]:
 
 
 # --- the driver ------------------------------------------------------------------------------------
-def wait_port(port: int, timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        with socket.socket() as s:
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
-        time.sleep(0.05)
-    raise RuntimeError(f"Hermes did not listen on {port}")
-
-
-def proc_cpu_seconds(pid: int) -> float:
-    """utime + stime of a process (Linux /proc), in seconds."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return math.nan
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
-def hermes_metric(port: int, name: str) -> float | None:
-    try:
-        text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=3).read().decode()
-    except OSError:
-        return None
-    for line in text.splitlines():
-        if line.startswith(name + " "):
-            return float(line.split()[1])
-    return None
 
 
 def run_config(relay: str, n: int, args: argparse.Namespace) -> dict[str, Any]:
     port = free_port()
     url = f"ws://127.0.0.1:{port}/v1/vehicles"
     env = {k: v for k, v in os.environ.items() if not k.startswith("CIC_")}
-    hermes = subprocess.Popen([PY, "-m", "tools.cli", "hermes", "--host", "127.0.0.1", "--port", str(port),
-                               "--relay", relay], cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)  # fmt: skip
+    hermes = subprocess.Popen(
+        [PY, "-m", "tools.cli", "hermes", "--host", "127.0.0.1", "--port", str(port), "--relay", relay],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     procs: list[subprocess.Popen[str]] = []
     try:
         wait_port(port)
@@ -270,27 +266,70 @@ def run_config(relay: str, n: int, args: argparse.Namespace) -> dict[str, Any]:
         for i in range(n_real):
             who, path, p0 = measured[i] if i < len(measured) else (f"R{i:03d}", MEASURED[i % 3][1], -300.0 + 4 * i)
             cid = args.cid_base + i if i < len(measured) else args.cid_base + 3 + (i % 17)
-            procs.append(subprocess.Popen([PY, __file__, "--role", "vehicle", "--whoami", who, "--cid", str(cid),
-                                           "--path", path, "--p0", str(p0), *common], cwd=ROOT, env=env,
-                                          stdout=subprocess.PIPE, text=True))  # fmt: skip
-        probe = subprocess.Popen([PY, __file__, "--role", "probe", *common], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                                 text=True)  # fmt: skip
+            procs.append(
+                subprocess.Popen(
+                    [
+                        PY,
+                        "-m",
+                        "benchmarks.bench_comm_5g",
+                        "--role",
+                        "vehicle",
+                        "--whoami",
+                        who,
+                        "--cid",
+                        str(cid),
+                        "--path",
+                        path,
+                        "--p0",
+                        str(p0),
+                        *common,
+                    ],
+                    cwd=REPO,
+                    env=env,
+                    stdout=subprocess.PIPE,
+                    text=True,
+                )
+            )
+        probe = subprocess.Popen(
+            [PY, "-m", "benchmarks.bench_comm_5g", "--role", "probe", *common],
+            cwd=REPO,
+            env=env,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
         load_proc = None
         if n > n_real:
             load_proc = len(procs)
-            procs.append(subprocess.Popen([PY, __file__, "--role", "load", "--count", str(n - n_real), "--first",
-                                           str(n_real), *common], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                                          text=True))  # fmt: skip
+            procs.append(
+                subprocess.Popen(
+                    [
+                        PY,
+                        "-m",
+                        "benchmarks.bench_comm_5g",
+                        "--role",
+                        "load",
+                        "--count",
+                        str(n - n_real),
+                        "--first",
+                        str(n_real),
+                        *common,
+                    ],
+                    cwd=REPO,
+                    env=env,
+                    stdout=subprocess.PIPE,
+                    text=True,
+                )
+            )
         load0 = os.getloadavg()[0]
         time.sleep(max(0.0, t0 + args.warmup - time.monotonic()))
-        h_cpu0 = proc_cpu_seconds(hermes.pid)
-        l_cpu0 = proc_cpu_seconds(procs[load_proc].pid) if load_proc is not None else 0.0
+        h_cpu0 = proc_cpu(hermes.pid)
+        l_cpu0 = proc_cpu(procs[load_proc].pid) if load_proc is not None else 0.0
         time.sleep(args.duration)
-        hermes_cpu = (proc_cpu_seconds(hermes.pid) - h_cpu0) / args.duration
-        load_cpu = (proc_cpu_seconds(procs[load_proc].pid) - l_cpu0) / args.duration if load_proc is not None else 0.0
+        hermes_cpu = (proc_cpu(hermes.pid) - h_cpu0) / args.duration
+        load_cpu = (proc_cpu(procs[load_proc].pid) - l_cpu0) / args.duration if load_proc is not None else 0.0
         outs = [json.loads(p.communicate(timeout=args.warmup + args.duration + 60)[0]) for p in procs]
         late = json.loads(probe.communicate(timeout=30)[0])["late"]
-        tick_max = hermes_metric(port, "hermes_tick_seconds_max")
+        tick_max = hermes_metrics(port, timeout=3).get("hermes_tick_seconds_max")
     finally:
         for p in procs:
             if p.poll() is None:
@@ -311,20 +350,34 @@ def run_config(relay: str, n: int, args: argparse.Namespace) -> dict[str, Any]:
     cpu_upd = [c for o in vehicles for size, c in o["handler_cpu"] if size > big / 2]  # the TrafficUpdates
     ms_ = 1e3
     return {
-        "relay": relay, "vehicles": n, "all_real": args.all_real, "samples": len(rtt), "lan_samples": len(l2l),
-        "rtt_p50": pct(rtt, 50) * ms_, "rtt_p99": pct(rtt, 99) * ms_, "tick_wait_p50": pct(wait, 50) * ms_,
-        "soft_p50": pct(soft, 50) * ms_, "soft_p99": pct(soft, 99) * ms_, "soft_max": max(soft, default=math.nan) * ms_,
-        "lan_total_p50": pct([t for t, _, _ in l2l], 50) * ms_, "lan_total_p99": pct([t for t, _, _ in l2l], 99) * ms_,
-        "lan_soft_p50": pct(l2l_soft, 50) * ms_, "lan_soft_p99": pct(l2l_soft, 99) * ms_,
-        "hermes_tick_max_ms": None if tick_max is None else tick_max * ms_, "loadavg": round(load0, 2),
+        "relay": relay,
+        "vehicles": n,
+        "all_real": args.all_real,
+        "samples": len(rtt),
+        "lan_samples": len(l2l),
+        "rtt_p50": pct(rtt, 50) * ms_,
+        "rtt_p99": pct(rtt, 99) * ms_,
+        "tick_wait_p50": pct(wait, 50) * ms_,
+        "soft_p50": pct(soft, 50) * ms_,
+        "soft_p99": pct(soft, 99) * ms_,
+        "soft_max": max(soft, default=math.nan) * ms_,
+        "lan_total_p50": pct([t for t, _, _ in l2l], 50) * ms_,
+        "lan_total_p99": pct([t for t, _, _ in l2l], 99) * ms_,
+        "lan_soft_p50": pct(l2l_soft, 50) * ms_,
+        "lan_soft_p99": pct(l2l_soft, 99) * ms_,
+        "hermes_tick_max_ms": None if tick_max is None else tick_max * ms_,
+        "loadavg": round(load0, 2),
         "vehicle_cpu": max((o["cpu"] for o in vehicles), default=math.nan),
         "hermes_cpu": hermes_cpu,
         "load_cpu": load_cpu,
-        "wake_late_p50": pct(late, 50) * ms_, "wake_late_p99": pct(late, 99) * ms_,
-        "handler_cpu_p50": pct(cpu_all, 50) * ms_, "handler_cpu_p99": pct(cpu_all, 99) * ms_,
-        "update_cpu_p50": pct(cpu_upd, 50) * ms_, "update_cpu_p99": pct(cpu_upd, 99) * ms_,
+        "wake_late_p50": pct(late, 50) * ms_,
+        "wake_late_p99": pct(late, 99) * ms_,
+        "handler_cpu_p50": pct(cpu_all, 50) * ms_,
+        "handler_cpu_p99": pct(cpu_all, 99) * ms_,
+        "update_cpu_p50": pct(cpu_upd, 50) * ms_,
+        "update_cpu_p99": pct(cpu_upd, 99) * ms_,
         "counters": [o["counters"] for o in vehicles],
-    }  # fmt: skip
+    }
 
 
 def main() -> int:
@@ -357,32 +410,40 @@ def main() -> int:
 
     results = []
     print(f"comm_5g link benchmark on {os.cpu_count()} cores; {a.duration:.0f} s per configuration")
-    head = (f"{'relay':<10}{'N':>4}{'samples':>8}  {'RTT p50':>8}{'p99':>8}  {'wait p50':>8}  {'soft p50':>8}"
-            f"{'p99':>7}{'max':>7}  {'LAN sw p50':>10}{'p99':>7}  {'LAN tot p50':>11}{'p99':>7}"
-            f"  {'load':>5}  {'cpu':>5}  goal")  # fmt: skip
+    head = (
+        f"{'relay':<10}{'N':>4}{'samples':>8}  {'RTT p50':>8}{'p99':>8}  {'wait p50':>8}  {'soft p50':>8}"
+        f"{'p99':>7}{'max':>7}  {'LAN sw p50':>10}{'p99':>7}  {'LAN tot p50':>11}{'p99':>7}"
+        f"  {'load':>5}  {'cpu':>5}  goal"
+    )
     print(head)
     for relay in a.relay.split(","):
         for n in (int(x) for x in a.vehicles.split(",")):
             r = run_config(relay, n, a)
             results.append(r)
             goal = "ok" if r["soft_p99"] <= 2.0 else "MISSED"
-            print(f"{relay:<10}{n:>4}{r['samples']:>8}  {r['rtt_p50']:>8.2f}{r['rtt_p99']:>8.2f}  "
-                  f"{r['tick_wait_p50']:>8.2f}  {r['soft_p50']:>8.2f}{r['soft_p99']:>7.2f}{r['soft_max']:>7.2f}  "
-                  f"{r['lan_soft_p50']:>10.2f}{r['lan_soft_p99']:>7.2f}  {r['lan_total_p50']:>11.2f}"
-                  f"{r['lan_total_p99']:>7.2f}  {r['loadavg']:>5.1f}  {r['vehicle_cpu'] * 100:>4.0f}%  {goal}",
-                  flush=True)  # fmt: skip
+            print(
+                f"{relay:<10}{n:>4}{r['samples']:>8}  {r['rtt_p50']:>8.2f}{r['rtt_p99']:>8.2f}  "
+                f"{r['tick_wait_p50']:>8.2f}  {r['soft_p50']:>8.2f}{r['soft_p99']:>7.2f}{r['soft_max']:>7.2f}  "
+                f"{r['lan_soft_p50']:>10.2f}{r['lan_soft_p99']:>7.2f}  {r['lan_total_p50']:>11.2f}"
+                f"{r['lan_total_p99']:>7.2f}  {r['loadavg']:>5.1f}  {r['vehicle_cpu'] * 100:>4.0f}%  {goal}",
+                flush=True,
+            )
     print(
         "(ms; soft = state RTT - tick wait: p99 goal <= 2 ms; LAN sw = status built on A -> NeighbourState on B's "
         "LAN, minus Hermes' tick wait; LAN tot = GNSS sample on A -> B's LAN; load = 1-min load average)"
     )
     print("\ncomm_5g CPU per message from Hermes (thread time, ms; independent of the host's load):")
-    print(f"{'relay':<10}{'N':>4}  {'any p50':>8}{'p99':>7}  {'update p50':>10}{'p99':>7}    "
-          "host wake-up lateness p50 / p99 (ms)")  # fmt: skip
+    print(
+        f"{'relay':<10}{'N':>4}  {'any p50':>8}{'p99':>7}  {'update p50':>10}{'p99':>7}    "
+        "host wake-up lateness p50 / p99 (ms)"
+    )
     for r in results:
-        print(f"{r['relay']:<10}{r['vehicles']:>4}  {r['handler_cpu_p50']:>8.3f}{r['handler_cpu_p99']:>7.3f}  "
-              f"{r['update_cpu_p50']:>10.3f}{r['update_cpu_p99']:>7.3f}    {r['wake_late_p50']:.3f} / "
-              f"{r['wake_late_p99']:.3f}    Hermes CPU {r['hermes_cpu'] * 100:.0f}%, the other "
-              f"vehicles' process {r['load_cpu'] * 100:.0f}%")  # fmt: skip
+        print(
+            f"{r['relay']:<10}{r['vehicles']:>4}  {r['handler_cpu_p50']:>8.3f}{r['handler_cpu_p99']:>7.3f}  "
+            f"{r['update_cpu_p50']:>10.3f}{r['update_cpu_p99']:>7.3f}    {r['wake_late_p50']:.3f} / "
+            f"{r['wake_late_p99']:.3f}    Hermes CPU {r['hermes_cpu'] * 100:.0f}%, the other "
+            f"vehicles' process {r['load_cpu'] * 100:.0f}%"
+        )
     base = {(r["relay"], r["vehicles"]): r for r in results}
     for relay in a.relay.split(","):
         ref = base.get((relay, 3))
@@ -391,10 +452,12 @@ def main() -> int:
         for n in (int(x) for x in a.vehicles.split(",")):
             other = base.get((relay, n))
             if other is not None and n != 3:
-                print(f"{relay}: {n} vehicles vs 3: software p50 x{other['soft_p50'] / ref['soft_p50']:.2f}, "
-                      f"p99 x{other['soft_p99'] / ref['soft_p99']:.2f}; LAN software p99 x"
-                      f"{other['lan_soft_p99'] / ref['lan_soft_p99']:.2f}; comm_5g CPU per update x"
-                      f"{other['update_cpu_p50'] / ref['update_cpu_p50']:.2f}")  # fmt: skip
+                print(
+                    f"{relay}: {n} vehicles vs 3: software p50 x{other['soft_p50'] / ref['soft_p50']:.2f}, "
+                    f"p99 x{other['soft_p99'] / ref['soft_p99']:.2f}; LAN software p99 x"
+                    f"{other['lan_soft_p99'] / ref['lan_soft_p99']:.2f}; comm_5g CPU per update x"
+                    f"{other['update_cpu_p50'] / ref['update_cpu_p50']:.2f}"
+                )
     if a.json:
         Path(a.json).write_text(json.dumps(results, indent=1))
     return 0

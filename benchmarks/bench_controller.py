@@ -7,7 +7,7 @@
    and/or a boundary layer (goal: 0 conflicts at 200 ms + 5 %), with ratios against the exact law.
 5. ``--sweep-r``: what the exact law (no prediction) would need instead: a larger standstill distance r.
 
-Run: ``.venv/bin/python benchmarks/bench_controller.py [--runs N] [--rate-runs N] [--workers W] [--json F]``
+Run: ``.venv/bin/python -m benchmarks.bench_controller [--runs N] [--rate-runs N] [--workers W] [--json F]``
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -23,15 +22,13 @@ from typing import Any
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from services.common.scenario import Scenario  # noqa: E402
-from services.controller import law  # noqa: E402
-from services.controller.law import LawConfig  # noqa: E402
-from tools.analysis.metrics import compute_metrics, summarise_monte_carlo  # noqa: E402
-from tools.sim.ideal import simulate  # noqa: E402
-from tools.sim.montecarlo import monte_carlo  # noqa: E402
+from benchmarks.support import REPO, best_of
+from services.common.scenario import Scenario
+from services.controller import law
+from services.controller.law import LawConfig
+from tools.analysis.metrics import compute_metrics, summarise_monte_carlo
+from tools.sim.ideal import simulate
+from tools.sim.montecarlo import monte_carlo
 
 SCENARIO = REPO / "scenarios" / "astazero.yaml"
 EPS_P, EPS_V = 1.0, 0.5  # boundary layer widths used for the "BL" variants (m, m/s)
@@ -39,15 +36,6 @@ EPS_P, EPS_V = 1.0, 0.5  # boundary layer widths used for the "BL" variants (m, 
 
 def _fmt(x: float | None) -> str:
     return "-" if x is None else f"{x:.2f}"
-
-
-def best_of(fn: Any, n: int) -> tuple[float, Any]:
-    best, out = float("inf"), None
-    for _ in range(n):
-        t0 = time.perf_counter()
-        out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out
 
 
 def bench_paper(sc: Scenario) -> dict[str, Any]:
@@ -144,9 +132,7 @@ def bench_rates(sc: Scenario, runs: int, workers: int, jitter_ms: float, topolog
             for name, over in VARIANTS.items():
                 cfg = replace(LawConfig.from_mapping(sc.law), topology=topology, **over)  # type: ignore[arg-type]
                 t0 = time.perf_counter()
-                s = summarise_monte_carlo(
-                    monte_carlo(sc, runs, seed=11, law_cfg=cfg, comm=comm, workers=workers)
-                )
+                s = summarise_monte_carlo(monte_carlo(sc, runs, seed=11, law_cfg=cfg, comm=comm, workers=workers))
                 wall = time.perf_counter() - t0
                 row = {"delay_ms": delay, "loss": loss, "variant": name, "wall_s": wall, **s}
                 rows.append(row)

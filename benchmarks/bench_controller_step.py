@@ -4,7 +4,7 @@ Measures :meth:`ControllerCore.step` (platoon update, safety decision, the law w
 spacing error) for the paper's 3 vehicles and for larger platoons, plus the step with its publications
 on a real loopback OD4 session (:meth:`ControllerNode.tick`), and prints the cost against the 50 Hz budget.
 
-Run: ``.venv/bin/python benchmarks/bench_controller_step.py [--steps N] [--profile]``
+Run: ``.venv/bin/python -m benchmarks.bench_controller_step [--steps N] [--profile]``
 """
 
 from __future__ import annotations
@@ -15,18 +15,15 @@ import cProfile
 import pstats
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO))
-
-from odvd import default_message_set  # noqa: E402
-from services.common.geometry import Intersection  # noqa: E402
-from services.controller.core import ControllerConfig, ControllerCore  # noqa: E402
-from services.controller.node import ControllerNode  # noqa: E402
-from services.controller.safety import Mode  # noqa: E402
+from benchmarks.support import REPO
+from odvd import default_message_set
+from services.common.geometry import Intersection
+from services.controller.core import ControllerConfig, ControllerCore
+from services.controller.node import ControllerNode
+from services.controller.safety import Mode
 
 MS = default_message_set()
 INTER = Intersection.load(REPO / "scenarios" / "astazero-intersection.yaml")
@@ -44,9 +41,24 @@ def make_core(n: int) -> tuple[ControllerCore, list[str]]:
         path = paths[k % 2]
         p = -40.0 - 250.0 * (k + 1) / n  # all inside the cooperation zone
         lat, lon = INTER.wgs84_at(path, p)
-        msg = MS.new("cic.NeighbourState", status=dict(whoami=w, automation=1, latitude=lat, longitude=lon,
-                     speedLongitudinal=10.0, pathPosition=p, length=4.6, localSequence=1, sampleTimestamp=1),
-                     nodeId=k + 1, globalSequence=1, serverEpoch=1, active=True)  # fmt: skip
+        msg = MS.new(
+            "cic.NeighbourState",
+            status=dict(
+                whoami=w,
+                automation=1,
+                latitude=lat,
+                longitude=lon,
+                speedLongitudinal=10.0,
+                pathPosition=p,
+                length=4.6,
+                localSequence=1,
+                sampleTimestamp=1,
+            ),
+            nodeId=k + 1,
+            globalSequence=1,
+            serverEpoch=1,
+            active=True,
+        )
         core.on_neighbour(msg, k + 1, 0.0, 0.0)
     return core, names
 
@@ -79,8 +91,10 @@ def bench_core(n: int, steps: int) -> float:
         times.append(time.perf_counter() - t0)
     assert res.mode == Mode.COOPERATIVE and res.platoon_size == n
     med, p99, best = (float(np.percentile(times, q)) * 1e3 for q in (50, 99, 0))
-    print(f"core step, {n:3d} vehicles: median {med * 1e3:7.1f} us, p99 {p99 * 1e3:7.1f} us, "
-          f"best {best * 1e3:7.1f} us; median {med / BUDGET_MS * 100:5.2f} % of a 50 Hz period")  # fmt: skip
+    print(
+        f"core step, {n:3d} vehicles: median {med * 1e3:7.1f} us, p99 {p99 * 1e3:7.1f} us, "
+        f"best {best * 1e3:7.1f} us; median {med / BUDGET_MS * 100:5.2f} % of a 50 Hz period"
+    )
     return med
 
 
@@ -99,8 +113,10 @@ async def bench_tick(steps: int) -> float:
         times.append(time.perf_counter() - t0)
     await node.close()
     med, p99 = (float(np.percentile(times, q)) * 1e3 for q in (50, 99))
-    print(f"tick (step + request + ControllerState sent on OD4), 3 vehicles: median {med * 1e3:7.1f} us, "
-          f"p99 {p99 * 1e3:7.1f} us")  # fmt: skip
+    print(
+        f"tick (step + request + ControllerState sent on OD4), 3 vehicles: median {med * 1e3:7.1f} us, "
+        f"p99 {p99 * 1e3:7.1f} us"
+    )
     return med
 
 

@@ -1,6 +1,6 @@
 """Device-service benchmark: how much CPU the hardware paths cost, against the rates they must sustain.
 
-    .venv/bin/python benchmarks/bench_devices.py [--seconds 1.0] [--json out.json]
+    .venv/bin/python -m benchmarks.bench_devices [--seconds 1.0] [--json out.json]
 
 1. gnss_proxy: NMEA lines decoded per second (framer + pynmea2 + epoch rules), clean and with 30 % damage;
    a receiver sends 4 sentences x 20 Hz = 80 lines/s, so the ratio says how much headroom there is.
@@ -24,16 +24,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def rate(fn: Callable[[], int], seconds: float) -> float:
-    """Calls ``fn`` (which returns how many items it did) for about ``seconds``; items per second."""
-    n = 0
-    t0 = time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        n += fn()
-    return n / (time.perf_counter() - t0)
+from benchmarks.support import REPO, rate_for
 
 
 def bench_nmea(seconds: float) -> dict[str, float]:
@@ -57,15 +48,16 @@ def bench_nmea(seconds: float) -> dict[str, float]:
                     heading=1.0,
                 )
             )
-        )  # fmt: skip
+        )
         for i in range(200)
     ]
     corr = NmeaCorruptor(1)
     damaged = []
     for i, e in enumerate(epochs):
         lines = e.split(b"\r\n")[:-1]
-        damaged.append(b"".join((corr.damage(ln.decode()) if (i + j) % 3 == 0 else ln) + b"\r\n"
-                                for j, ln in enumerate(lines)))  # fmt: skip
+        damaged.append(
+            b"".join((corr.damage(ln.decode()) if (i + j) % 3 == 0 else ln) + b"\r\n" for j, ln in enumerate(lines))
+        )
 
     def run(data: list[bytes]) -> Callable[[], int]:
         def go() -> int:
@@ -79,8 +71,8 @@ def bench_nmea(seconds: float) -> dict[str, float]:
 
         return go
 
-    clean = rate(run(epochs), seconds)
-    dirty = rate(run(damaged), seconds)
+    clean = rate_for(run(epochs), seconds)
+    dirty = rate_for(run(damaged), seconds)
     return {"nmea_lines_per_s": clean, "nmea_damaged_lines_per_s": dirty, "nmea_ratio_vs_80_per_s": clean / 80.0}
 
 
@@ -90,8 +82,16 @@ def bench_can(seconds: float) -> dict[str, float]:
     from services.common.canbus.mapping import CanMapping
 
     m = CanMapping.load()
-    frames = m.encode_readings({"ground_speed": 10.0, "acceleration": -1.0, "accelerator_pedal": 0.1,
-                                "brake_pedal": 0.0, "driver_override": 0.0, "automation_enable": 1.0})  # fmt: skip
+    frames = m.encode_readings(
+        {
+            "ground_speed": 10.0,
+            "acceleration": -1.0,
+            "accelerator_pedal": 0.1,
+            "brake_pedal": 0.0,
+            "driver_override": 0.0,
+            "automation_enable": 1.0,
+        }
+    )
     dec = CanDecoder(m)
 
     def decode() -> int:
@@ -110,10 +110,14 @@ def bench_can(seconds: float) -> dict[str, float]:
         state["k"] += 1
         return 1
 
-    d = rate(decode, seconds)
-    a = rate(actuate, seconds)
-    return {"can_frames_decoded_per_s": d, "can_ratio_vs_120_per_s": d / 120.0, "actuation_ticks_per_s": a,
-            "actuation_ratio_vs_50_per_s": a / 50.0}  # fmt: skip
+    d = rate_for(decode, seconds)
+    a = rate_for(actuate, seconds)
+    return {
+        "can_frames_decoded_per_s": d,
+        "can_ratio_vs_120_per_s": d / 120.0,
+        "actuation_ticks_per_s": a,
+        "actuation_ratio_vs_50_per_s": a / 50.0,
+    }
 
 
 def bench_sim(seconds: float) -> dict[str, float]:
@@ -133,7 +137,7 @@ def bench_sim(seconds: float) -> dict[str, float]:
         state["k"] += 1
         return 1
 
-    r = rate(tick, seconds)
+    r = rate_for(tick, seconds)
     return {"sim_ticks_per_s": r, "sim_ratio_vs_50_per_s": r / 50.0}
 
 

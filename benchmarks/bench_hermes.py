@@ -1,6 +1,6 @@
 """Hermes under load: N simulated vehicles at 20 Hz in groups, in several processes, against ``cic hermes``.
 
-Run: ``.venv/bin/python benchmarks/bench_hermes.py`` (defaults: N = 10 100 500 1000 2000, both relay modes,
+Run: ``.venv/bin/python -m benchmarks.bench_hermes`` (defaults: N = 10 100 500 1000 2000, both relay modes,
 groups of 10, 2 load processes, 8 s windows).  For each run it reports the update rate each client sees
 (min / p1 / median over clients), tick-to-receipt p50/p99, state RTT p50/p99, globalSequence gaps, and the
 CPU share and peak RSS of the Hermes process and of the load generator.  ``--group-sizes 5 10 20 50`` adds a
@@ -27,45 +27,32 @@ from array import array
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
-
-from hermes_load import worker_main  # noqa: E402
+from benchmarks.hermes_load import worker_main
+from benchmarks.support import REPO, calibrate, hermes_metrics, pct, proc_cpu, proc_rss_mb
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
-
-
-def proc_cpu(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / CLK_TCK  # utime + stime
-
-
-def proc_rss_mb(pid: int) -> tuple[float, float]:
-    rss = hwm = 0.0
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            rss = int(line.split()[1]) / 1024
-        elif line.startswith("VmHWM:"):
-            hwm = int(line.split()[1]) / 1024
-    return rss, hwm
-
-
-def pct(values: list[float] | array[float], q: float) -> float:
-    if not values:
-        return float("nan")
-    s = sorted(values)
-    i = min(len(s) - 1, max(0, int(round(q / 100.0 * (len(s) - 1)))))
-    return s[i]
 
 
 def start_hermes(relay: str, rate: float, profile: str | None) -> tuple[subprocess.Popen[str], int, list[str]]:
     cmd = [sys.executable]
     if profile:
         cmd += ["-m", "cProfile", "-o", profile]
-    cmd += ["-m", "tools.cli", "hermes", "--host", "127.0.0.1", "--port", "0", "--rate", str(rate),
-            "--relay", relay, "--max-clients", "20000"]  # fmt: skip
-    p = subprocess.Popen(cmd, cwd=ROOT, stderr=subprocess.PIPE, text=True)
+    cmd += [
+        "-m",
+        "tools.cli",
+        "hermes",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        "0",
+        "--rate",
+        str(rate),
+        "--relay",
+        relay,
+        "--max-clients",
+        "20000",
+    ]
+    p = subprocess.Popen(cmd, cwd=REPO, stderr=subprocess.PIPE, text=True)
     assert p.stderr is not None
     lines: list[str] = []
     deadline = time.monotonic() + 30
@@ -86,30 +73,16 @@ def start_hermes(relay: str, rate: float, profile: str | None) -> tuple[subproce
     return p, port, lines
 
 
-def hermes_counters(port: int) -> dict[str, float]:
-    """A few of Hermes' own numbers, from GET /metrics."""
-    import urllib.request
-
-    from prometheus_client.parser import text_string_to_metric_families
-
-    try:  # an overloaded Hermes answers late; a missing number is reported as such, not as a crash
-        text = urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=30).read().decode()
-    except OSError:
-        return {}
-    out: dict[str, float] = {}
-    for fam in text_string_to_metric_families(text):
-        for s in fam.samples:
-            if s.name.startswith("hermes_client_"):
-                continue
-            key = s.name + "".join(f"[{v}]" for v in s.labels.values())
-            out[key] = s.value
-    return out
-
-
 def tick_quantile(delta: dict[str, float], q: float) -> float:
     """Upper bound (ms) of the tick-duration bucket holding quantile q, from the histogram's window delta."""
-    buckets = sorted(((float(k.split("[", 1)[1].rstrip("]")), v) for k, v in delta.items()
-                      if k.startswith("hermes_tick_seconds_bucket[")), key=lambda kv: kv[0])  # fmt: skip
+    buckets = sorted(
+        (
+            (float(k.split("[", 1)[1].rstrip("]")), v)
+            for k, v in delta.items()
+            if k.startswith("hermes_tick_seconds_bucket[")
+        ),
+        key=lambda kv: kv[0],
+    )
     if not buckets or buckets[-1][1] <= 0:
         return float("nan")
     total = buckets[-1][1]
@@ -119,8 +92,17 @@ def tick_quantile(delta: dict[str, float], q: float) -> float:
     return float("inf")
 
 
-def run_one(n: int, relay: str, *, group_size: int, procs: int, rate: float, warmup: float, window: float,
-            profile: str | None = None) -> dict[str, Any]:  # fmt: skip
+def run_one(
+    n: int,
+    relay: str,
+    *,
+    group_size: int,
+    procs: int,
+    rate: float,
+    warmup: float,
+    window: float,
+    profile: str | None = None,
+) -> dict[str, Any]:
     hermes, port, log_lines = start_hermes(relay, rate, profile)
     ctx = mp.get_context("spawn")
     workers = []
@@ -128,8 +110,14 @@ def run_one(n: int, relay: str, *, group_size: int, procs: int, rate: float, war
         procs = max(1, min(procs, n))
         for k in range(procs):
             parent, child = ctx.Pipe()
-            cfg = {"host": "127.0.0.1", "port": port, "relay": relay, "rate": rate, "group_size": group_size,
-                   "ids": list(range(k, n, procs))}  # fmt: skip
+            cfg = {
+                "host": "127.0.0.1",
+                "port": port,
+                "relay": relay,
+                "rate": rate,
+                "group_size": group_size,
+                "ids": list(range(k, n, procs)),
+            }
             w = ctx.Process(target=worker_main, args=(cfg, child), daemon=True)
             w.start()
             workers.append((w, parent))
@@ -145,12 +133,12 @@ def run_one(n: int, relay: str, *, group_size: int, procs: int, rate: float, war
             conn.send((t_start, t_end))
         time.sleep(max(0.0, t_start - time.time()))
         cpu0, t_cpu0 = proc_cpu(hermes.pid), time.time()
-        c0 = hermes_counters(port)  # an overloaded Hermes answers late: CPU is read again after each answer
+        c0 = hermes_metrics(port)  # an overloaded Hermes answers late: CPU is read again after each answer
         cpu0c = proc_cpu(hermes.pid)
         time.sleep(max(0.0, t_end - time.time()))
         cpu1, t_cpu1 = proc_cpu(hermes.pid), time.time()
         rss, hwm = proc_rss_mb(hermes.pid)
-        counters = hermes_counters(port)
+        counters = hermes_metrics(port)
         cpu1c = proc_cpu(hermes.pid)
         delta = {k: v - c0.get(k, 0.0) for k, v in counters.items()}
         results = []
@@ -215,27 +203,22 @@ def run_one(n: int, relay: str, *, group_size: int, procs: int, rate: float, war
     }
 
 
-HEADER = (f"{'N':>5} {'relay':>9} {'grp':>4} | {'Hz min':>6} {'p1':>5} {'med':>5} {'<19.5':>5} | "
-          f"{'tick p50':>8} {'p99':>6} {'srv99':>5} | {'RTT p50':>7} {'p99':>6} | {'gaps':>5} | "
-          f"{'Hermes CPU':>10} {'us/st':>5} {'skip':>4} {'RSS MB':>6} | {'load CPU':>8}")  # fmt: skip
+HEADER = (
+    f"{'N':>5} {'relay':>9} {'grp':>4} | {'Hz min':>6} {'p1':>5} {'med':>5} {'<19.5':>5} | "
+    f"{'tick p50':>8} {'p99':>6} {'srv99':>5} | {'RTT p50':>7} {'p99':>6} | {'gaps':>5} | "
+    f"{'Hermes CPU':>10} {'us/st':>5} {'skip':>4} {'RSS MB':>6} | {'load CPU':>8}"
+)
 
 
 def row(r: dict[str, Any]) -> str:
-    return (f"{r['n']:>5} {r['relay']:>9} {r['group_size']:>4} | {r['rate_min']:>6.2f} {r['rate_p1']:>5.2f} "
-            f"{r['rate_median']:>5.2f} {r['clients_below_19_5']:>5} | {r['tick_p50_ms']:>8.2f} "
-            f"{r['tick_p99_ms']:>6.2f} {r['hermes_tick_p99_ms']:>5.1f} | {r['rtt_p50_ms']:>7.2f} "
-            f"{r['rtt_p99_ms']:>6.2f} | {r['gaps']:>5} | "
-            f"{r['hermes_cpu'] * 100:>9.0f}% {r['hermes_cpu_us_per_status']:>5.0f} {r['hermes_ticks_skipped']:>4.0f} "
-            f"{r['hermes_hwm_mb']:>6.0f} | {r['load_cpu'] * 100:>7.0f}%")  # fmt: skip
-
-
-def calibrate() -> float:
-    """ms for a fixed pure-Python loop: how much CPU this process gets right now (other load shows up here)."""
-    t = time.perf_counter()
-    x = 0
-    for i in range(300_000):
-        x += i % 7
-    return (time.perf_counter() - t) * 1000.0
+    return (
+        f"{r['n']:>5} {r['relay']:>9} {r['group_size']:>4} | {r['rate_min']:>6.2f} {r['rate_p1']:>5.2f} "
+        f"{r['rate_median']:>5.2f} {r['clients_below_19_5']:>5} | {r['tick_p50_ms']:>8.2f} "
+        f"{r['tick_p99_ms']:>6.2f} {r['hermes_tick_p99_ms']:>5.1f} | {r['rtt_p50_ms']:>7.2f} "
+        f"{r['rtt_p99_ms']:>6.2f} | {r['gaps']:>5} | "
+        f"{r['hermes_cpu'] * 100:>9.0f}% {r['hermes_cpu_us_per_status']:>5.0f} {r['hermes_ticks_skipped']:>4.0f} "
+        f"{r['hermes_hwm_mb']:>6.0f} | {r['load_cpu'] * 100:>7.0f}%"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -251,12 +234,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--window", type=float, default=8.0)
     p.add_argument("--profile", type=int, default=0, metavar="N", help="profile Hermes (cProfile) at N vehicles")
     p.add_argument("--costs", action="store_true", help="also measure Hermes' unit costs and print a cost model")
-    p.add_argument("--json", default=str(ROOT / "artifacts" / "bench-hermes.json"))
+    p.add_argument("--json", default=str(REPO / "artifacts" / "bench-hermes.json"))
     args = p.parse_args(argv)
 
     out: list[dict[str, Any]] = []
-    print(f"Hermes load benchmark: {os.cpu_count()} CPUs, {args.procs} load processes, rate {args.rate} Hz, "
-          f"window {args.window} s after {args.warmup} s warm-up")  # fmt: skip
+    print(
+        f"Hermes load benchmark: {os.cpu_count()} CPUs, {args.procs} load processes, rate {args.rate} Hz, "
+        f"window {args.window} s after {args.warmup} s warm-up"
+    )
     print(
         f"machine load average {os.getloadavg()[0]:.1f}, calibration loop {calibrate():.1f} ms "
         "(higher when other processes share the CPUs)"
@@ -265,8 +250,7 @@ def main(argv: list[str] | None = None) -> int:
     runs = [(n, relay, args.group_size) for relay in args.relay for n in args.n]
     runs += [(args.sweep_n, "periodic", g) for g in args.group_sizes]
     for n, relay, g in runs:
-        r = run_one(n, relay, group_size=g, procs=args.procs, rate=args.rate, warmup=args.warmup,
-                    window=args.window)  # fmt: skip
+        r = run_one(n, relay, group_size=g, procs=args.procs, rate=args.rate, warmup=args.warmup, window=args.window)
         r["loadavg_1m"] = os.getloadavg()[0]
         out.append(r)
         print(row(r) + f"  (load {r['loadavg_1m']:.1f})", flush=True)
@@ -274,18 +258,30 @@ def main(argv: list[str] | None = None) -> int:
             print("      errors:", r["error_samples"], r["hermes_log_tail"])
     base = next((r for r in out if r["relay"] == "periodic" and r["group_size"] == args.group_size), None)
     if base:
-        print("\nHermes CPU per vehicle (periodic): " + ", ".join(
-            f"N={r['n']}: {r['hermes_cpu'] / r['n'] * 1e3:.2f} ms/s" for r in out
-            if r["relay"] == "periodic" and r["group_size"] == args.group_size))  # fmt: skip
+        print(
+            "\nHermes CPU per vehicle (periodic): "
+            + ", ".join(
+                f"N={r['n']}: {r['hermes_cpu'] / r['n'] * 1e3:.2f} ms/s"
+                for r in out
+                if r["relay"] == "periodic" and r["group_size"] == args.group_size
+            )
+        )
     if args.group_sizes:
-        print("Hermes CPU by group size at N=%d: " % args.sweep_n + ", ".join(
-            f"g={r['group_size']}: {r['hermes_cpu'] * 100:.0f}%" for r in out
-            if r["n"] == args.sweep_n and r["relay"] == "periodic"))  # fmt: skip
+        print(
+            "Hermes CPU by group size at N=%d: " % args.sweep_n
+            + ", ".join(
+                f"g={r['group_size']}: {r['hermes_cpu'] * 100:.0f}%"
+                for r in out
+                if r["n"] == args.sweep_n and r["relay"] == "periodic"
+            )
+        )
     goal = [r for r in out if r["n"] == 2000 and r["group_size"] == 10]
     for r in goal:
         ok = r["rate_min"] >= 19.5 and r["tick_p99_ms"] <= 10.0
-        print(f"goal at N=2000 ({r['relay']}): every client >= 19.5 Hz and tick p99 <= 10 ms: "
-              f"{'MET' if ok else 'NOT MET'} (min {r['rate_min']:.2f} Hz, p99 {r['tick_p99_ms']:.2f} ms)")  # fmt: skip
+        print(
+            f"goal at N=2000 ({r['relay']}): every client >= 19.5 Hz and tick p99 <= 10 ms: "
+            f"{'MET' if ok else 'NOT MET'} (min {r['rate_min']:.2f} Hz, p99 {r['tick_p99_ms']:.2f} ms)"
+        )
     if args.costs:
         from hermes_costs import all_costs
 
@@ -299,10 +295,18 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  N={n:>5}: periodic {periodic / 1e4:5.0f} %, immediate {relay / 1e4:5.0f} %")
         out.append({"unit_costs_us": c})
     if args.profile:
-        prof = str(ROOT / "artifacts" / "hermes.prof")
+        prof = str(REPO / "artifacts" / "hermes.prof")
         Path(prof).parent.mkdir(exist_ok=True)
-        r = run_one(args.profile, "periodic", group_size=args.group_size, procs=args.procs, rate=args.rate,
-                    warmup=args.warmup, window=args.window, profile=prof)  # fmt: skip
+        r = run_one(
+            args.profile,
+            "periodic",
+            group_size=args.group_size,
+            procs=args.procs,
+            rate=args.rate,
+            warmup=args.warmup,
+            window=args.window,
+            profile=prof,
+        )
         print("\nunder cProfile (slower):\n" + HEADER + "\n" + row(r))
         import pstats
 

@@ -8,7 +8,7 @@
    ours (OD4Session) and libcluon's (pycluon.OD4Session).  pycluon cannot pin an interface, so this part
    runs inside a private network namespace (unshare -n, root), where only loopback exists.
 
-Run: ``.venv/bin/python benchmarks/bench_wire.py [--seconds S] [--rate HZ]``
+Run: ``.venv/bin/python -m benchmarks.bench_wire [--seconds S] [--rate HZ]``
 """
 
 from __future__ import annotations
@@ -26,11 +26,9 @@ import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from odvd import TimeStamp, default_message_set, encode_frame  # noqa: E402
-from odvd.codec import Envelope  # noqa: E402
+from benchmarks.support import REPO, rate_of
+from odvd import TimeStamp, default_message_set, encode_frame
+from odvd.codec import Envelope
 
 NETNS = "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo"
 
@@ -42,24 +40,16 @@ def pycluon_classes() -> dict[str, type]:
     os.environ["PATH"] = f"{Path(sys.executable).parent}:{os.environ['PATH']}"
     tmp = Path(tempfile.mkdtemp())
     out: dict[str, type] = {}
-    sources = [Path(pycluon.__file__).parent / "resources" / "cluon_data_structures.odvd",
-               REPO / "odvd" / "opendlv-standard.odvd"]  # fmt: skip
+    sources = [
+        Path(pycluon.__file__).parent / "resources" / "cluon_data_structures.odvd",
+        REPO / "odvd" / "opendlv-standard.odvd",
+    ]
     for src in sources:
         dst = tmp / src.name.replace("-", "_")
         shutil.copy(src, dst)
         mod = import_odvd(dst)
         out.update({k: getattr(mod, k) for k in dir(mod) if not k.startswith("_")})
     return out
-
-
-def rate(fn, n: int) -> float:
-    fn(min(n, 2000))  # warm-up
-    best = 0.0
-    for _ in range(3):
-        t0 = time.perf_counter()
-        fn(n)
-        best = max(best, n / (time.perf_counter() - t0))
-    return best
 
 
 def codec_bench(n: int) -> dict[str, float]:
@@ -80,16 +70,34 @@ def codec_bench(n: int) -> dict[str, float]:
     def ref_encode(k: int) -> None:
         for i in range(k):
             payload = Geo(latitude=57.7 + i * 1e-9, longitude=11.9).SerializeToString()
-            Env(dataType=19, serializedData=payload, sent=TS(seconds=1704067200, microseconds=123456),
-                received=TS(seconds=0, microseconds=0), sampleTimeStamp=TS(seconds=1704067200, microseconds=100000),
-                senderStamp=3).SerializeToString()  # fmt: skip
+            Env(
+                dataType=19,
+                serializedData=payload,
+                sent=TS(seconds=1704067200, microseconds=123456),
+                received=TS(seconds=0, microseconds=0),
+                sampleTimeStamp=TS(seconds=1704067200, microseconds=100000),
+                senderStamp=3,
+            ).SerializeToString()
 
-    frame = encode_frame(Envelope(19, ms.encode(ms.new("opendlv.proxy.GeodeticWgs84Reading", latitude=57.7,
-                                                       longitude=11.9)), sent, TimeStamp(0, 0), sample, 3))
+    frame = encode_frame(
+        Envelope(
+            19,
+            ms.encode(ms.new("opendlv.proxy.GeodeticWgs84Reading", latitude=57.7, longitude=11.9)),
+            sent,
+            TimeStamp(0, 0),
+            sample,
+            3,
+        )
+    )
     body = frame[5:]
-    ref = Env(dataType=19, serializedData=Geo(latitude=57.7, longitude=11.9).SerializeToString(),
-              sent=TS(seconds=1704067200, microseconds=123456), received=TS(seconds=0, microseconds=0),
-              sampleTimeStamp=TS(seconds=1704067200, microseconds=100000), senderStamp=3).SerializeToString()
+    ref = Env(
+        dataType=19,
+        serializedData=Geo(latitude=57.7, longitude=11.9).SerializeToString(),
+        sent=TS(seconds=1704067200, microseconds=123456),
+        received=TS(seconds=0, microseconds=0),
+        sampleTimeStamp=TS(seconds=1704067200, microseconds=100000),
+        senderStamp=3,
+    ).SerializeToString()
     assert ref == body, "pycluon's classes and ours must produce the same bytes"
 
     def ours_decode(k: int) -> None:
@@ -102,11 +110,16 @@ def codec_bench(n: int) -> dict[str, float]:
             e = Env.FromString(body)
             Geo.FromString(e.serializedData).latitude  # noqa: B018
 
-    return {"encode_ours": rate(ours_encode, n), "encode_pycluon": rate(ref_encode, n),
-            "decode_ours": rate(ours_decode, n), "decode_pycluon": rate(ref_decode, n)}  # fmt: skip
+    return {
+        "encode_ours": rate_of(ours_encode, n),
+        "encode_pycluon": rate_of(ref_encode, n),
+        "decode_ours": rate_of(ours_decode, n),
+        "decode_pycluon": rate_of(ref_decode, n),
+    }
 
 
 # --- loopback latency, run inside the namespace -----------------------------------------------------
+
 
 def _pct(xs: list[float], q: float) -> float:
     xs = sorted(xs)
@@ -199,20 +212,25 @@ def sender_ref(cid: int, count: int, hz: float) -> None:
 
 def loopback_pair(kind: str, seconds: float, hz: float, cid: int) -> dict[str, float]:
     count = int(seconds * hz)
-    me = [sys.executable, __file__]
+    me = [sys.executable, "-m", "benchmarks.bench_wire"]
     env = dict(os.environ, TZ="UTC", PYTHONPATH=str(REPO))
-    rx = subprocess.Popen([*me, f"--role=rx-{kind}", f"--cid={cid}", f"--count={count}"], stdout=subprocess.PIPE,
-                          text=True, env=env)  # fmt: skip
+    rx = subprocess.Popen(
+        [*me, f"--role=rx-{kind}", f"--cid={cid}", f"--count={count}"], stdout=subprocess.PIPE, text=True, env=env
+    )
     assert rx.stdout is not None
     assert rx.stdout.readline().strip() == "ready"
     time.sleep(0.3)
-    subprocess.run([*me, f"--role=tx-{kind}", f"--cid={cid}", f"--count={count}", f"--rate={hz}"], check=True,
-                   env=env)  # fmt: skip
+    subprocess.run([*me, f"--role=tx-{kind}", f"--cid={cid}", f"--count={count}", f"--rate={hz}"], check=True, env=env)
     out, _ = rx.communicate(timeout=60)
     lat = [x * 1e3 for x in json.loads(out.strip().splitlines()[-1])]
-    warm = lat[int(len(lat) * 0.05):]  # drop the first 5 % (process start-up, first page faults)
-    return {"received": len(lat), "sent": count, "p50_ms": statistics.median(warm), "p99_ms": _pct(warm, 0.99),
-            "max_ms": max(warm)}  # fmt: skip
+    warm = lat[int(len(lat) * 0.05) :]  # drop the first 5 % (process start-up, first page faults)
+    return {
+        "received": len(lat),
+        "sent": count,
+        "p50_ms": statistics.median(warm),
+        "p99_ms": _pct(warm, 0.99),
+        "max_ms": max(warm),
+    }
 
 
 def in_netns() -> bool:
@@ -228,10 +246,12 @@ def main() -> int:
     p.add_argument("--seconds", type=float, default=5.0)
     p.add_argument("--codec-n", type=int, default=50000)
     args = p.parse_args()
-    roles = {"rx-ours": lambda: receiver_ours(args.cid, args.count),
-             "rx-ref": lambda: receiver_ref(args.cid, args.count),
-             "tx-ours": lambda: sender_ours(args.cid, args.count, args.rate),
-             "tx-ref": lambda: sender_ref(args.cid, args.count, args.rate)}  # fmt: skip
+    roles = {
+        "rx-ours": lambda: receiver_ours(args.cid, args.count),
+        "rx-ref": lambda: receiver_ref(args.cid, args.count),
+        "tx-ours": lambda: sender_ours(args.cid, args.count, args.rate),
+        "tx-ref": lambda: sender_ref(args.cid, args.count, args.rate),
+    }
     if args.role:
         roles[args.role]()
         return 0
@@ -242,9 +262,22 @@ def main() -> int:
             ours, ref = c[f"{op}_ours"], c[f"{op}_pycluon"]
             print(f"  {op}:  ours {ours:>10,.0f}   pycluon {ref:>10,.0f}   ratio {ours / ref:.2f}x")
         print("loopback send-to-receive (inside unshare -n) ...", flush=True)
-        r = subprocess.run(["unshare", "-n", "sh", "-c", NETNS + ' && exec "$@"', "sh", sys.executable, __file__,
-                            f"--seconds={args.seconds}", f"--rate={args.rate}"],
-                           env=dict(os.environ, CIC_BENCH_NETNS="1"))  # fmt: skip
+        r = subprocess.run(
+            [
+                "unshare",
+                "-n",
+                "sh",
+                "-c",
+                NETNS + ' && exec "$@"',
+                "sh",
+                sys.executable,
+                "-m",
+                "benchmarks.bench_wire",
+                f"--seconds={args.seconds}",
+                f"--rate={args.rate}",
+            ],
+            env=dict(os.environ, CIC_BENCH_NETNS="1"),
+        )
         return r.returncode
     print(f"loopback multicast, {args.rate:.0f} Hz for {args.seconds:.0f} s, separate sender/receiver processes:")
     res = {}
@@ -252,8 +285,10 @@ def main() -> int:
         res[kind] = loopback_pair(kind, args.seconds, args.rate, cid)
         r = res[kind]
         name = "ours   " if kind == "ours" else "pycluon"
-        print(f"  {name}: received {r['received']}/{r['sent']}  p50 {r['p50_ms']:.3f} ms  p99 {r['p99_ms']:.3f} ms"
-              f"  max {r['max_ms']:.3f} ms")  # fmt: skip
+        print(
+            f"  {name}: received {r['received']}/{r['sent']}  p50 {r['p50_ms']:.3f} ms  p99 {r['p99_ms']:.3f} ms"
+            f"  max {r['max_ms']:.3f} ms"
+        )
     print(f"  p99 ratio (pycluon / ours): {res['ref']['p99_ms'] / res['ours']['p99_ms']:.2f}x")
     return 0
 

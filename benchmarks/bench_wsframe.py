@@ -16,7 +16,7 @@ of ``--repeat`` runs; the ratio is ours over ``Frame.parse``.
 
 Run from the repository root: ``.venv/bin/python -m benchmarks.bench_wsframe [--frames N] [--repeat R]
 [--payload BYTES]``
-(or ``PYTHONPATH=. .venv/bin/python benchmarks/bench_wsframe.py``).
+(or ``PYTHONPATH=. .venv/bin/python -m benchmarks.bench_wsframe``).
 """
 
 from __future__ import annotations

@@ -13,17 +13,12 @@ from __future__ import annotations
 
 import asyncio
 import socket
-import sys
 import time
 from collections.abc import Callable
-from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from odvd import default_message_set  # noqa: E402
-from services.hermes.hub import Client, Hub, HubLimits  # noqa: E402
+from odvd import default_message_set
+from services.hermes.hub import Client, Hub, HubLimits
 
 MS = default_message_set()
 
@@ -37,8 +32,18 @@ class _NullTransport:
 
 
 def _status(whoami: str, seq: int) -> bytes:
-    return MS.frame(MS.new("cic.VehicleStatus", whoami=whoami, localSequence=seq, localTimestamp=time.time_ns() // 1000,
-                           latitude=57.783, longitude=12.78, speedLongitudinal=10.0, connectionStatus=1))  # fmt: skip
+    return MS.frame(
+        MS.new(
+            "cic.VehicleStatus",
+            whoami=whoami,
+            localSequence=seq,
+            localTimestamp=time.time_ns() // 1000,
+            latitude=57.783,
+            longitude=12.78,
+            speedLongitudinal=10.0,
+            connectionStatus=1,
+        )
+    )
 
 
 def _best(fn: Callable[[], None], n: int, repeats: int = 7) -> float:
@@ -88,8 +93,10 @@ def parse_costs() -> dict[str, float]:
     from services.common.wsframe import FrameParser
 
     p = ServerProtocol(max_size=65536)
-    p.receive_data(b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-                   b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n")  # fmt: skip
+    p.receive_data(
+        b"GET / HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+        b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n"
+    )
     p.send_response(p.accept(p.events_received()[0]))  # type: ignore[arg-type]
     frames = [Frame(Opcode.BINARY, _status("XC90", i)).serialize(mask=True) for i in range(5000)]
 

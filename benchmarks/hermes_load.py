@@ -75,8 +75,17 @@ class SimVehicle(asyncio.Protocol):
         self.closed = False
         self.seq = 0
         self.pending: deque[tuple[int, float, bytes]] = deque(maxlen=16)
-        self.msg = STATUS(whoami=whoami, vehicleType=1, automation=1, latitude=57.783, longitude=12.78,
-                          heading=0.5, speedLongitudinal=10.0, length=4.6, connectionStatus=1)  # fmt: skip
+        self.msg = STATUS(
+            whoami=whoami,
+            vehicleType=1,
+            automation=1,
+            latitude=57.783,
+            longitude=12.78,
+            heading=0.5,
+            speedLongitudinal=10.0,
+            length=4.6,
+            connectionStatus=1,
+        )
         self.updates = 0
         self.last_gseq = -1
         self.gaps = 0
@@ -85,8 +94,10 @@ class SimVehicle(asyncio.Protocol):
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         self.transport = transport  # type: ignore[assignment]
         key = base64.b64encode(os.urandom(16)).decode()
-        req = (f"GET /v1/vehicles HTTP/1.1\r\nHost: {self.host}:{self.port}\r\nUpgrade: websocket\r\n"
-               f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n")  # fmt: skip
+        req = (
+            f"GET /v1/vehicles HTTP/1.1\r\nHost: {self.host}:{self.port}\r\nUpgrade: websocket\r\n"
+            f"Connection: Upgrade\r\nSec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n\r\n"
+        )
         self.transport.write(req.encode())
 
     def connection_lost(self, exc: Exception | None) -> None:
@@ -106,8 +117,9 @@ class SimVehicle(asyncio.Protocol):
                 return
             del buf[: end + 4]
             self.state = "subscribing"
-            sub = MS.new("cic.Subscribe", whoami=self.whoami, vehicleType=1, automation=1, length=4.6,
-                         intersection=self.group)  # fmt: skip
+            sub = MS.new(
+                "cic.Subscribe", whoami=self.whoami, vehicleType=1, automation=1, length=4.6, intersection=self.group
+            )
             assert self.transport is not None
             self.transport.write(client_frame(MS.frame(sub)))
         try:

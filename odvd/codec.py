@@ -81,7 +81,7 @@ _new_tuple = tuple.__new__
 
 def _ts(seconds: int, microseconds: int) -> TimeStamp:
     """A TimeStamp without NamedTuple's Python-level __new__ (hot path of decoding)."""
-    return _new_tuple(TimeStamp, (seconds, microseconds))  # type: ignore[arg-type]
+    return _new_tuple(TimeStamp, (seconds, microseconds))
 
 
 class Envelope:
@@ -156,8 +156,10 @@ class Envelope:
     __hash__ = None  # type: ignore[assignment]  # mutable, like the dataclass it replaces
 
     def __repr__(self) -> str:
-        return (f"Envelope(data_type={self.data_type}, payload={self.payload!r}, sent={self.sent}, "
-                f"received={self.received}, sample={self.sample}, sender_stamp={self.sender_stamp})")  # fmt: skip
+        return (
+            f"Envelope(data_type={self.data_type}, payload={self.payload!r}, sent={self.sent}, "
+            f"received={self.received}, sample={self.sample}, sender_stamp={self.sender_stamp})"
+        )
 
 
 def _lazy_envelope(pb: Any, data_type: int, payload: bytes, sender_stamp: int) -> Envelope:
@@ -204,8 +206,21 @@ def _envelope_parts(
     if not 0 <= sender_stamp <= 0xFFFFFFFF:
         raise EncodeError(f"senderStamp {sender_stamp} does not fit uint32")
     tsb = _timestamp_bytes
-    return (b"\x08", uvarint((data_type << 1) ^ (data_type >> 63)), b"\x12", uvarint(len(payload)), payload,
-            b"\x1a", tsb(sent), b'"', tsb(received), b"*", tsb(sample), b"0", uvarint(sender_stamp))  # fmt: skip
+    return (
+        b"\x08",
+        uvarint((data_type << 1) ^ (data_type >> 63)),
+        b"\x12",
+        uvarint(len(payload)),
+        payload,
+        b"\x1a",
+        tsb(sent),
+        b'"',
+        tsb(received),
+        b"*",
+        tsb(sample),
+        b"0",
+        uvarint(sender_stamp),
+    )
 
 
 def encode_envelope(env: Envelope) -> bytes:
@@ -241,8 +256,14 @@ def frame_bytes(envelope_bytes: bytes) -> bytes:
 
 def encode_frame(env: Envelope) -> bytes:
     """One OD4 frame (header + Envelope), exactly as libcluon puts it in a datagram or a .rec file."""
-    return frame_payload(env.data_type, env.payload, sender_stamp=env.sender_stamp, sent=env.sent,
-                         received=env.received, sample=env.sample)  # fmt: skip
+    return frame_payload(
+        env.data_type,
+        env.payload,
+        sender_stamp=env.sender_stamp,
+        sent=env.sent,
+        received=env.received,
+        sample=env.sample,
+    )
 
 
 def _frame_length(data: bytes | memoryview, pos: int) -> int:

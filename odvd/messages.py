@@ -35,8 +35,17 @@ _HERE = Path(__file__).resolve().parent
 DEFAULT_ODVD_FILES: tuple[Path, ...] = (_HERE / "opendlv-standard.odvd", _HERE / "cic.odvd")
 
 #: Wire width in bits of each integer type; libcluon truncates a varint to this width before zigzag-decoding.
-_INT_BITS = {"int8": 8, "int16": 16, "int32": 32, "int64": 64, "char": 8,
-             "uint8": 8, "uint16": 16, "uint32": 32, "uint64": 64}  # fmt: skip
+_INT_BITS = {
+    "int8": 8,
+    "int16": 16,
+    "int32": 32,
+    "int64": 64,
+    "char": 8,
+    "uint8": 8,
+    "uint16": 16,
+    "uint32": 32,
+    "uint64": 64,
+}
 _SIGNED = {"int8", "int16", "int32", "int64"}
 _NARROW = {"int8": (-128, 127), "int16": (-32768, 32767), "uint8": (0, 255), "uint16": (0, 65535), "char": (0, 255)}
 _WIRE_TYPE = {"bool": 0, "float": 5, "double": 1, "bytes": 2, "string": 2}
@@ -100,8 +109,14 @@ def _enc_string(s: str) -> bytes:
 
 def _compile_encoder(codec: _Codec, codecs: Mapping[str, _Codec]) -> Any:
     """Build ``encode(msg) -> bytes`` for one message type as straight-line code."""
-    ns: dict[str, Any] = {"_uv": uvarint, "_zz": zigzag, "_s": _enc_string, "_lp": _len_prefixed,
-                          "_T": b"\x01", "_F": b"\x00"}  # fmt: skip
+    ns: dict[str, Any] = {
+        "_uv": uvarint,
+        "_zz": zigzag,
+        "_s": _enc_string,
+        "_lp": _len_prefixed,
+        "_T": b"\x01",
+        "_F": b"\x00",
+    }
     parts: list[str] = []
     fixed_fmt: list[str] = []
     fixed_args: list[str] = []

@@ -145,9 +145,13 @@ def _cells(ms: MessageSet, spec: MessageSpec, msg: Message) -> list[str]:
 
 
 _TS_COLUMNS = [
-    "sent.seconds", "sent.microseconds", "received.seconds", "received.microseconds",
-    "sampleTimeStamp.seconds", "sampleTimeStamp.microseconds",
-]  # fmt: skip
+    "sent.seconds",
+    "sent.microseconds",
+    "received.seconds",
+    "received.microseconds",
+    "sampleTimeStamp.seconds",
+    "sampleTimeStamp.microseconds",
+]
 
 
 def to_csv_tables(envelopes: Iterable[Envelope], ms: MessageSet) -> dict[str, str]:
@@ -173,7 +177,13 @@ def to_csv_tables(envelopes: Iterable[Envelope], ms: MessageSet) -> dict[str, st
         rows = tables.get(name)
         if rows is None:
             rows = tables[name] = [";".join(_TS_COLUMNS + _columns(ms, spec)) + ";\n"]
-        ts = [env.sent.seconds, env.sent.microseconds, env.received.seconds, env.received.microseconds,
-              env.sample.seconds, env.sample.microseconds]  # fmt: skip
+        ts = [
+            env.sent.seconds,
+            env.sent.microseconds,
+            env.received.seconds,
+            env.received.microseconds,
+            env.sample.seconds,
+            env.sample.microseconds,
+        ]
         rows.append(";".join([str(t) for t in ts] + _cells(ms, spec, msg)) + ";\n")
     return {name: "".join(rows) for name, rows in tables.items()}

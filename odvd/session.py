@@ -151,8 +151,14 @@ class OD4Session:
         self._local_addrs = local_ipv4_addresses()
         transport, _ = await loop.create_datagram_endpoint(lambda: _Receiver(self), sock=recv)
         self._transport = transport
-        log.info("OD4 session CID %d on %s:%d (interface %s, sender port %d)", self.cid, self.group, self.port,
-                 iface, self._sender_port)  # fmt: skip
+        log.info(
+            "OD4 session CID %d on %s:%d (interface %s, sender port %d)",
+            self.cid,
+            self.group,
+            self.port,
+            iface,
+            self._sender_port,
+        )
         return self
 
     async def close(self) -> None:
@@ -227,13 +233,19 @@ class OD4Session:
         except PayloadError as exc:  # a good Envelope whose payload is not what its dataType says
             env, msg = exc.envelope, None  # type: ignore[assignment]
             self.counters.dropped_malformed += 1
-            self._report(self.counters.dropped_malformed, "dropped a malformed payload of dataType %d: %s",
-                           env.data_type, exc)  # fmt: skip
+            self._report(
+                self.counters.dropped_malformed, "dropped a malformed payload of dataType %d: %s", env.data_type, exc
+            )
             bad_payload = True
         except FrameError as exc:
             self.counters.dropped_malformed += 1
-            self._report(self.counters.dropped_malformed, "dropped a malformed OD4 datagram from %s:%d: %s", addr[0],
-                         addr[1], exc)  # fmt: skip
+            self._report(
+                self.counters.dropped_malformed,
+                "dropped a malformed OD4 datagram from %s:%d: %s",
+                addr[0],
+                addr[1],
+                exc,
+            )
             return
         else:
             bad_payload = False

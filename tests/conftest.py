@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
 import os
 import sys
+from collections.abc import Callable, Coroutine, Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -73,3 +76,16 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
 def cic() -> list[str]:
     """The command line that runs the project's ``cic`` console script with this interpreter."""
     return [sys.executable, "-m", "tools.cli"]
+
+
+@pytest.fixture
+def run() -> Iterator[Callable[..., Any]]:
+    """``run(coro, timeout=30)``: run a coroutine on a fresh event loop, failing it after ``timeout`` s."""
+
+    def runner(coro: Coroutine[Any, Any, Any], timeout: float = 30.0) -> Any:
+        async def bounded() -> Any:
+            return await asyncio.wait_for(coro, timeout)
+
+        return asyncio.run(bounded())
+
+    yield runner

@@ -151,7 +151,6 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return out
 
 
-
 def test_every_import_keeps_the_layers() -> None:
     violations, _ = check(REPO)
     assert not violations, "imports that break the layer rule:\n" + "\n".join(violations)
@@ -173,13 +172,15 @@ def _write(root: Path, files: dict[str, str]) -> None:
     ("files", "expect"),
     [
         ({"services/a/x.py": "from services.b import y\n", "services/b/y.py": ""}, "services.a imports only"),
-        ({"services/common/c.py": "def f():\n    import services.a.x\n", "services/a/x.py": ""},
-         "services.common imports only"),
+        (
+            {"services/common/c.py": "def f():\n    import services.a.x\n", "services/a/x.py": ""},
+            "services.common imports only",
+        ),
         ({"odvd/w.py": "from services.common import z\n", "services/common/z.py": ""}, "odvd imports only odvd"),
         ({"services/a/x.py": "from tools import t\n", "tools/t.py": ""}, "services never import tools"),
         ({"tools/t.py": "import tests.helpers\n", "tests/helpers.py": ""}, "never imports tests"),
     ],
-)  # fmt: skip
+)
 def test_the_checker_finds_a_planted_violation(tmp_path: Path, files: dict[str, str], expect: str) -> None:
     _write(tmp_path, {**{f"{p}/__init__.py": "" for p in PRODUCT}, **files})
     violations, _ = check(tmp_path)

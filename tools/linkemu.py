@@ -163,8 +163,9 @@ class _Connection:
         self.server_writer = server_writer
         up = _Pipe(emu, "up", self.client_reader, server_writer)
         down = _Pipe(emu, "down", server_reader, self.client_writer)
-        self.tasks = [asyncio.create_task(t) for t in (up.read_loop(), up.write_loop(), down.read_loop(),
-                                                       down.write_loop())]  # fmt: skip
+        self.tasks = [
+            asyncio.create_task(t) for t in (up.read_loop(), up.write_loop(), down.read_loop(), down.write_loop())
+        ]
         # the connection ends when both directions have delivered their EOF, or when one side fails
         writers = {self.tasks[1], self.tasks[3]}
         try:
@@ -227,8 +228,9 @@ class LinkEmulator:
     async def start(self) -> LinkEmulator:
         self._server = await asyncio.start_server(self._accept, self.listen_host, self.listen_port)
         self.listen_port = self._server.sockets[0].getsockname()[1]
-        log.debug("link emulator %s:%d -> %s:%d", self.listen_host, self.listen_port, self.target_host,
-                  self.target_port)  # fmt: skip
+        log.debug(
+            "link emulator %s:%d -> %s:%d", self.listen_host, self.listen_port, self.target_host, self.target_port
+        )
         return self
 
     async def close(self) -> None:

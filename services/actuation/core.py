@@ -107,7 +107,6 @@ class CoreCounters(Counters):
     steps: int = 0
 
 
-
 @dataclass
 class ActuationCore:
     limits: ActuationLimits = field(default_factory=ActuationLimits)

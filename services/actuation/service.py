@@ -69,8 +69,9 @@ class Actuation(Component):
         self.sender_stamp = sender_stamp
         self.rate = rate
         self.request_sender = request_sender
-        self.core = ActuationCore(limits or ActuationLimits(), dry_run=dry_run, start_time=time.monotonic(),
-                                  start_armed=start_armed)  # fmt: skip
+        self.core = ActuationCore(
+            limits or ActuationLimits(), dry_run=dry_run, start_time=time.monotonic(), start_armed=start_armed
+        )
         self.port = CanPort(CanBusConfig.parse(can), on_frame=self._on_frame, name="actuation")
         self._od4 = od4
         self._own_od4 = od4 is None
@@ -131,8 +132,9 @@ class Actuation(Component):
     def tick(self) -> ActuationOutput:
         out = self.core.step(time.monotonic())
         self.last_output = out
-        frame_id, data = self.mapping.encode_command(out.commanded, enable=out.enable, mode=int(out.mode),
-                                                     counter=self._counter)  # fmt: skip
+        frame_id, data = self.mapping.encode_command(
+            out.commanded, enable=out.enable, mode=int(out.mode), counter=self._counter
+        )
         self._counter += 1
         if out.send:
             if self.port.send(frame_id, data):
@@ -140,18 +142,37 @@ class Actuation(Component):
             else:
                 self.frames_not_sent += 1
         else:
-            log.debug("dry run: would send 0x%X %s (a=%.3f, enable=%d, mode=%d)", frame_id, data.hex(),
-                      out.commanded, out.enable, out.mode)  # fmt: skip
+            log.debug(
+                "dry run: would send 0x%X %s (a=%.3f, enable=%d, mode=%d)",
+                frame_id,
+                data.hex(),
+                out.commanded,
+                out.enable,
+                out.mode,
+            )
             now = time.monotonic()
             if now - self._last_dry_log >= DRY_RUN_LOG_PERIOD_S:
                 self._last_dry_log = now
-                log.info("dry run: commanding %.3f m/s^2 (requested %.3f, enable %d, mode %d%s)", out.commanded,
-                         out.requested, out.enable, out.mode, f", fault: {out.fault}" if out.fault else "")  # fmt: skip
+                log.info(
+                    "dry run: commanding %.3f m/s^2 (requested %.3f, enable %d, mode %d%s)",
+                    out.commanded,
+                    out.requested,
+                    out.enable,
+                    out.mode,
+                    f", fault: {out.fault}" if out.fault else "",
+                )
         od4 = self._od4
         if od4 is not None and od4.running:
             ms = od4.messages
-            od4.send(ms.new("cic.ActuationStatus", state=int(out.state), commandedAcceleration=out.commanded,
-                            requestedAcceleration=out.requested, fault=out.fault))  # fmt: skip
+            od4.send(
+                ms.new(
+                    "cic.ActuationStatus",
+                    state=int(out.state),
+                    commandedAcceleration=out.commanded,
+                    requestedAcceleration=out.requested,
+                    fault=out.fault,
+                )
+            )
             for ev in out.events:
                 od4.send(ms.new("opendlv.system.LogMessage", level=ev.level, description=f"actuation: {ev.text}"))
         for ev in out.events:
@@ -168,8 +189,9 @@ class Actuation(Component):
     # -- lifecycle ----------------------------------------------------------------------------------------
     async def start(self) -> Actuation:
         if self._od4 is None:
-            self._od4 = await OD4Session(self.cid, mcast_if=self._mcast_if, ttl=self._ttl,
-                                         sender_stamp=self.sender_stamp).start()  # fmt: skip
+            self._od4 = await OD4Session(
+                self.cid, mcast_if=self._mcast_if, ttl=self._ttl, sender_stamp=self.sender_stamp
+            ).start()
         od4 = self._od4
         od4.on("opendlv.proxy.GroundAccelerationRequest", self._on_accel)
         od4.on("opendlv.proxy.GroundDecelerationRequest", self._on_decel)
@@ -181,9 +203,15 @@ class Actuation(Component):
             raise ConfigError(str(exc)) from exc
         self.core.reset(time.monotonic())  # the watchdog counts from now, not from construction
         self._task = asyncio.create_task(self._loop(), name="actuation loop")
-        log.info("actuation on CID %d, senderStamp %d, bus %s, %g Hz, watchdog %.0f ms%s", self.cid,
-                 self.sender_stamp, self.port.config.describe(), self.rate, self.core.limits.watchdog_s * 1e3,
-                 ", DRY RUN" if self.core.dry_run else "")  # fmt: skip
+        log.info(
+            "actuation on CID %d, senderStamp %d, bus %s, %g Hz, watchdog %.0f ms%s",
+            self.cid,
+            self.sender_stamp,
+            self.port.config.describe(),
+            self.rate,
+            self.core.limits.watchdog_s * 1e3,
+            ", DRY RUN" if self.core.dry_run else "",
+        )
         return self
 
     async def close(self) -> None:
@@ -204,8 +232,12 @@ class Actuation(Component):
     def counters(self) -> dict[str, Any]:
         d: dict[str, Any] = dict(self.core.counters.as_dict())
         d.update(self.port.counters.as_dict())
-        d.update(frames_sent=self.frames_sent, frames_not_sent=self.frames_not_sent,
-                 can_decode_errors=self.can_decode_errors, ignored_requests=self.ignored_requests)  # fmt: skip
+        d.update(
+            frames_sent=self.frames_sent,
+            frames_not_sent=self.frames_not_sent,
+            can_decode_errors=self.can_decode_errors,
+            ignored_requests=self.ignored_requests,
+        )
         if self._od4 is not None:
             d.update({f"od4_{k}": v for k, v in self._od4.counters.as_dict().items()})
         return d
@@ -225,8 +257,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(id=lan.ACTUATION)
     add_can_args(p)
     g = p.add_argument_group("limits and safety")
-    g.add_argument("--watchdog-ms", type=float, default=200.0,
-                   help="no request for this long: safe deceleration (default 200)")  # fmt: skip
+    g.add_argument(
+        "--watchdog-ms", type=float, default=200.0, help="no request for this long: safe deceleration (default 200)"
+    )
     g.add_argument("--safe-decel", type=float, default=3.0, help="watchdog deceleration, m/s^2 (default 3.0)")
     g.add_argument("--max-accel", type=float, default=2.0, help="acceleration limit, m/s^2 (default 2.0)")
     g.add_argument("--max-decel", type=float, default=6.0, help="deceleration limit, m/s^2 (default 6.0)")
@@ -234,26 +267,43 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument(
         "--latch-watchdog", action="store_true", help="after a watchdog trip, stay in safe stop until re-armed"
     )
-    g.add_argument("--start-disarmed", action="store_true",
-                   help="start disarmed: wait for a SwitchStateRequest (state 1, senderStamp --id) "
-                        "or an enable edge")  # fmt: skip
-    g.add_argument("--request-sender", type=int, default=None,
-                   help="accept requests only from this senderStamp (default: any)")  # fmt: skip
+    g.add_argument(
+        "--start-disarmed",
+        action="store_true",
+        help="start disarmed: wait for a SwitchStateRequest (state 1, senderStamp --id) or an enable edge",
+    )
+    g.add_argument(
+        "--request-sender", type=int, default=None, help="accept requests only from this senderStamp (default: any)"
+    )
     g.add_argument("--dry-run", action="store_true", help="log the commands instead of sending them")
     return p
 
 
 async def run(args: argparse.Namespace, stop: asyncio.Event, health: Health) -> int:
     try:
-        limits = ActuationLimits(max_accel=args.max_accel, max_decel=args.max_decel, max_jerk=args.max_jerk,
-                                 safe_decel=args.safe_decel, watchdog_s=args.watchdog_ms / 1e3,
-                                 latch_watchdog=args.latch_watchdog)  # fmt: skip
+        limits = ActuationLimits(
+            max_accel=args.max_accel,
+            max_decel=args.max_decel,
+            max_jerk=args.max_jerk,
+            safe_decel=args.safe_decel,
+            watchdog_s=args.watchdog_ms / 1e3,
+            latch_watchdog=args.latch_watchdog,
+        )
     except ValueError as exc:
         raise ConfigError(str(exc)) from exc
-    act = Actuation(cid=args.cid, can=can_config_from_args(args), mapping=mapping_from_args(args),
-                    sender_stamp=args.id, rate=args.freq, limits=limits, dry_run=args.dry_run,
-                    start_armed=not args.start_disarmed, request_sender=args.request_sender,
-                    mcast_if=args.mcast_if, ttl=args.ttl)  # fmt: skip
+    act = Actuation(
+        cid=args.cid,
+        can=can_config_from_args(args),
+        mapping=mapping_from_args(args),
+        sender_stamp=args.id,
+        rate=args.freq,
+        limits=limits,
+        dry_run=args.dry_run,
+        start_armed=not args.start_disarmed,
+        request_sender=args.request_sender,
+        mcast_if=args.mcast_if,
+        ttl=args.ttl,
+    )
     health.counter_sources.append(lambda: act.counters)
     health.status_source = act.health
     await act.run(stop)

@@ -52,7 +52,6 @@ class DecoderCounters(Counters):
     published: int = 0
 
 
-
 def publication_for(kind: str, value: float, sender_id: int, sample: float) -> Publication:
     """The OD4 message for one reading (see the module table)."""
     if kind == "ground_speed":

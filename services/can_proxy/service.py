@@ -91,23 +91,32 @@ class CanProxy(Component):
         if od4 is None or not od4.running:
             return
         try:
-            od4.send(od4.messages.new(p.message, **p.fields), sender_stamp=p.sender_stamp,
-                     sample=TimeStamp.from_float(p.sample))  # fmt: skip
+            od4.send(
+                od4.messages.new(p.message, **p.fields),
+                sender_stamp=p.sender_stamp,
+                sample=TimeStamp.from_float(p.sample),
+            )
         except (ValueError, OverflowError) as exc:
             self.publish_errors += 1
             log.debug("cannot publish %r: %s", p, exc)
 
     async def start(self) -> CanProxy:
         if self._od4 is None:
-            self._od4 = await OD4Session(self.cid, mcast_if=self._mcast_if, ttl=self._ttl,
-                                         sender_stamp=self.sender_stamp).start()  # fmt: skip
+            self._od4 = await OD4Session(
+                self.cid, mcast_if=self._mcast_if, ttl=self._ttl, sender_stamp=self.sender_stamp
+            ).start()
         try:
             await self.port.start()
         except CanConfigError as exc:
             await self.close()
             raise ConfigError(str(exc)) from exc
-        log.info("CAN proxy on CID %d, senderStamp %d, bus %s, DBC %s", self.cid, self.sender_stamp,
-                 self.port.config.describe(), self.mapping.dbc_path)  # fmt: skip
+        log.info(
+            "CAN proxy on CID %d, senderStamp %d, bus %s, DBC %s",
+            self.cid,
+            self.sender_stamp,
+            self.port.config.describe(),
+            self.mapping.dbc_path,
+        )
         return self
 
     async def close(self) -> None:
@@ -142,8 +151,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 async def run(args: argparse.Namespace, stop: asyncio.Event, health: Health) -> int:
-    proxy = CanProxy(cid=args.cid, can=can_config_from_args(args), mapping=mapping_from_args(args),
-                     sender_stamp=args.id, mcast_if=args.mcast_if, ttl=args.ttl)  # fmt: skip
+    proxy = CanProxy(
+        cid=args.cid,
+        can=can_config_from_args(args),
+        mapping=mapping_from_args(args),
+        sender_stamp=args.id,
+        mcast_if=args.mcast_if,
+        ttl=args.ttl,
+    )
     health.counter_sources.append(lambda: proxy.counters)
     health.status_source = proxy.health
     await proxy.run(stop)

@@ -68,8 +68,10 @@ class Comm5GConfig:
         if len(set(self.hermes_urls)) != len(self.hermes_urls):
             raise Comm5GError("the same Hermes URL is given twice")
         if normalise_name(self.whoami) != self.whoami:
-            raise Comm5GError(f"whoami must be 1..64 printable characters (NFC) without spaces, invisible characters "
-                              f"or commas, got {self.whoami!r}")  # fmt: skip
+            raise Comm5GError(
+                f"whoami must be 1..64 printable characters (NFC) without spaces, invisible characters "
+                f"or commas, got {self.whoami!r}"
+            )
         vehicle_type(self.vehicle_type)
         automation(self.automation)
         if not (math.isfinite(self.length) and 0 < self.length < 100):
@@ -78,9 +80,18 @@ class Comm5GConfig:
             raise Comm5GError(f"freq must be in (0, 1000] Hz, got {self.freq}")
         if not 0 <= self.sender_stamp <= 0xFFFFFFFF:
             raise Comm5GError(f"sender stamp must fit uint32, got {self.sender_stamp}")
-        for name in ("stale_input_ms", "link_timeout_ms", "connection_timeout_ms", "silence_timeout_s",
-                     "failover_after_s", "connect_timeout_s", "backoff_initial_s", "backoff_max_s",
-                     "inactive_period_s", "rtt_log_period_s"):  # fmt: skip
+        for name in (
+            "stale_input_ms",
+            "link_timeout_ms",
+            "connection_timeout_ms",
+            "silence_timeout_s",
+            "failover_after_s",
+            "connect_timeout_s",
+            "backoff_initial_s",
+            "backoff_max_s",
+            "inactive_period_s",
+            "rtt_log_period_s",
+        ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise Comm5GError(f"{name} must be positive, got {v}")

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import logging
 import math
+import random
 import secrets
 from dataclasses import dataclass, field
 from typing import Any
@@ -41,6 +42,7 @@ from typing import Any
 from odvd.codec import Envelope, TimeStamp
 from odvd.errors import EncodeError
 from odvd.messages import MessageSet
+from odvd.types.cic import SubscribeAck
 from services.comm_5g.config import Comm5GConfig, automation, vehicle_type
 from services.comm_5g.replay import Replayer
 from services.comm_5g.rtt import StateRttTracker
@@ -63,9 +65,21 @@ __all__ = ["COUNTERS", "LINK_COUNTERS", "Comm5GCore", "LinkInfo", "Output"]
 
 log = logging.getLogger(__name__)
 
-LINK_COUNTERS = ("connects", "connect_failures", "subscriptions", "rejected", "disconnects", "silence_aborts",
-                 "messages", "updates", "duplicates", "relays", "statuses_sent", "dropped_send_backlog",
-                 "send_errors")  # fmt: skip
+LINK_COUNTERS = (
+    "connects",
+    "connect_failures",
+    "subscriptions",
+    "rejected",
+    "disconnects",
+    "silence_aborts",
+    "messages",
+    "updates",
+    "duplicates",
+    "relays",
+    "statuses_sent",
+    "dropped_send_backlog",
+    "send_errors",
+)
 COUNTERS = (
     "statuses_built",
     "statuses_without_position",
@@ -148,17 +162,23 @@ class Comm5GCore:
         *,
         message_set: MessageSet,
         link_session: int | None = None,
-        rng_backoff: Any = None,
+        rng_backoff: random.Random | None = None,
     ) -> None:
         config.validate()
         self.config = config
         self.ms = message_set
         inter = config.intersection
         self.intersection = inter if isinstance(inter, Intersection) else Intersection.load(inter)
-        self.identity = VehicleIdentity(config.whoami, vehicle_type(config.vehicle_type),
-                                        automation(config.automation), float(config.length))  # fmt: skip
-        self.builder = StatusBuilder(self.ms, self.intersection, self.identity, path_name=config.path_name,
-                                     input_max_age=config.stale_input_ms / 1e3)  # fmt: skip
+        self.identity = VehicleIdentity(
+            config.whoami, vehicle_type(config.vehicle_type), automation(config.automation), float(config.length)
+        )
+        self.builder = StatusBuilder(
+            self.ms,
+            self.intersection,
+            self.identity,
+            path_name=config.path_name,
+            input_max_age=config.stale_input_ms / 1e3,
+        )
         self.filter = SequenceFilter(failover_after=config.failover_after_s)
         self.replayer = Replayer(self.ms, config.whoami, config.sender_stamp)
         self.rtt = StateRttTracker(window=config.rtt_log_period_s)
@@ -168,10 +188,16 @@ class Comm5GCore:
         #: sent in the Subscribe of every link: a Hermes takes the links of one linkSession as one subscription
         self.link_session = link_session if link_session is not None else secrets.randbits(63) | 1
         self.subscribe_frame = subscribe_frame(
-            self.ms, whoami=config.whoami, vehicle_type=self.identity.vehicle_type,
-            automation=self.identity.automation, length=self.identity.length, intersection=self.intersection.name,
-            token=config.token, link_session=self.link_session, sender_stamp=config.sender_stamp,
-        )  # fmt: skip
+            self.ms,
+            whoami=config.whoami,
+            vehicle_type=self.identity.vehicle_type,
+            automation=self.identity.automation,
+            length=self.identity.length,
+            intersection=self.intersection.name,
+            token=config.token,
+            link_session=self.link_session,
+            sender_stamp=config.sender_stamp,
+        )
         self._ls_cls = self.ms.cls("cic.LinkStatus")
         self.link_timeout = config.link_timeout_ms / 1e3
         self.connection_timeout = config.connection_timeout_ms / 1e3
@@ -191,8 +217,15 @@ class Comm5GCore:
         """Latest state RTT and p50/p99 over the window (ms), and the software share (RTT minus tick wait)."""
         n, p50, p99 = self.rtt.stats(now)
         _, s50, s99 = self.rtt.software_stats(now)
-        return {"samples": n, "latest_ms": self.rtt.latest_ms, "p50_ms": p50, "p99_ms": p99,
-                "software_p50_ms": s50, "software_p99_ms": s99, "total_samples": self.rtt.count}  # fmt: skip
+        return {
+            "samples": n,
+            "latest_ms": self.rtt.latest_ms,
+            "p50_ms": p50,
+            "p99_ms": p99,
+            "software_p50_ms": s50,
+            "software_p99_ms": s99,
+            "total_samples": self.rtt.count,
+        }
 
     def counters(self, now: float) -> dict[str, Any]:
         """Every counter (for the health record and the metrics)."""
@@ -299,8 +332,9 @@ class Comm5GCore:
         status.localSequence = self.next_sequence
         status.connectionStatus = max(self.links[i].connection_status(now, self.connection_timeout) for i in links)
         try:
-            frame = self.ms.frame(status, sender_stamp=self.config.sender_stamp, sent=TimeStamp.from_micros(now_us),
-                                  sample=sample)  # fmt: skip
+            frame = self.ms.frame(
+                status, sender_stamp=self.config.sender_stamp, sent=TimeStamp.from_micros(now_us), sample=sample
+            )
         except EncodeError as exc:
             self.counters_["dropped_unencodable_status"] += 1
             self._warn("encode", logging.WARNING, "cannot encode the status: %s", exc)
@@ -324,8 +358,9 @@ class Comm5GCore:
         info = self.links[i]
         info.counters["connect_failures"] += 1
         info.last_error = error
-        self._warn(f"connect:{i}", logging.WARNING, "link %s: cannot connect: %s (retrying with backoff)", info.url,
-                   error)  # fmt: skip
+        self._warn(
+            f"connect:{i}", logging.WARNING, "link %s: cannot connect: %s (retrying with backoff)", info.url, error
+        )
 
     def link_open(self, i: int, now: float) -> bytes:
         """The WebSocket is open: returns the Subscribe frame to send; the SubscribeAck is due in time."""
@@ -334,8 +369,9 @@ class Comm5GCore:
         info.ack_deadline = now + self.config.connect_timeout_s
         return self.subscribe_frame
 
-    def link_down(self, i: int, now: float, now_ts: TimeStamp, *, close_code: int | None = None,
-                  error: str | None = None) -> tuple[float, Output]:  # fmt: skip
+    def link_down(
+        self, i: int, now: float, now_ts: TimeStamp, *, close_code: int | None = None, error: str | None = None
+    ) -> tuple[float, Output]:
         """The link's connection ended (closed, failed or aborted): the delay before it tries again, and what
         goes on the LAN (an inactive LinkStatus when it was the last active link)."""
         info = self.links[i]
@@ -363,15 +399,21 @@ class Comm5GCore:
         info.last_error = f"rejected ({code}): {info.rejected}"
         self.counters_[f"rejected_{CLOSE_NAMES.get(code or 0, 'other')}"] += 1
         if code == CLOSE_DUPLICATE and any(o.state == "subscribed" for o in self.links if o is not info):
-            self._warn("standby", logging.WARNING, "link %s: Hermes refused a second link of %s (4409; a Hermes "
-                       "without linkSession?): the link stays a standby that takes over when the other one goes",
-                       info.url, self.config.whoami)  # fmt: skip
+            self._warn(
+                "standby",
+                logging.WARNING,
+                "link %s: Hermes refused a second link of %s (4409; a Hermes "
+                "without linkSession?): the link stays a standby that takes over when the other one goes",
+                info.url,
+                self.config.whoami,
+            )
             return
         level = logging.ERROR if code == CLOSE_AUTH else logging.WARNING
-        self._warn(f"reject:{code}", level, "link %s: Hermes refused the subscription (%s): %s", info.url, code,
-                   info.rejected)  # fmt: skip
+        self._warn(
+            f"reject:{code}", level, "link %s: Hermes refused the subscription (%s): %s", info.url, code, info.rejected
+        )
 
-    def _subscribed(self, info: LinkInfo, ack: Any, now: float, now_ts: TimeStamp) -> Output:
+    def _subscribed(self, info: LinkInfo, ack: SubscribeAck, now: float, now_ts: TimeStamp) -> Output:
         info.state = "subscribed"
         info.awaiting_ack = False
         info.node_id = ack.nodeId
@@ -383,15 +425,25 @@ class Comm5GCore:
         info.counters["subscriptions"] += 1
         self._backoff[info.index].reset()
         self._warn.forget(f"connect:{info.index}")
-        log.info("link %s subscribed as %s: nodeId %d, serverEpoch %d", info.url, self.config.whoami, ack.nodeId,
-                 ack.serverEpoch)  # fmt: skip
+        log.info(
+            "link %s subscribed as %s: nodeId %d, serverEpoch %d",
+            info.url,
+            self.config.whoami,
+            ack.nodeId,
+            ack.serverEpoch,
+        )
         return self._link_changed(now, now_ts)
 
     # --- what Hermes sends (event-triggered) ------------------------------------------------------
     def _malformed(self, info: LinkInfo, why: str, n: int = 1) -> None:
         self.counters_["dropped_malformed"] += n
-        self._warn(f"malformed:{info.index}", logging.WARNING, "link %s: dropped a malformed message from Hermes: %s",
-                   info.url, why)  # fmt: skip
+        self._warn(
+            f"malformed:{info.index}",
+            logging.WARNING,
+            "link %s: dropped a malformed message from Hermes: %s",
+            info.url,
+            why,
+        )
         log.debug("link %s: malformed: %s", info.url, why)
 
     def _count_parse(self, info: LinkInfo, parsed: ParsedMessage) -> None:
@@ -450,8 +502,11 @@ class Comm5GCore:
             if verdict in (Verdict.NEW_EPOCH, Verdict.FAILOVER):
                 log.info("following serverEpoch %d (%s, via %s)", tu.serverEpoch, verdict.value, info.url)
             elif verdict is Verdict.RESYNC:
-                log.warning("serverEpoch %d: globalSequence went back to %d and stayed there; following it again",
-                            tu.serverEpoch, tu.globalSequence)  # fmt: skip
+                log.warning(
+                    "serverEpoch %d: globalSequence went back to %d and stayed there; following it again",
+                    tu.serverEpoch,
+                    tu.globalSequence,
+                )
             if not su.complete:
                 self.counters_["incomplete_updates"] += 1
             try:
@@ -532,8 +587,13 @@ class Comm5GCore:
             elif info.awaiting_ack and now > info.ack_deadline:
                 info.awaiting_ack = False
                 info.last_error = "no SubscribeAck in time"
-                self._warn(f"ack-timeout:{info.index}", logging.WARNING, "link %s: no SubscribeAck within %.1f s",
-                           info.url, cfg.connect_timeout_s)  # fmt: skip
+                self._warn(
+                    f"ack-timeout:{info.index}",
+                    logging.WARNING,
+                    "link %s: no SubscribeAck within %.1f s",
+                    info.url,
+                    cfg.connect_timeout_s,
+                )
                 out.abort.append(info.index)
         if now - self._last_rtt_log >= cfg.rtt_log_period_s:
             self._last_rtt_log = now
@@ -544,7 +604,14 @@ class Comm5GCore:
         n, p50, p99 = self.rtt.stats(now)
         if n:
             _, s50, s99 = self.rtt.software_stats(now)
-            log.info("state RTT over %.0f s: p50 %.1f ms, p99 %.1f ms (%d samples; software share p50 %.1f, "
-                     "p99 %.1f ms)", self.config.rtt_log_period_s, p50, p99, n, s50, s99)  # fmt: skip
+            log.info(
+                "state RTT over %.0f s: p50 %.1f ms, p99 %.1f ms (%d samples; software share p50 %.1f, p99 %.1f ms)",
+                self.config.rtt_log_period_s,
+                p50,
+                p99,
+                n,
+                s50,
+                s99,
+            )
         else:
             log.info("state RTT: no samples in the last %.0f s", self.config.rtt_log_period_s)

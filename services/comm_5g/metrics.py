@@ -37,8 +37,9 @@ class Comm5GCollector(Collector):
             c = CounterMetricFamily(f"comm5g_{name}", f"comm_5g counter {name}", labels=["whoami"])
             c.add_metric([whoami], float(value))
             yield c
-        g = GaugeMetricFamily("comm5g_state_rtt_ms", "state RTT (ms): latest, and p50/p99 over the log window",
-                              labels=["whoami", "stat"])  # fmt: skip
+        g = GaugeMetricFamily(
+            "comm5g_state_rtt_ms", "state RTT (ms): latest, and p50/p99 over the log window", labels=["whoami", "stat"]
+        )
         for stat in ("latest_ms", "p50_ms", "p99_ms", "software_p50_ms", "software_p99_ms"):
             v = rtt[stat]
             if isinstance(v, float) and math.isfinite(v):

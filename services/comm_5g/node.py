@@ -49,13 +49,16 @@ class Comm5G:
         self.ms = message_set or default_message_set()
         self.core = Comm5GCore(config, message_set=self.ms)
         self.config = config
-        self.od4 = OD4Session(config.cid, message_set=self.ms, mcast_if=config.mcast_if, ttl=config.ttl,
-                              sender_stamp=config.sender_stamp)  # fmt: skip
+        self.od4 = OD4Session(
+            config.cid, message_set=self.ms, mcast_if=config.mcast_if, ttl=config.ttl, sender_stamp=config.sender_stamp
+        )
         self.ssl_context: ssl.SSLContext | None = None
         if any(u.startswith("wss://") for u in config.hermes_urls):
             self.ssl_context = ssl.create_default_context(cafile=config.tls_ca)
-        self._links = [HermesLink(self.core, i, self._carry_out, ssl_context=self.ssl_context)
-                       for i in range(len(config.hermes_urls))]  # fmt: skip
+        self._links = [
+            HermesLink(self.core, i, self._carry_out, ssl_context=self.ssl_context)
+            for i in range(len(config.hermes_urls))
+        ]
         self._tasks: list[asyncio.Task[Any]] = []
         #: (counters, state RTT) as of the last monitor pass, for readers in other threads (metrics)
         self.metrics_snapshot: tuple[dict[str, Any], dict[str, float]] = ({}, {})
@@ -66,22 +69,37 @@ class Comm5G:
         await self.od4.start()
         od4, cfg, core = self.od4, self.config, self.core
         od4.on("opendlv.proxy.GeodeticWgs84Reading", self._on_position)
-        od4.on("opendlv.proxy.GeodeticHeadingReading",
-               lambda m, e: core.on_heading(e.sender_stamp, m.northHeading, time.monotonic()))  # fmt: skip
-        od4.on("opendlv.proxy.GroundSpeedReading",
-               lambda m, e: core.on_speed(e.sender_stamp, m.groundSpeed, time.monotonic()))  # fmt: skip
-        od4.on("opendlv.proxy.AccelerationReading",
-               lambda m, e: core.on_acceleration(e.sender_stamp, m.accelerationX, time.monotonic()))  # fmt: skip
-        od4.on("cic.ControllerState",
-               lambda m, e: core.on_controller(e.sender_stamp, m.pathPosition, m.mode, time.monotonic()))  # fmt: skip
+        od4.on(
+            "opendlv.proxy.GeodeticHeadingReading",
+            lambda m, e: core.on_heading(e.sender_stamp, m.northHeading, time.monotonic()),
+        )
+        od4.on(
+            "opendlv.proxy.GroundSpeedReading",
+            lambda m, e: core.on_speed(e.sender_stamp, m.groundSpeed, time.monotonic()),
+        )
+        od4.on(
+            "opendlv.proxy.AccelerationReading",
+            lambda m, e: core.on_acceleration(e.sender_stamp, m.accelerationX, time.monotonic()),
+        )
+        od4.on(
+            "cic.ControllerState",
+            lambda m, e: core.on_controller(e.sender_stamp, m.pathPosition, m.mode, time.monotonic()),
+        )
         for link in self._links:
             link.task = asyncio.create_task(link.run(), name=f"comm5g-link-{link.index}")
             self._tasks.append(link.task)
         self._tasks.append(asyncio.create_task(od4.time_trigger(cfg.freq, self._tick), name="comm5g-sender"))
         self._tasks.append(asyncio.create_task(self._monitor(), name="comm5g-monitor"))
         self._carry_out(core.start(time.monotonic(), TimeStamp.now()))
-        log.info("comm_5g %s (%s) on CID %d: %d Hermes link(s), %.1f Hz, intersection %s", cfg.whoami,
-                 core.identity, cfg.cid, len(self._links), cfg.freq, core.intersection.name)  # fmt: skip
+        log.info(
+            "comm_5g %s (%s) on CID %d: %d Hermes link(s), %.1f Hz, intersection %s",
+            cfg.whoami,
+            core.identity,
+            cfg.cid,
+            len(self._links),
+            cfg.freq,
+            core.intersection.name,
+        )
         return self
 
     async def close(self) -> None:

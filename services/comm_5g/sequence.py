@@ -10,7 +10,8 @@ import enum
 import math
 from collections import OrderedDict
 from collections.abc import Iterable
-from typing import Any
+
+from odvd.types.cic import VehicleStatus
 
 __all__ = ["NeighbourFilter", "SequenceFilter", "Verdict", "compare_status"]
 
@@ -159,7 +160,7 @@ class NeighbourFilter:
 
     ADMITTED, REPEATED, OLDER = 0, 1, 2
 
-    def check(self, node_id: int, status: Any, *, relay: bool) -> int:
+    def check(self, node_id: int, status: VehicleStatus, *, relay: bool) -> int:
         """ADMITTED (and remembered), REPEATED (already replayed) or OLDER (than already replayed)."""
         seq, ts = status.localSequence, status.localTimestamp
         active = status.connectionStatus == 1
@@ -173,7 +174,7 @@ class NeighbourFilter:
         self._last[node_id] = (seq, ts, active, relay)
         return self.ADMITTED
 
-    def admit(self, node_id: int, status: Any, *, relay: bool) -> bool:
+    def admit(self, node_id: int, status: VehicleStatus, *, relay: bool) -> bool:
         return self.check(node_id, status, relay=relay) == self.ADMITTED
 
     def retain(self, node_ids: Iterable[int]) -> None:

@@ -40,8 +40,13 @@ def _stamp(text: str) -> int | None:
 def build_parser() -> argparse.ArgumentParser:
     p = service_parser("cic comm-5g", "the vehicle's 5G link: its OD4 LAN <-> Hermes")
     add_od4_args(p, freq=20.0)
-    p.add_argument("--hermes", action="append", default=[], metavar="URL",
-                   help="Hermes endpoint ws[s]://HOST:PORT/v1/vehicles; give two for redundant links")  # fmt: skip
+    p.add_argument(
+        "--hermes",
+        action="append",
+        default=[],
+        metavar="URL",
+        help="Hermes endpoint ws[s]://HOST:PORT/v1/vehicles; give two for redundant links",
+    )
     p.add_argument("--whoami", required=True, help="the vehicle's name in the group (unique)")
     p.add_argument("--vehicle-type", choices=sorted(VEHICLE_TYPES), required=True)
     p.add_argument("--automation", choices=sorted(AUTOMATION), required=True)
@@ -50,20 +55,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--path", default=None, help="the vehicle's path in the intersection file (default: nearest)")
     p.add_argument("--token", default="", help="the vehicle's Hermes token")
     p.add_argument("--tls-ca", default=None, metavar="FILE", help="CA certificates to verify a wss:// Hermes")
-    p.add_argument("--gnss-id", type=_stamp, default=lan.GNSS,
-                   help="senderStamp of GeodeticWgs84Reading/GeodeticHeadingReading (default 0; 'any')")  # fmt: skip
-    p.add_argument("--speed-id", type=_stamp, default=None,
-                   help="senderStamp of the GroundSpeedReading to use (default: any)")  # fmt: skip
-    p.add_argument("--accel-id", type=_stamp, default=None,
-                   help="senderStamp of the AccelerationReading to use (default: any)")  # fmt: skip
-    p.add_argument("--controller-id", type=_stamp, default=None,
-                   help="senderStamp of the controller's cic.ControllerState (default: any)")  # fmt: skip
-    p.add_argument("--input-max-age-ms", type=positive_float, default=500.0,
-                   help="position or speed older than this: the status says inputsStale (default 500)")  # fmt: skip
-    p.add_argument("--link-timeout-ms", type=positive_float, default=150.0,
-                   help="no traffic update for this long: the link is inactive (default 150)")  # fmt: skip
-    p.add_argument("--silence-timeout", type=positive_float, default=2.0,
-                   help="nothing from Hermes for this many s: reconnect (default 2)")  # fmt: skip
+    p.add_argument(
+        "--gnss-id",
+        type=_stamp,
+        default=lan.GNSS,
+        help="senderStamp of GeodeticWgs84Reading/GeodeticHeadingReading (default 0; 'any')",
+    )
+    p.add_argument(
+        "--speed-id", type=_stamp, default=None, help="senderStamp of the GroundSpeedReading to use (default: any)"
+    )
+    p.add_argument(
+        "--accel-id", type=_stamp, default=None, help="senderStamp of the AccelerationReading to use (default: any)"
+    )
+    p.add_argument(
+        "--controller-id",
+        type=_stamp,
+        default=None,
+        help="senderStamp of the controller's cic.ControllerState (default: any)",
+    )
+    p.add_argument(
+        "--input-max-age-ms",
+        type=positive_float,
+        default=500.0,
+        help="position or speed older than this: the status says inputsStale (default 500)",
+    )
+    p.add_argument(
+        "--link-timeout-ms",
+        type=positive_float,
+        default=150.0,
+        help="no traffic update for this long: the link is inactive (default 150)",
+    )
+    p.add_argument(
+        "--silence-timeout",
+        type=positive_float,
+        default=2.0,
+        help="nothing from Hermes for this many s: reconnect (default 2)",
+    )
     p.add_argument("--metrics-port", type=int, default=None, help="serve Prometheus metrics on this port")
     p.add_argument("--metrics-host", default="127.0.0.1", help="address of the metrics server (default 127.0.0.1)")
     return p

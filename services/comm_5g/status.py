@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
 
+from odvd import typed
 from odvd.messages import MessageSet
+from odvd.types.cic import VehicleStatus
 from services.common.geometry import Intersection, Path
 
 __all__ = ["AUTOMATION", "VEHICLE_TYPES", "InputFreshness", "StatusBuilder", "VehicleIdentity"]
@@ -60,7 +61,7 @@ class StatusBuilder:
         self.fixed_path = path_name
         self.path_name: str | None = path_name
         self.input_max_age = input_max_age
-        self._cls = ms.cls("cic.VehicleStatus")
+        self._cls = typed.cls_of(ms, VehicleStatus)
         self.position: tuple[float, float] | None = None
         self.position_sample_us = 0
         self.position_at = -math.inf
@@ -145,7 +146,9 @@ class StatusBuilder:
     def has_position(self) -> bool:
         return self.position is not None
 
-    def build(self, now: float, timestamp_us: int, *, latency_ms: float, connection_status: int) -> Any:
+    def build(
+        self, now: float, timestamp_us: int, *, latency_ms: float, connection_status: int
+    ) -> VehicleStatus | None:
         """The status now (localSequence 0: the sender stamps each link's own), or None without a position."""
         if self.position is None:
             return None

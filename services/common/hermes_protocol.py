@@ -19,11 +19,11 @@ from __future__ import annotations
 import functools
 import unicodedata
 from dataclasses import dataclass, field
-from typing import Any
 
 from odvd.codec import TimeStamp, iter_frames
 from odvd.errors import FrameError
 from odvd.messages import MessageSet
+from odvd.types.cic import SubscribeAck, TrafficUpdate, VehicleStatus
 
 __all__ = [
     "CLOSE_AUTH",
@@ -67,8 +67,14 @@ CLOSE_BUDGET = 4430
 #: A message over the size limit (RFC 6455's "message too big").
 CLOSE_TOO_BIG = 1009
 #: close code -> the short name counters and logs use
-CLOSE_NAMES = {CLOSE_PROTOCOL: "protocol", CLOSE_AUTH: "auth", CLOSE_DUPLICATE: "duplicate", CLOSE_RATE: "rate",
-               CLOSE_BUDGET: "budget", CLOSE_TOO_BIG: "oversize"}  # fmt: skip
+CLOSE_NAMES = {
+    CLOSE_PROTOCOL: "protocol",
+    CLOSE_AUTH: "auth",
+    CLOSE_DUPLICATE: "duplicate",
+    CLOSE_RATE: "rate",
+    CLOSE_BUDGET: "budget",
+    CLOSE_TOO_BIG: "oversize",
+}
 
 # --- limits -----------------------------------------------------------------------------------------
 #: Links one vehicle may have at once (two modems to one edge server).
@@ -120,8 +126,12 @@ class MessageIds:
 
 @functools.lru_cache(maxsize=8)
 def message_ids(ms: MessageSet) -> MessageIds:
-    return MessageIds(ms.id_of("cic.Subscribe"), ms.id_of("cic.SubscribeAck"), ms.id_of("cic.VehicleStatus"),
-                      ms.id_of("cic.TrafficUpdate"))  # fmt: skip
+    return MessageIds(
+        ms.id_of("cic.Subscribe"),
+        ms.id_of("cic.SubscribeAck"),
+        ms.id_of("cic.VehicleStatus"),
+        ms.id_of("cic.TrafficUpdate"),
+    )
 
 
 # --- frames -----------------------------------------------------------------------------------------
@@ -138,8 +148,16 @@ def subscribe_frame(
     sender_stamp: int = 0,
 ) -> bytes:
     """The ``cic.Subscribe`` frame a vehicle link sends first."""
-    msg = ms.new("cic.Subscribe", whoami=whoami, vehicleType=vehicle_type, automation=automation, length=length,
-                 intersection=intersection, token=token, linkSession=link_session)  # fmt: skip
+    msg = ms.new(
+        "cic.Subscribe",
+        whoami=whoami,
+        vehicleType=vehicle_type,
+        automation=automation,
+        length=length,
+        intersection=intersection,
+        token=token,
+        linkSession=link_session,
+    )
     return ms.frame(msg, sender_stamp=sender_stamp)
 
 
@@ -155,7 +173,7 @@ class RemoteStatus:
     """One vehicle's status as Hermes forwarded it: senderStamp = its nodeId, payload as the vehicle sent it."""
 
     node_id: int
-    status: Any  # cic.VehicleStatus
+    status: VehicleStatus
     payload: bytes
     sample: TimeStamp
 
@@ -164,7 +182,7 @@ class RemoteStatus:
 class ServerUpdate:
     """A ``cic.TrafficUpdate`` and the VehicleStatus frames that followed it in the same message."""
 
-    update: Any  # cic.TrafficUpdate
+    update: TrafficUpdate
     statuses: tuple[RemoteStatus, ...]
     payload: bytes = b""  # the TrafficUpdate's payload as Hermes sent it
 
@@ -175,7 +193,7 @@ class ServerUpdate:
 
 @dataclass(slots=True)
 class ParsedMessage:
-    acks: list[Any] = field(default_factory=list)  # cic.SubscribeAck
+    acks: list[SubscribeAck] = field(default_factory=list)
     updates: list[ServerUpdate] = field(default_factory=list)
     relays: list[RemoteStatus] = field(default_factory=list)  # VehicleStatus frames with no TrafficUpdate
     malformed: int = 0  # frames (or trailing bytes) that could not be decoded; dropped
@@ -194,7 +212,7 @@ def parse_server_message(data: bytes, ms: MessageSet) -> ParsedMessage:
     """
     ids = message_ids(ms)
     out = ParsedMessage()
-    group: tuple[Any, list[RemoteStatus], bytes] | None = None
+    group: tuple[TrafficUpdate, list[RemoteStatus], bytes] | None = None
     broken_group = False
 
     def close_group() -> None:

@@ -18,5 +18,10 @@ CONTROLLER = 3  # controller: acceleration/deceleration requests, cic.Controller
 COMM_5G = 4  # comm_5g: cic.TrafficUpdate summary, cic.LinkStatus
 
 #: service name -> senderStamp
-SENDER_STAMPS = {"gnss_proxy": GNSS, "can_proxy": CAN, "actuation": ACTUATION, "controller": CONTROLLER,
-                 "comm_5g": COMM_5G}  # fmt: skip
+SENDER_STAMPS = {
+    "gnss_proxy": GNSS,
+    "can_proxy": CAN,
+    "actuation": ACTUATION,
+    "controller": CONTROLLER,
+    "comm_5g": COMM_5G,
+}

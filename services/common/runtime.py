@@ -56,8 +56,14 @@ class ConfigError(ValueError):
 def service_parser(prog: str, description: str) -> argparse.ArgumentParser:
     """An argument parser with the logging and health flags every service takes."""
     p = argparse.ArgumentParser(prog=prog, description=description, allow_abbrev=False)
-    p.add_argument("--verbose", nargs="?", type=int, const=1, default=0,
-                   help="more logging: --verbose (or --verbose=1) for debug detail")  # fmt: skip
+    p.add_argument(
+        "--verbose",
+        nargs="?",
+        type=int,
+        const=1,
+        default=0,
+        help="more logging: --verbose (or --verbose=1) for debug detail",
+    )
     p.add_argument("--log-format", choices=("text", "json"), default="text", help="log line format")
     p.add_argument("--health-file", default=None, help="health record file (default: one per service in the temp dir)")
     return p
@@ -69,8 +75,9 @@ def add_od4_args(p: argparse.ArgumentParser, *, freq: float | None = None, cid_r
     p.add_argument("--id", type=int, default=0, help="senderStamp of what this service sends")
     if freq is not None:
         p.add_argument("--freq", type=positive_float, default=freq, help=f"loop rate in Hz (default {freq})")
-    p.add_argument("--mcast-if", default=None,
-                   help="interface address for OD4 multicast; 127.0.0.1 keeps traffic on this host")  # fmt: skip
+    p.add_argument(
+        "--mcast-if", default=None, help="interface address for OD4 multicast; 127.0.0.1 keeps traffic on this host"
+    )
     p.add_argument("--ttl", type=int, default=1, help="multicast TTL (libcluon leaves the kernel default, 1)")
 
 
@@ -201,8 +208,14 @@ class Health:
                 counters.update(src())
             except Exception:  # a broken counter source must not stop the health record
                 log.debug("health counter source failed", exc_info=True)
-        doc = {"service": self.service, "pid": os.getpid(), "ok": self.ok, "detail": self.detail,
-               "ts": time.time(), "counters": counters}  # fmt: skip
+        doc = {
+            "service": self.service,
+            "pid": os.getpid(),
+            "ok": self.ok,
+            "detail": self.detail,
+            "ts": time.time(),
+            "counters": counters,
+        }
         tmp = self.path.with_name(self.path.name + f".{os.getpid()}.tmp")
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)

@@ -190,5 +190,3 @@ class Scenario:
             monte_carlo=mc,
             source=source,
         )
-
-

@@ -44,11 +44,11 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Any, Literal, NamedTuple
+from typing import Literal, NamedTuple
 
 import numpy as np
-from google.protobuf.message import Message
 
+from odvd.types.cic import NeighbourState, TrafficUpdate
 from services.common.geometry import Intersection, Path
 from services.controller import law
 from services.controller.law import LawConfig, LawError
@@ -135,9 +135,7 @@ class ControllerConfig:
                 raise ValueError(f"{name} must be a finite number >= 0, got {v}")
         if self.comfort_decel > self.b_max:
             raise ValueError(f"comfort_decel {self.comfort_decel} exceeds b_max {self.b_max}")
-        if self.cruise_speed is not None and not (
-            math.isfinite(self.cruise_speed) and self.cruise_speed >= 0
-        ):
+        if self.cruise_speed is not None and not (math.isfinite(self.cruise_speed) and self.cruise_speed >= 0):
             raise ValueError(f"cruise_speed must be >= 0, got {self.cruise_speed}")
         if self.r_cz is not None and not (math.isfinite(self.r_cz) and self.r_cz > 0):
             raise ValueError(f"r_cz must be > 0, got {self.r_cz}")
@@ -247,9 +245,7 @@ class ControllerCore:
         self.cfg = cfg
         self.inter = intersection
         if cfg.path is not None and cfg.path not in intersection.paths:
-            raise ValueError(
-                f"no path {cfg.path!r} in {intersection.source} (paths: {sorted(intersection.paths)})"
-            )
+            raise ValueError(f"no path {cfg.path!r} in {intersection.source} (paths: {sorted(intersection.paths)})")
         self.r_cz = cfg.r_cz if cfg.r_cz is not None else intersection.r_cz
         self.law_cfg = cfg.law
         self.supervisor = SafetySupervisor(cfg.safety)
@@ -368,9 +364,7 @@ class ControllerCore:
         self._heading = _Reading(heading, self._valid_time(t_sample, t_recv), t_recv)
         return True
 
-    def on_speed(
-        self, source: Literal["can", "gnss"], v: float, t_sample: float | None, t_recv: float
-    ) -> bool:
+    def on_speed(self, source: Literal["can", "gnss"], v: float, t_sample: float | None, t_recv: float) -> bool:
         if not (math.isfinite(v) and -1.0 <= v <= MAX_SPEED_MPS):
             self.counters["dropped_invalid_own"] += 1
             return False
@@ -397,13 +391,11 @@ class ControllerCore:
         return can, "can"
 
     # -- comm_5g ---------------------------------------------------------------------------------------
-    def on_neighbour(
-        self, msg: Message, sender_stamp: int, t_sample_env: float | None, t_recv: float
-    ) -> bool:
+    def on_neighbour(self, msg: NeighbourState, sender_stamp: int, t_sample_env: float | None, t_recv: float) -> bool:
         """A ``cic.NeighbourState``; returns True if accepted (False: dropped and counted)."""
-        st: Any = msg.status  # type: ignore[attr-defined]
+        st = msg.status
         whoami = str(st.whoami)
-        node_id = int(msg.nodeId) or int(sender_stamp)  # type: ignore[attr-defined]
+        node_id = int(msg.nodeId) or int(sender_stamp)
         if whoami == self.cfg.whoami:
             self.counters["dropped_own"] += 1
             return False
@@ -424,7 +416,7 @@ class ControllerCore:
             return False
         if not (math.isfinite(a) and abs(a) <= MAX_ABS_ACCEL):
             a = 0.0
-        seq = (int(msg.serverEpoch), int(msg.globalSequence), int(st.localSequence))  # type: ignore[attr-defined]
+        seq = (int(msg.serverEpoch), int(msg.globalSequence), int(st.localSequence))
         last = self._seq.get(node_id)
         if last is not None and seq <= last:
             self.counters["dropped_out_of_sequence"] += 1
@@ -432,7 +424,7 @@ class ControllerCore:
             return False
         self._seq[node_id] = seq
         self.counters["neighbour_states"] += 1
-        active = bool(msg.active)  # type: ignore[attr-defined]
+        active = bool(msg.active)
         old = self.neighbours.get(whoami)
         if not active:
             if old is not None:
@@ -448,9 +440,7 @@ class ControllerCore:
             t_sample = t_sample_env
         lat, lon, heading = float(st.latitude), float(st.longitude), float(st.heading)
         prox = float(st.proximity)
-        have_pos = (
-            _finite(lat, lon) and -90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and (lat, lon) != (0.0, 0.0)
-        )
+        have_pos = _finite(lat, lon) and -90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and (lat, lon) != (0.0, 0.0)
         proximity: float | None = prox if math.isfinite(prox) and prox > 0 else None
         path_name = old.path if old is not None else None
         ca_exit = old.ca_exit if old is not None else self._ca_exit_all
@@ -482,9 +472,9 @@ class ControllerCore:
         )
         return True
 
-    def on_traffic_update(self, msg: Message, t_recv: float) -> bool:
+    def on_traffic_update(self, msg: TrafficUpdate, t_recv: float) -> bool:
         """A ``cic.TrafficUpdate``: the control-side information (priority vehicle, forced order)."""
-        m: Any = msg
+        m = msg
         inter_name = str(m.intersection)
         if inter_name and inter_name != self.inter.name:
             self.counters["traffic_other_intersection"] += 1
@@ -499,9 +489,7 @@ class ControllerCore:
         forced = tuple(w.strip() for w in str(m.forcedOrder).split(",") if w.strip()) or None
         ctl = PlatoonControl(priority=prio, forced_order=forced)
         if ctl != self.control:
-            log.info(
-                "control-side order info: priority %s, forced order %s", prio, ",".join(forced or ()) or None
-            )
+            log.info("control-side order info: priority %s, forced order %s", prio, ",".join(forced or ()) or None)
             self.control = ctl
         return True
 
@@ -576,9 +564,7 @@ class ControllerCore:
             # a silent or inactive member stays connected (and stale) until forgotten;
             # a vehicle not yet in the platoon must be active to join
             connected = nb.active or nb.whoami in members_before
-            infos.append(
-                MemberInfo(nb.whoami, nb.p, nb.length, nb.ca_exit, nb.proximity, connected, nb.human)
-            )
+            infos.append(MemberInfo(nb.whoami, nb.p, nb.length, nb.ca_exit, nb.proximity, connected, nb.human))
         order = self.platoon.update(infos, self.control)
         rank_opt = self.platoon.rank(cfg.whoami)
         in_zone = own_info.distance <= self.r_cz
@@ -630,19 +616,13 @@ class ControllerCore:
             u = self._consensus(rank_opt, v, members, graph, now, dt)
         elif mode == Mode.FALLBACK:
             u = min(
-                max(
-                    decision.u_override if decision.u_override is not None else -cfg.comfort_decel, -cfg.b_max
-                ),
+                max(decision.u_override if decision.u_override is not None else -cfg.comfort_decel, -cfg.b_max),
                 0.0,
             )
         elif mode == Mode.PASSIVE:
             u, request = 0.0, False
         else:  # FALLBACK_CONTINUE, IDLE, CROSSED
-            u = (
-                self._hold_or_cruise(v, dt)
-                if decision.u_override is None
-                else self._limit(decision.u_override, dt)
-            )
+            u = self._hold_or_cruise(v, dt) if decision.u_override is None else self._limit(decision.u_override, dt)
         if not math.isfinite(u):  # never publish garbage
             self.counters["law_errors"] += 1
             u = -cfg.comfort_decel
@@ -676,9 +656,7 @@ class ControllerCore:
         self.last = res
         return res
 
-    def _member_arrays(
-        self, order: tuple[str, ...], rank: int, p: float, v: float, now: float
-    ) -> law.NeighbourStates:
+    def _member_arrays(self, order: tuple[str, ...], rank: int, p: float, v: float, now: float) -> law.NeighbourStates:
         m = len(order)
         pa = np.empty(m)
         va = np.empty(m)

@@ -213,7 +213,7 @@ def adjacency(m: int, topology: Topology = "complete") -> FloatArray:
         a = np.abs(k[:, None] - k[None, :]) == 1
     else:
         raise LawError(f"unknown topology {topology!r}")
-    return a.astype(np.float64)
+    return np.asarray(a, dtype=np.float64)
 
 
 @dataclass(frozen=True)

@@ -68,9 +68,7 @@ class ControllerNode(Component):
                 changes["whoami"] = whoami
             config = replace(config, **changes)
         if gnss_id == can_id:
-            raise ValueError(
-                f"gnss_id and can_id must differ (both {gnss_id}): GroundSpeedReading comes from both"
-            )
+            raise ValueError(f"gnss_id and can_id must differ (both {gnss_id}): GroundSpeedReading comes from both")
         self.cfg = config
         self.core = ControllerCore(config, inter)
         self.cid = cid

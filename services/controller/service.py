@@ -67,74 +67,113 @@ def build_parser() -> argparse.ArgumentParser:
     add_od4_args(p, freq=50.0)
     g = p.add_argument_group("geometry and vehicle")
     g.add_argument("--intersection", metavar="FILE", help="intersection YAML (default: the scenario's)")
-    g.add_argument(
-        "--scenario", metavar="FILE", help="scenario YAML: law parameters and this vehicle's entry"
-    )
+    g.add_argument("--scenario", metavar="FILE", help="scenario YAML: law parameters and this vehicle's entry")
     g.add_argument("--whoami", help="this vehicle's name (as in Hermes and the scenario); required")
+    g.add_argument("--path", help="own path in the intersection file (default: nearest by projection and heading)")
+    g.add_argument("--length", type=_finite, default=None, help=f"vehicle length, m (default {_DEFAULTS.length})")
     g.add_argument(
-        "--path", help="own path in the intersection file (default: nearest by projection and heading)"
+        "--automation",
+        choices=("autonomous", "human"),
+        default=None,
+        help="human: state only, mode passive, never a request (default autonomous)",
     )
     g.add_argument(
-        "--length", type=_finite, default=None, help=f"vehicle length, m (default {_DEFAULTS.length})"
+        "--cooperation-zone-radius",
+        type=_finite,
+        default=None,
+        metavar="M",
+        help="override the intersection's (or scenario's) cooperation-zone radius",
     )
-    g.add_argument("--automation", choices=("autonomous", "human"), default=None,
-                   help="human: state only, mode passive, never a request (default autonomous)")  # fmt: skip
-    g.add_argument("--cooperation-zone-radius", type=_finite, default=None, metavar="M",
-                   help="override the intersection's (or scenario's) cooperation-zone radius")  # fmt: skip
     i = p.add_argument_group("inputs")
     i.add_argument("--gnss-id", type=int, default=lan.GNSS, help="senderStamp of gnss_proxy's readings (default 0)")
     i.add_argument("--can-id", type=int, default=lan.CAN, help="senderStamp of can_proxy's readings (default 1)")
-    i.add_argument("--speed-source", choices=("auto", "can", "gnss"), default="auto",
-                   help="own speed: auto = CAN wheel speed if fresh, else GNSS (default)")  # fmt: skip
-    i.add_argument("--age-from", choices=("sample", "receipt"), default="sample",
-                   help="data age from the older of sample and receipt times (sample; needs "
-                        "synchronised clocks, as GNSS-disciplined cars have) or receipt only")  # fmt: skip
+    i.add_argument(
+        "--speed-source",
+        choices=("auto", "can", "gnss"),
+        default="auto",
+        help="own speed: auto = CAN wheel speed if fresh, else GNSS (default)",
+    )
+    i.add_argument(
+        "--age-from",
+        choices=("sample", "receipt"),
+        default="sample",
+        help="data age from the older of sample and receipt times (sample; needs "
+        "synchronised clocks, as GNSS-disciplined cars have) or receipt only",
+    )
     lw = p.add_argument_group("consensus law (defaults: the paper's)")
     lw.add_argument("--alpha", type=_finite, default=None, help=f"exponent in (0, 1) (default {_LAW.alpha})")
     lw.add_argument("--h", type=_finite, default=None, help=f"time gap, s (default {_LAW.h})")
     lw.add_argument("--r", type=_finite, default=None, help=f"standstill distance, m (default {_LAW.r})")
-    lw.add_argument("--include-length", action=argparse.BooleanOptionalAction, default=None,
-                    help="add the length of the vehicle ahead to each gap (default on)")  # fmt: skip
     lw.add_argument(
-        "--topology", choices=("complete", "chain"), default=None, help="graph (default complete)"
+        "--include-length",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="add the length of the vehicle ahead to each gap (default on)",
     )
-    lw.add_argument("--exponents", choices=("paper", "homogeneous"), default=None,
-                    help="paper: sig(e)^(2a/(1+a)), sig(dv)^a (default); homogeneous: swapped")  # fmt: skip
+    lw.add_argument("--topology", choices=("complete", "chain"), default=None, help="graph (default complete)")
+    lw.add_argument(
+        "--exponents",
+        choices=("paper", "homogeneous"),
+        default=None,
+        help="paper: sig(e)^(2a/(1+a)), sig(dv)^a (default); homogeneous: swapped",
+    )
     lw.add_argument("--k-p", type=_finite, default=None, help="position gain (default 1)")
     lw.add_argument("--k-v", type=_finite, default=None, help="speed gain (default 1)")
-    lw.add_argument("--predict", action=argparse.BooleanOptionalAction, default=None,
-                    help="predict neighbour states to the present (default off)")  # fmt: skip
     lw.add_argument(
-        "--max-prediction-s", type=_finite, default=None, help="prediction horizon cap, s (default 1)"
+        "--predict",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="predict neighbour states to the present (default off)",
     )
+    lw.add_argument("--max-prediction-s", type=_finite, default=None, help="prediction horizon cap, s (default 1)")
+    lw.add_argument("--eps-p", type=_finite, default=None, help="position boundary layer, m (default 0: exact)")
+    lw.add_argument("--eps-v", type=_finite, default=None, help="speed boundary layer, m/s (default 0: exact)")
     lw.add_argument(
-        "--eps-p", type=_finite, default=None, help="position boundary layer, m (default 0: exact)"
+        "--jerk-max",
+        type=_finite,
+        default=None,
+        help="command jerk limit, m/s^3 (default: the scenario's, else off = the exact law; "
+        "pair it with --eps-p/--eps-v)",
     )
-    lw.add_argument(
-        "--eps-v", type=_finite, default=None, help="speed boundary layer, m/s (default 0: exact)"
-    )
-    lw.add_argument("--jerk-max", type=_finite, default=None,
-                    help="command jerk limit, m/s^3 (default: the scenario's, else off = the exact law; "
-                         "pair it with --eps-p/--eps-v)")  # fmt: skip
-    lw.add_argument(
-        "--a-max", type=_finite, default=None, help=f"max acceleration, m/s^2 (default {_DEFAULTS.a_max})"
-    )
-    lw.add_argument(
-        "--b-max", type=_finite, default=None, help=f"max deceleration, m/s^2 (default {_DEFAULTS.b_max})"
-    )
+    lw.add_argument("--a-max", type=_finite, default=None, help=f"max acceleration, m/s^2 (default {_DEFAULTS.a_max})")
+    lw.add_argument("--b-max", type=_finite, default=None, help=f"max deceleration, m/s^2 (default {_DEFAULTS.b_max})")
     s = p.add_argument_group("safety fallback")
-    s.add_argument("--stale-ms", type=_finite, default=_DEFAULTS.stale_ms,
-                   help="data older than this triggers the fallback (default 300)")  # fmt: skip
-    s.add_argument("--comfort-decel", type=_finite, default=_DEFAULTS.comfort_decel,
-                   help="fallback braking at least this, m/s^2 (default 2.5)")  # fmt: skip
-    s.add_argument("--stop-margin", type=_finite, default=_DEFAULTS.stop_margin_m,
-                   help="stop this far before the conflict-area entry line, m (default 1)")  # fmt: skip
-    s.add_argument("--recover-after-ms", type=_finite, default=_DEFAULTS.recover_after_ms,
-                   help="fresh data this long before back to cooperative (default 0)")  # fmt: skip
-    s.add_argument("--forget-s", type=_finite, default=_DEFAULTS.forget_s,
-                   help="drop a silent member after this long, s (0: never; default 60)")  # fmt: skip
-    s.add_argument("--cruise-speed", type=_finite, default=None,
-                   help="speed to track outside the platoon, m/s (default: hold speed)")  # fmt: skip
+    s.add_argument(
+        "--stale-ms",
+        type=_finite,
+        default=_DEFAULTS.stale_ms,
+        help="data older than this triggers the fallback (default 300)",
+    )
+    s.add_argument(
+        "--comfort-decel",
+        type=_finite,
+        default=_DEFAULTS.comfort_decel,
+        help="fallback braking at least this, m/s^2 (default 2.5)",
+    )
+    s.add_argument(
+        "--stop-margin",
+        type=_finite,
+        default=_DEFAULTS.stop_margin_m,
+        help="stop this far before the conflict-area entry line, m (default 1)",
+    )
+    s.add_argument(
+        "--recover-after-ms",
+        type=_finite,
+        default=_DEFAULTS.recover_after_ms,
+        help="fresh data this long before back to cooperative (default 0)",
+    )
+    s.add_argument(
+        "--forget-s",
+        type=_finite,
+        default=_DEFAULTS.forget_s,
+        help="drop a silent member after this long, s (0: never; default 60)",
+    )
+    s.add_argument(
+        "--cruise-speed",
+        type=_finite,
+        default=None,
+        help="speed to track outside the platoon, m/s (default: hold speed)",
+    )
     return p
 
 
@@ -158,8 +197,13 @@ def resolve_config(args: argparse.Namespace) -> tuple[ControllerConfig, Intersec
         r_cz = sc.r_cz
         for vs in sc.vehicles:
             if vs.whoami == args.whoami:
-                vehicle = {"path": vs.path, "length": vs.length, "automation": vs.automation,
-                           "a_max": vs.a_max, "b_max": vs.b_max}  # fmt: skip
+                vehicle = {
+                    "path": vs.path,
+                    "length": vs.length,
+                    "automation": vs.automation,
+                    "a_max": vs.a_max,
+                    "b_max": vs.b_max,
+                }
                 break
         else:
             log.info("%s is not in scenario %s: using the scenario's law only", args.whoami, sc.name)
@@ -171,9 +215,18 @@ def resolve_config(args: argparse.Namespace) -> tuple[ControllerConfig, Intersec
     if inter is None:
         raise ConfigError("give --intersection FILE (or --scenario FILE)")
     overrides: dict[str, Any] = {}
-    for name, attr in (("alpha", "alpha"), ("h", "h"), ("r", "r"), ("topology", "topology"), ("k_p", "k_p"),
-                       ("k_v", "k_v"), ("max_prediction_s", "max_prediction_s"), ("eps_p", "eps_p"),
-                       ("eps_v", "eps_v"), ("exponents", "exponents")):  # fmt: skip
+    for name, attr in (
+        ("alpha", "alpha"),
+        ("h", "h"),
+        ("r", "r"),
+        ("topology", "topology"),
+        ("k_p", "k_p"),
+        ("k_v", "k_v"),
+        ("max_prediction_s", "max_prediction_s"),
+        ("eps_p", "eps_p"),
+        ("eps_v", "eps_v"),
+        ("exponents", "exponents"),
+    ):
         v = getattr(args, name)
         if v is not None:
             overrides[attr] = v
@@ -197,9 +250,7 @@ def resolve_config(args: argparse.Namespace) -> tuple[ControllerConfig, Intersec
     if args.cooperation_zone_radius is not None:
         r_cz = args.cooperation_zone_radius
     if vehicle.get("path") is not None and vehicle["path"] not in inter.paths:
-        raise ConfigError(
-            f"--path {vehicle['path']!r}: no such path in {inter.source} (have {sorted(inter.paths)})"
-        )
+        raise ConfigError(f"--path {vehicle['path']!r}: no such path in {inter.source} (have {sorted(inter.paths)})")
     known = {f.name for f in fields(ControllerConfig)}
     try:
         cfg = ControllerConfig(

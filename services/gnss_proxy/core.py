@@ -85,7 +85,6 @@ class DecoderCounters(Counters):
     speeds: int = 0
 
 
-
 class _Invalid(ValueError):
     pass
 

@@ -109,12 +109,12 @@ class GnssProxy:
     # -- lifecycle ------------------------------------------------------------------------------------
     async def start(self) -> GnssProxy:
         if self._od4 is None:
-            self._od4 = await OD4Session(self.cid, mcast_if=self._mcast_if, ttl=self._ttl,
-                                         sender_stamp=self.sender_stamp).start()  # fmt: skip
+            self._od4 = await OD4Session(
+                self.cid, mcast_if=self._mcast_if, ttl=self._ttl, sender_stamp=self.sender_stamp
+            ).start()
         self._stop.clear()
         self._task = asyncio.create_task(self._run_source(), name=f"gnss-source {self.source.describe()}")
-        log.info("GNSS proxy on CID %d, senderStamp %d, source %s", self.cid, self.sender_stamp,
-                 self.source.describe())  # fmt: skip
+        log.info("GNSS proxy on CID %d, senderStamp %d, source %s", self.cid, self.sender_stamp, self.source.describe())
         return self
 
     async def _run_source(self) -> None:
@@ -179,11 +179,16 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--nmea-serial", metavar="DEV", help="serial device (pyserial), e.g. /dev/ttyUSB0")
     src.add_argument("--baud", type=int, default=9600, help="serial baud rate (default 9600)")
     src.add_argument("--nmea-file", metavar="F", help="replay an NMEA log")
-    src.add_argument("--rate", type=float, default=1.0,
-                     help="replay speed: 1 = the log's pace (fix times), 2 = twice as fast, 0 = flat out")  # fmt: skip
+    src.add_argument(
+        "--rate",
+        type=float,
+        default=1.0,
+        help="replay speed: 1 = the log's pace (fix times), 2 = twice as fast, 0 = flat out",
+    )
     src.add_argument("--loop", action="store_true", help="replay the log forever")
-    p.add_argument("--max-line", type=int, default=MAX_LINE,
-                   help=f"longest NMEA line accepted, in bytes (default {MAX_LINE})")  # fmt: skip
+    p.add_argument(
+        "--max-line", type=int, default=MAX_LINE, help=f"longest NMEA line accepted, in bytes (default {MAX_LINE})"
+    )
     return p
 
 
@@ -211,8 +216,9 @@ async def run(args: argparse.Namespace, stop: asyncio.Event, health: Health) -> 
     source = _source_from_args(args)
     if args.max_line < 16:
         raise ConfigError(f"--max-line must be at least 16, got {args.max_line}")
-    proxy = GnssProxy(cid=args.cid, source=source, sender_stamp=args.id, mcast_if=args.mcast_if, ttl=args.ttl,
-                      max_line=args.max_line)  # fmt: skip
+    proxy = GnssProxy(
+        cid=args.cid, source=source, sender_stamp=args.id, mcast_if=args.mcast_if, ttl=args.ttl, max_line=args.max_line
+    )
     health.counter_sources.append(lambda: proxy.counters)
     health.status_source = proxy.health
     try:

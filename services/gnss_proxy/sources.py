@@ -70,7 +70,6 @@ class SourceCounters(Counters):
     read_errors: int = 0
 
 
-
 class NmeaSource:
     """Base of the back-ends: ``await run(sink, stop)`` delivers bytes until ``stop`` is set (or EOF)."""
 
@@ -100,8 +99,16 @@ class TcpSource(NmeaSource):
 
     kind = "nmea-tcp"
 
-    def __init__(self, host: str, port: int, *, reconnect_min: float = 0.1, reconnect_max: float = 5.0,
-                 connect_timeout: float = 3.0, idle_timeout: float | None = 5.0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        *,
+        reconnect_min: float = 0.1,
+        reconnect_max: float = 5.0,
+        connect_timeout: float = 3.0,
+        idle_timeout: float | None = 5.0,
+    ) -> None:
         super().__init__()
         self.host, self.port = host, port
         self.connect_timeout = connect_timeout
@@ -150,15 +157,20 @@ class TcpSource(NmeaSource):
         try:
             while True:
                 read = asyncio.ensure_future(reader.read(READ_CHUNK))
-                done, _ = await asyncio.wait({read, stop_task}, timeout=self.idle_timeout,
-                                             return_when=asyncio.FIRST_COMPLETED)  # fmt: skip
+                done, _ = await asyncio.wait(
+                    {read, stop_task}, timeout=self.idle_timeout, return_when=asyncio.FIRST_COMPLETED
+                )
                 if read not in done:
                     read.cancel()
                     with contextlib.suppress(asyncio.CancelledError, OSError, ConnectionError):
                         await read
                     if not stop_task.done():
-                        log.info("no NMEA data for %.1f s from %s:%d (reconnecting)", self.idle_timeout or 0,
-                                 self.host, self.port)  # fmt: skip
+                        log.info(
+                            "no NMEA data for %.1f s from %s:%d (reconnecting)",
+                            self.idle_timeout or 0,
+                            self.host,
+                            self.port,
+                        )
                     return
                 try:
                     data = read.result()
@@ -242,8 +254,9 @@ class SerialSource(NmeaSource):
     async def run(self, sink: ChunkSink, stop: asyncio.Event) -> None:
         loop = asyncio.get_running_loop()
         halt = threading.Event()
-        thread = threading.Thread(target=self._reader, args=(loop, sink, halt), name=f"nmea-serial {self.device}",
-                                  daemon=True)  # fmt: skip
+        thread = threading.Thread(
+            target=self._reader, args=(loop, sink, halt), name=f"nmea-serial {self.device}", daemon=True
+        )
         thread.start()
         try:
             await stop.wait()

@@ -43,16 +43,23 @@ __all__ = [
 ]
 
 STATIC_DIR = Path(__file__).resolve().parent / "static"
-STATIC_TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
-                ".css": "text/css; charset=utf-8", ".svg": "image/svg+xml", ".png": "image/png"}  # fmt: skip
+STATIC_TYPES = {
+    ".html": "text/html; charset=utf-8",
+    ".js": "text/javascript; charset=utf-8",
+    ".css": "text/css; charset=utf-8",
+    ".svg": "image/svg+xml",
+    ".png": "image/png",
+}
 MAX_HTTP_HEAD = 16 * 1024
 MAX_HTTP_BODY = 64 * 1024
 #: headers a request may carry at most once
 UNIQUE_HEADERS = ("Content-Length", "Authorization", "Host", "Content-Type")
 _TOKEN = re.compile(r"[!#$%&'*+\-.^_`|~0-9A-Za-z]+")
 _DIGITS = re.compile(r"[0-9]{1,9}")
-_CSP = ("default-src 'self'; connect-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; "
-        "frame-ancestors 'none'")  # fmt: skip
+_CSP = (
+    "default-src 'self'; connect-src 'self'; img-src 'self' data:; style-src 'self'; script-src 'self'; "
+    "frame-ancestors 'none'"
+)
 
 
 class HttpError(Exception):
@@ -107,9 +114,9 @@ class HttpRequest:
     body: bytes
 
 
-def parse_request(buf: bytes | bytearray, *, max_head: int = MAX_HTTP_HEAD, max_body: int = MAX_HTTP_BODY) -> (
-    HttpRequest | None
-):  # fmt: skip
+def parse_request(
+    buf: bytes | bytearray, *, max_head: int = MAX_HTTP_HEAD, max_body: int = MAX_HTTP_BODY
+) -> HttpRequest | None:
     """The request in ``buf`` once it is complete, None while more bytes are needed; HttpError if it is bad."""
     head_end = buf.find(b"\r\n\r\n", 0, max_head + 4)
     if head_end < 0:
@@ -168,8 +175,9 @@ class HermesHttp:
         self.metrics_text = metrics_text
         self.last_tick = last_tick
         self.started = started
-        self.static = {p.name: p for p in STATIC_DIR.iterdir() if p.suffix in STATIC_TYPES} \
-            if STATIC_DIR.is_dir() else {}  # fmt: skip
+        self.static = (
+            {p.name: p for p in STATIC_DIR.iterdir() if p.suffix in STATIC_TYPES} if STATIC_DIR.is_dir() else {}
+        )
 
     def get(self, path: str, headers: Headers, query: Mapping[str, list[str]]) -> Response:
         try:
@@ -229,8 +237,12 @@ class HermesHttp:
         ok = age < 5.0 / self.rate + 1.0
         doc: dict[str, Any] = {"ok": ok}
         if full:
-            doc.update(serverEpoch=self.hub.server_epoch, globalSequence=self.hub.global_sequence,
-                       uptimeSeconds=round(now - self.started, 3), **self.hub.snapshot())  # fmt: skip
+            doc.update(
+                serverEpoch=self.hub.server_epoch,
+                globalSequence=self.hub.global_sequence,
+                uptimeSeconds=round(now - self.started, 3),
+                **self.hub.snapshot(),
+            )
         return json_response(200 if ok else 503, doc)
 
     def _static_file(self, name: str) -> Response:

@@ -31,6 +31,7 @@ from typing import Any, Protocol
 from odvd import Envelope, FrameError, MessageSet, PayloadError, TimeStamp, default_message_set
 from odvd.codec import HEADER_SIZE, frame_extent, frame_payload, split_frames
 from odvd.errors import EncodeError
+from odvd.types.cic import Subscribe, TrafficUpdate, VehicleStatus
 from services.common.hermes_protocol import (
     CLOSE_AUTH,
     CLOSE_DUPLICATE,
@@ -58,6 +59,8 @@ log = logging.getLogger(__name__)
 _RECENT = 16  # accepted localSequences remembered per vehicle, to tell a redundant copy from a late status
 
 DEFAULT_GROUP = "default"
+
+
 class ControlError(ValueError):
     """An operator's control-side request is invalid."""
 
@@ -161,7 +164,7 @@ class Vehicle:
         "subscribed_at",
     )
 
-    def __init__(self, whoami: str, node_id: int, group: Group, client: Client, sub: Any, now: float) -> None:
+    def __init__(self, whoami: str, node_id: int, group: Group, client: Client, sub: Subscribe, now: float) -> None:
         self.whoami = whoami
         self.node_id = node_id
         self.group = group
@@ -173,7 +176,7 @@ class Vehicle:
         self.automation = int(sub.automation)
         self.length = float(sub.length)
         self.last_seq = -1  # the first status of a subscription is accepted whatever its localSequence
-        self.msg: Any = None  # latest accepted cic.VehicleStatus (decoded as libcluon decodes it)
+        self.msg: VehicleStatus | None = None  # latest accepted status (decoded as libcluon decodes it)
         self.frame: bytes | None = None  # its OD4 frame as Hermes forwards it (re-encoded, senderStamp = nodeId)
         self.sent = self.sample = TimeStamp()  # its Envelope's sent and sample times
         self.stale_frame: bytes | None = None  # the same with connectionStatus = 0, built when first needed
@@ -192,7 +195,7 @@ class Group:
 
     __slots__ = ("name", "members", "clients", "monitors", "tu", "configured")
 
-    def __init__(self, name: str, tu: Any, configured: bool = False) -> None:
+    def __init__(self, name: str, tu: TrafficUpdate, configured: bool = False) -> None:
         self.name = name
         self.members: list[Vehicle] = []
         self.clients: list[Client] = []  # members' links, in the members' order
@@ -352,16 +355,31 @@ class Hub:
         if client in v.links:
             v.links.remove(client)
         if v.links:  # a redundant link is left: the subscription goes on
-            self._event("link_disconnect", whoami=v.whoami, nodeId=v.node_id, intersection=g.name,
-                        peer=client.peer, code=code, reason=reason, links=len(v.links))  # fmt: skip
+            self._event(
+                "link_disconnect",
+                whoami=v.whoami,
+                nodeId=v.node_id,
+                intersection=g.name,
+                peer=client.peer,
+                code=code,
+                reason=reason,
+                links=len(v.links),
+            )
             return
         if self.vehicles.get(v.whoami) is v:
             del self.vehicles[v.whoami]
         if v in g.members:
             g.members.remove(v)
         self._maybe_drop_group(g)
-        self._event("disconnect", whoami=v.whoami, nodeId=v.node_id, intersection=g.name, peer=client.peer,
-                    code=code, reason=reason)  # fmt: skip
+        self._event(
+            "disconnect",
+            whoami=v.whoami,
+            nodeId=v.node_id,
+            intersection=g.name,
+            peer=client.peer,
+            code=code,
+            reason=reason,
+        )
 
     def close(self, client: Client, code: int, reason: str, counter: str | None = None) -> None:
         if client.state == CLOSING:
@@ -503,22 +521,29 @@ class Hub:
         self._event("reject", peer=client.peer, code=code, reason=reason)
         self.close(client, code, reason, counter)
 
-    def _on_subscribe(self, client: Client, env: Envelope, sub: Any) -> None:
+    def _on_subscribe(self, client: Client, env: Envelope, sub: Subscribe | None) -> None:
         dt = env.data_type
         if dt != self.id_subscribe or sub is None:
             name = self.ms.name_of(dt) if dt in self.ms else f"id {dt}"
-            self._reject(client, CLOSE_PROTOCOL, f"first frame must be cic.Subscribe, got {name}",
-                         "rejected_protocol")  # fmt: skip
+            self._reject(client, CLOSE_PROTOCOL, f"first frame must be cic.Subscribe, got {name}", "rejected_protocol")
             return
         whoami = normalise_name(sub.whoami)
         if whoami is None:
-            self._reject(client, CLOSE_PROTOCOL, "whoami must be 1..64 printable characters (NFC) without spaces, "
-                         "invisible characters or commas", "rejected_protocol")  # fmt: skip
+            self._reject(
+                client,
+                CLOSE_PROTOCOL,
+                "whoami must be 1..64 printable characters (NFC) without spaces, invisible characters or commas",
+                "rejected_protocol",
+            )
             return
         intersection = normalise_name(sub.intersection or DEFAULT_GROUP)
         if intersection is None:
-            self._reject(client, CLOSE_PROTOCOL, "intersection must be 1..64 printable characters (NFC) without "
-                         "spaces, invisible characters or commas", "rejected_protocol")  # fmt: skip
+            self._reject(
+                client,
+                CLOSE_PROTOCOL,
+                "intersection must be 1..64 printable characters (NFC) without spaces, invisible characters or commas",
+                "rejected_protocol",
+            )
             return
         if not self.tokens.allows_vehicle(sub.token, whoami):
             self._reject(client, CLOSE_AUTH, "bad or missing token", "rejected_bad_token")
@@ -527,8 +552,9 @@ class Hub:
         if old is not None:
             session = int(sub.linkSession)
             if session == 0 or session != old.link_session:
-                self._reject(client, CLOSE_DUPLICATE, f"whoami {whoami} is already connected",
-                             "rejected_duplicate_whoami")  # fmt: skip
+                self._reject(
+                    client, CLOSE_DUPLICATE, f"whoami {whoami} is already connected", "rejected_duplicate_whoami"
+                )
             elif len(old.links) >= MAX_LINKS:
                 self._reject(client, CLOSE_DUPLICATE, "too many links", "rejected_too_many_links")
             else:
@@ -547,8 +573,15 @@ class Hub:
         client.name = whoami
         self.counters["subscriptions"] += 1
         self._ack(client, True, node_id)
-        self._event("subscribe", whoami=whoami, nodeId=node_id, intersection=intersection, peer=client.peer,
-                    vehicleType=v.vehicle_type, automation=v.automation)  # fmt: skip
+        self._event(
+            "subscribe",
+            whoami=whoami,
+            nodeId=node_id,
+            intersection=intersection,
+            peer=client.peer,
+            vehicleType=v.vehicle_type,
+            automation=v.automation,
+        )
 
     def _join(self, client: Client, v: Vehicle) -> None:
         """A redundant link joins the vehicle's subscription: same nodeId, same group, same sequence."""
@@ -563,11 +596,12 @@ class Hub:
         client.name = f"{v.whoami}#{v.links_joined}"  # per-link metrics need a label of their own
         self.counters["links_joined"] += 1
         self._ack(client, True, v.node_id)
-        self._event("link_join", whoami=v.whoami, nodeId=v.node_id, intersection=g.name, peer=client.peer,
-                    links=len(v.links))  # fmt: skip
+        self._event(
+            "link_join", whoami=v.whoami, nodeId=v.node_id, intersection=g.name, peer=client.peer, links=len(v.links)
+        )
 
     # -- status -------------------------------------------------------------------------------------
-    def _on_status(self, client: Client, v: Vehicle, env: Envelope, msg: Any) -> None:
+    def _on_status(self, client: Client, v: Vehicle, env: Envelope, msg: VehicleStatus) -> None:
         if msg.whoami != v.whoami and normalise_name(msg.whoami) != v.whoami:
             self.counters["dropped_spoofed"] += 1
             return
@@ -581,8 +615,14 @@ class Hub:
             return
         # Forwarded as Hermes encodes it, not as received: senderStamp = its nodeId, received = now.
         try:
-            frame = frame_payload(self.id_status, self.ms.encode(msg), sender_stamp=v.node_id, sent=env.sent,
-                                  received=TimeStamp.from_micros(self.wall_us()), sample=env.sample)  # fmt: skip
+            frame = frame_payload(
+                self.id_status,
+                self.ms.encode(msg),
+                sender_stamp=v.node_id,
+                sent=env.sent,
+                received=TimeStamp.from_micros(self.wall_us()),
+                sample=env.sample,
+            )
         except EncodeError as exc:
             self._malformed(client, f"status cannot be forwarded: {exc}")
             return
@@ -609,11 +649,16 @@ class Hub:
         f = v.stale_frame
         if f is None:
             m = self._cls_status()
-            m.CopyFrom(v.msg)
+            m.CopyFrom(v.msg)  # a vehicle with a frame has its message
             m.connectionStatus = 0
-            f = v.stale_frame = frame_payload(self.id_status, self.ms.encode(m), sender_stamp=v.node_id,
-                                              sent=v.sent, received=TimeStamp.from_micros(self.wall_us()),
-                                              sample=v.sample)  # fmt: skip
+            f = v.stale_frame = frame_payload(
+                self.id_status,
+                self.ms.encode(m),
+                sender_stamp=v.node_id,
+                sent=v.sent,
+                received=TimeStamp.from_micros(self.wall_us()),
+                sample=v.sample,
+            )
         return f
 
     # -- ticks --------------------------------------------------------------------------------------
@@ -703,6 +748,7 @@ class Hub:
 
     def _vehicle_json(self, v: Vehicle) -> dict[str, Any]:
         m = v.msg
+        assert m is not None  # only vehicles that sent a status are shown
         lat, lon = float(m.latitude), float(m.longitude)
         return {
             "nodeId": v.node_id,
@@ -781,8 +827,16 @@ class Hub:
     def _group(self, name: str) -> Group:
         g = self.groups.get(name)
         if g is None:
-            tu = self._cls_tu(connectedNodes=0, globalSequence=0, globalTimestamp=0, serverEpoch=self.server_epoch,
-                              priorityVehicle="", forcedOrder="", vehicleCount=0, intersection=name)  # fmt: skip
+            tu = self._cls_tu(
+                connectedNodes=0,
+                globalSequence=0,
+                globalTimestamp=0,
+                serverEpoch=self.server_epoch,
+                priorityVehicle="",
+                forcedOrder="",
+                vehicleCount=0,
+                intersection=name,
+            )
             g = self.groups[name] = Group(name, tu)
         return g
 

@@ -40,9 +40,13 @@ _PLAIN = (
 class HermesCollector(Collector):
     """Collects from a hub and a function giving per-client queue state ``(kind, name, depth, buffered, dropped)``."""
 
-    def __init__(self, hub: Hub, clients: Callable[[], Iterable[tuple[str, str, int, int, int]]],
-                 extra: Callable[[], dict[str, float]],
-                 ticks: Callable[[], tuple[list[tuple[str, float]], float]] | None = None) -> None:  # fmt: skip
+    def __init__(
+        self,
+        hub: Hub,
+        clients: Callable[[], Iterable[tuple[str, str, int, int, int]]],
+        extra: Callable[[], dict[str, float]],
+        ticks: Callable[[], tuple[list[tuple[str, float]], float]] | None = None,
+    ) -> None:
         self.hub = hub
         self.clients = clients
         self.extra = extra
@@ -61,8 +65,9 @@ class HermesCollector(Collector):
         yield open_
         yield GaugeMetricFamily("hermes_vehicles_subscribed", "Vehicles subscribed now", value=subscribed)
         redundant = sum(len(v.links) - 1 for v in self.hub.vehicles.values())
-        yield GaugeMetricFamily("hermes_redundant_links", "Open vehicle links beyond each vehicle's first",
-                                value=redundant)  # fmt: skip
+        yield GaugeMetricFamily(
+            "hermes_redundant_links", "Open vehicle links beyond each vehicle's first", value=redundant
+        )
         total = CounterMetricFamily("hermes_connections", "Connections accepted", labels=["kind"])
         total.add_metric(["vehicle"], c["connections_vehicle"])
         total.add_metric(["monitor"], c["connections_monitor"])
@@ -76,8 +81,9 @@ class HermesCollector(Collector):
         for key, reason in DROP_REASONS.items():
             drops.add_metric([reason], c[key])
         yield drops
-        rej = CounterMetricFamily("hermes_closed", "Connections Hermes rejected or closed, by reason",
-                                  labels=["reason"])  # fmt: skip
+        rej = CounterMetricFamily(
+            "hermes_closed", "Connections Hermes rejected or closed, by reason", labels=["reason"]
+        )
         for key, reason in _REJECT_REASONS.items():
             rej.add_metric([reason], c[key])
         yield rej
@@ -85,12 +91,15 @@ class HermesCollector(Collector):
             yield CounterMetricFamily(f"hermes_{key}", key.replace("_", " "), value=c[key])
         yield GaugeMetricFamily("hermes_global_sequence", "Next globalSequence", value=self.hub.global_sequence)
         yield GaugeMetricFamily("hermes_server_epoch_microseconds", "serverEpoch", value=self.hub.server_epoch)
-        depth = GaugeMetricFamily("hermes_client_queue_depth", "Updates waiting in a client's send queue",
-                                  labels=["kind", "client"])  # fmt: skip
-        buffered = GaugeMetricFamily("hermes_client_write_buffer_bytes", "Bytes in a client's transport buffer",
-                                     labels=["kind", "client"])  # fmt: skip
-        dropped = CounterMetricFamily("hermes_client_dropped", "Updates a slow client lost (oldest first)",
-                                      labels=["kind", "client"])  # fmt: skip
+        depth = GaugeMetricFamily(
+            "hermes_client_queue_depth", "Updates waiting in a client's send queue", labels=["kind", "client"]
+        )
+        buffered = GaugeMetricFamily(
+            "hermes_client_write_buffer_bytes", "Bytes in a client's transport buffer", labels=["kind", "client"]
+        )
+        dropped = CounterMetricFamily(
+            "hermes_client_dropped", "Updates a slow client lost (oldest first)", labels=["kind", "client"]
+        )
         for kind, name, d, b, n in self.clients():
             depth.add_metric([kind, name], d)
             buffered.add_metric([kind, name], b)
@@ -100,8 +109,12 @@ class HermesCollector(Collector):
         yield dropped
         if self.ticks is not None:
             buckets, tick_sum = self.ticks()
-            yield HistogramMetricFamily("hermes_tick_seconds", "Time one traffic update takes to build and write to "
-                                        "every client", buckets=buckets, sum_value=tick_sum)  # fmt: skip
+            yield HistogramMetricFamily(
+                "hermes_tick_seconds",
+                "Time one traffic update takes to build and write to every client",
+                buckets=buckets,
+                sum_value=tick_sum,
+            )
         for key, value in self.extra().items():
             yield GaugeMetricFamily(f"hermes_{key}", key.replace("_", " "), value=value)
 

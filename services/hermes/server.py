@@ -190,8 +190,11 @@ class _HermesConnection(ServerConnection):
         client = self.hermes_client
         if client is not None:
             p = self.protocol
-            code = p.close_sent.code if p.close_sent is not None else (
-                p.close_rcvd.code if p.close_rcvd is not None else None)  # fmt: skip
+            code = (
+                p.close_sent.code
+                if p.close_sent is not None
+                else (p.close_rcvd.code if p.close_rcvd is not None else None)
+            )
             reason = p.close_sent.reason if p.close_sent is not None else ""
             self.hermes.hub.disconnect(client, code, reason)
         self.backlog = None
@@ -252,7 +255,7 @@ class _HermesConnection(ServerConnection):
     def _handle_events(self, events: list[Event]) -> None:
         for ev in events:
             if ev.__class__ is DataMessage:
-                self._deliver(ev.payload, ev.text)  # type: ignore[union-attr]
+                self._deliver(ev.payload, ev.text)
             else:
                 super().data_received(ev.raw)  # type: ignore[union-attr]
                 if not self.fast:
@@ -409,17 +412,34 @@ class HermesServer:
                 self._log_fh = open(cfg.log_file, "a", encoding="utf-8", buffering=1)  # noqa: SIM115
             except OSError as exc:
                 raise ConfigError(f"cannot open event log {cfg.log_file}: {exc}") from exc
-        self.hub = Hub(self._transport, rate=cfg.rate, stale_ms=cfg.stale_ms, relay=cfg.relay,
-                       server_epoch=epoch, tokens=self.tokens, limits=cfg.limits,
-                       groups=[i.name for i in self.intersections], on_event=self._event)  # fmt: skip
-        self._metrics_registry = new_registry(HermesCollector(self.hub, self._client_queues, self._extra_metrics,
-                                                              self._tick_histogram))  # fmt: skip
-        self.http = HermesHttp(self.hub, self.tokens, rate=cfg.rate, intersections=self.intersections,
-                               metrics_text=self.metrics_text, last_tick=lambda: self._last_tick_mono,
-                               started=time.monotonic())  # fmt: skip
+        self.hub = Hub(
+            self._transport,
+            rate=cfg.rate,
+            stale_ms=cfg.stale_ms,
+            relay=cfg.relay,
+            server_epoch=epoch,
+            tokens=self.tokens,
+            limits=cfg.limits,
+            groups=[i.name for i in self.intersections],
+            on_event=self._event,
+        )
+        self._metrics_registry = new_registry(
+            HermesCollector(self.hub, self._client_queues, self._extra_metrics, self._tick_histogram)
+        )
+        self.http = HermesHttp(
+            self.hub,
+            self.tokens,
+            rate=cfg.rate,
+            intersections=self.intersections,
+            metrics_text=self.metrics_text,
+            last_tick=lambda: self._last_tick_mono,
+            started=time.monotonic(),
+        )
         if not self.tokens.enabled:
-            log.warning("Hermes runs OPEN (no --auth file): any client may subscribe as any vehicle, "
-                        "monitor and set control-side info")  # fmt: skip
+            log.warning(
+                "Hermes runs OPEN (no --auth file): any client may subscribe as any vehicle, "
+                "monitor and set control-side info"
+            )
         self._ws_server = await serve(
             self._handler,
             cfg.host,
@@ -444,11 +464,26 @@ class HermesServer:
         self.port = sock.getsockname()[1]
         self._started_mono = time.monotonic()
         self._tick_task = asyncio.get_running_loop().create_task(self._tick_loop(), name="hermes-tick")
-        self._event({"event": "start", "url": self.url, "serverEpoch": epoch, "rate": cfg.rate,
-                     "relay": cfg.relay, "auth": self.tokens.enabled})  # fmt: skip
+        self._event(
+            {
+                "event": "start",
+                "url": self.url,
+                "serverEpoch": epoch,
+                "rate": cfg.rate,
+                "relay": cfg.relay,
+                "auth": self.tokens.enabled,
+            }
+        )
         auth = "on" if self.tokens.enabled else "OFF"
-        log.info("Hermes listening on %s (rate %.1f Hz, stale %.0f ms, relay %s, auth %s, epoch %d)",
-                 self.url, cfg.rate, cfg.stale_ms, cfg.relay, auth, epoch)  # fmt: skip
+        log.info(
+            "Hermes listening on %s (rate %.1f Hz, stale %.0f ms, relay %s, auth %s, epoch %d)",
+            self.url,
+            cfg.rate,
+            cfg.stale_ms,
+            cfg.relay,
+            auth,
+            epoch,
+        )
 
     async def close(self) -> None:
         if self._tick_task is not None:
@@ -573,8 +608,9 @@ class HermesServer:
             ws._deliver(data, text)
         timer = None
         if client.kind == "vehicle":
-            timer = asyncio.get_running_loop().call_later(self.config.subscribe_timeout, self._subscribe_timeout,
-                                                          client)  # fmt: skip
+            timer = asyncio.get_running_loop().call_later(
+                self.config.subscribe_timeout, self._subscribe_timeout, client
+            )
         try:
             await ws.wait_closed()
         finally:
@@ -606,8 +642,11 @@ class HermesServer:
         return buckets, self.tick_seconds_sum
 
     def _extra_metrics(self) -> dict[str, float]:
-        return {"tick_seconds_last": self.tick_seconds_last, "tick_seconds_max": self.tick_seconds_max,
-                "rate_hz": self.config.rate}  # fmt: skip
+        return {
+            "tick_seconds_last": self.tick_seconds_last,
+            "tick_seconds_max": self.tick_seconds_max,
+            "rate_hz": self.config.rate,
+        }
 
     def _event(self, doc: dict[str, Any]) -> None:
         log.debug("event %s", doc)

@@ -18,16 +18,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=port_number, default=8080, help="TCP port (0: any free port; default 8080)")
     p.add_argument("--rate", type=positive_float, default=20.0, help="traffic updates per second (default 20)")
-    p.add_argument("--stale-ms", type=positive_float, default=500.0,
-                   help="a vehicle with no status for this long is sent as inactive (default 500)")  # fmt: skip
-    p.add_argument("--relay", choices=("periodic", "immediate"), default="periodic",
-                   help="immediate: also forward each accepted status to its group at once")  # fmt: skip
-    p.add_argument("--auth", default=None, metavar="FILE",
-                   help="YAML token file (roles vehicle/monitor/operator); without it Hermes runs open")  # fmt: skip
+    p.add_argument(
+        "--stale-ms",
+        type=positive_float,
+        default=500.0,
+        help="a vehicle with no status for this long is sent as inactive (default 500)",
+    )
+    p.add_argument(
+        "--relay",
+        choices=("periodic", "immediate"),
+        default="periodic",
+        help="immediate: also forward each accepted status to its group at once",
+    )
+    p.add_argument(
+        "--auth",
+        default=None,
+        metavar="FILE",
+        help="YAML token file (roles vehicle/monitor/operator); without it Hermes runs open",
+    )
     p.add_argument("--tls-cert", default=None, metavar="FILE", help="PEM certificate: serve wss:// and https://")
     p.add_argument("--tls-key", default=None, metavar="FILE", help="PEM private key for --tls-cert")
-    p.add_argument("--intersection", action="append", default=[], metavar="FILE",
-                   help="intersection YAML file for the monitor page (repeatable)")  # fmt: skip
+    p.add_argument(
+        "--intersection",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="intersection YAML file for the monitor page (repeatable)",
+    )
     p.add_argument("--log", default=None, metavar="FILE", help="JSON-lines event log (subscriptions, closes, control)")
     p.add_argument("--max-message-size", type=int, default=65536, help="largest incoming message in bytes")
     p.add_argument("--queue-size", type=int, default=64, help="updates queued per backed-up client")

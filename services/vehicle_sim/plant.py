@@ -227,7 +227,6 @@ class SimCounters(Counters):
     can_ticks_silent: int = 0
 
 
-
 @dataclass
 class VehicleModel:
     """One simulated vehicle on its path; the pure core of :mod:`services.vehicle_sim`."""

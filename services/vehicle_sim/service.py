@@ -285,11 +285,19 @@ class VehicleSim:
         self._t0 = loop.time()
         self.epoch_utc = time.time() if self.epoch_utc_arg is None else self.epoch_utc_arg
         self.started.set()
-        log.info("%s: %s vehicle on path %s from p=%.1f m at %.2f m/s (time scale %g)", self.model.whoami,
-                 "human-driven" if self.model.human else "autonomous", self.model.path.name, self.model.p0,
-                 self.model.v0, self.time_scale)  # fmt: skip
-        tasks = [asyncio.create_task(self._every(self.nmea_rate, self._nmea_tick), name="nmea"),
-                 asyncio.create_task(self._every(self.can_rate, self._can_tick), name="can")]  # fmt: skip
+        log.info(
+            "%s: %s vehicle on path %s from p=%.1f m at %.2f m/s (time scale %g)",
+            self.model.whoami,
+            "human-driven" if self.model.human else "autonomous",
+            self.model.path.name,
+            self.model.p0,
+            self.model.v0,
+            self.time_scale,
+        )
+        tasks = [
+            asyncio.create_task(self._every(self.nmea_rate, self._nmea_tick), name="nmea"),
+            asyncio.create_task(self._every(self.can_rate, self._can_tick), name="can"),
+        ]
         try:
             if self.duration:
                 while self.sim_time() < self.duration:
@@ -323,8 +331,13 @@ class VehicleSim:
 
     def status(self) -> dict[str, Any]:
         self._advance()
-        return {"whoami": self.model.whoami, "started": self._t0 is not None, **self.model.state(),
-                "automated": self.model.automated, "faults": self.model.faults.as_dict()}  # fmt: skip
+        return {
+            "whoami": self.model.whoami,
+            "started": self._t0 is not None,
+            **self.model.state(),
+            "automated": self.model.automated,
+            "faults": self.model.faults.as_dict(),
+        }
 
     # -- lifecycle -------------------------------------------------------------------------------------
     async def start(self) -> VehicleSim:
@@ -383,8 +396,12 @@ class VehicleSim:
         d: dict[str, Any] = dict(self.model.counters.as_dict())
         d.update({f"sim_damaged_{k}": v for k, v in self.model.corruptor.counts.items()})
         if self.tcp is not None:
-            d.update(nmea_tcp_port=self.tcp.port, nmea_clients=self.tcp.clients, nmea_connects=self.tcp.connects,
-                     nmea_slow_clients=self.tcp.slow_clients)  # fmt: skip
+            d.update(
+                nmea_tcp_port=self.tcp.port,
+                nmea_clients=self.tcp.clients,
+                nmea_connects=self.tcp.connects,
+                nmea_slow_clients=self.tcp.slow_clients,
+            )
         d["nmea_udp_send_errors"] = self.udp_send_errors
         if self.control is not None:
             d["control_port"] = self.control.port
@@ -425,10 +442,19 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--time-scale", type=float, default=1.0, help="simulated seconds per wall second (default 1)")
     t.add_argument("--start-delay", type=float, default=0.0, help="wall seconds before the vehicle starts")
     t.add_argument("--duration", type=float, default=0.0, help="simulated seconds to run (0: until stopped)")
-    t.add_argument("--control-port", type=int, default=None,
-                   help="fault-injection control socket on 127.0.0.1 (0: ephemeral; default: none)")  # fmt: skip
-    t.add_argument("--fault", action="append", default=[], metavar="NAME[:ARG]@START[:END]",
-                   help="scheduled fault in simulated seconds, e.g. gnss-dropout:nofix@10:15 (repeatable)")  # fmt: skip
+    t.add_argument(
+        "--control-port",
+        type=int,
+        default=None,
+        help="fault-injection control socket on 127.0.0.1 (0: ephemeral; default: none)",
+    )
+    t.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        metavar="NAME[:ARG]@START[:END]",
+        help="scheduled fault in simulated seconds, e.g. gnss-dropout:nofix@10:15 (repeatable)",
+    )
     t.add_argument("--seed", type=int, default=0, help="seed of the NMEA corruption")
     return p
 
@@ -450,9 +476,16 @@ async def run(args: argparse.Namespace, stop: asyncio.Event, health: Health) -> 
         raise ConfigError(f"--can-rate must be in 1..1000 Hz, got {args.can_rate}")
     if args.nmea_tcp_port is None and args.nmea_udp is None:
         log.warning("no --nmea-tcp-port and no --nmea-udp: no NMEA is served")
-    model = load_vehicle(args.scenario, args.vehicle, intersection=args.intersection,
-                         gnss_quality=args.gnss_quality, with_hdt=not args.no_hdt, with_gns=args.with_gns,
-                         seed=args.seed, schedule=_schedule(args.fault))  # fmt: skip
+    model = load_vehicle(
+        args.scenario,
+        args.vehicle,
+        intersection=args.intersection,
+        gnss_quality=args.gnss_quality,
+        with_hdt=not args.no_hdt,
+        with_gns=args.with_gns,
+        seed=args.seed,
+        schedule=_schedule(args.fault),
+    )
     sim = VehicleSim(
         model=model,
         nmea_tcp=None if args.nmea_tcp_port is None else (args.nmea_host, args.nmea_tcp_port),

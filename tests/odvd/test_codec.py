@@ -47,13 +47,19 @@ def test_v1_envelope_is_byte_identical_to_libcluon() -> None:
 @pytest.mark.parametrize(
     ("name", "fields", "hexbytes"),
     [
-        ("opendlv.proxy.GeodeticWgs84Reading", {"latitude": 57.7, "longitude": 11.9},
-         "099a99999999d94c4019cdcccccccccc2740"),
+        (
+            "opendlv.proxy.GeodeticWgs84Reading",
+            {"latitude": 57.7, "longitude": 11.9},
+            "099a99999999d94c4019cdcccccccccc2740",
+        ),
         ("opendlv.proxy.GeodeticWgs84Reading", {}, "090000000000000000190000000000000000"),
         ("opendlv.proxy.GeodeticHeadingReading", {"northHeading": 1.5}, "0d0000c03f"),
         ("opendlv.proxy.GroundSpeedReading", {"groundSpeed": 12.5}, "0d00004841"),
-        ("opendlv.proxy.AccelerationReading", {"accelerationX": 0.5, "accelerationY": -1, "accelerationZ": 9.81},
-         "0d0000003f15000080bf1dc3f51c41"),
+        (
+            "opendlv.proxy.AccelerationReading",
+            {"accelerationX": 0.5, "accelerationY": -1, "accelerationZ": 9.81},
+            "0d0000003f15000080bf1dc3f51c41",
+        ),
         ("opendlv.proxy.PedalPositionRequest", {"position": 0.25}, "0d0000803e"),
         ("opendlv.proxy.GroundDecelerationRequest", {"groundDeceleration": 2.0}, "0d00000040"),
         ("opendlv.proxy.SwitchStateReading", {"state": -1}, "0801"),
@@ -63,7 +69,7 @@ def test_v1_envelope_is_byte_identical_to_libcluon() -> None:
         ("opendlv.proxy.PulseWidthModulationRequest", {"dutyCycleNs": 1500000}, "08e0c65b"),
         ("cluon.data.TimeStamp", {"seconds": -1, "microseconds": 999999}, "080110fe887a"),
     ],
-)  # fmt: skip
+)
 def test_v2_payloads_match_libcluon(name: str, fields: dict[str, object], hexbytes: str) -> None:
     msg = ms.new(name, **fields)
     assert ms.encode(msg).hex() == hexbytes
@@ -78,8 +84,9 @@ def test_v2_empty_envelope_frame() -> None:
 def test_v3_libcluon_unit_test_vector() -> None:
     payload = ms.encode(ms.new("cluon.data.TimeStamp", seconds=3, microseconds=4))
     env = Envelope(12, payload, TimeStamp(1, 2), TimeStamp(10, 20), TimeStamp(100, 200), 2)
-    expected = bytes.fromhex("0da41e0000 0818 1204 08061008 1a04 08021004 2204 08141028 2a06 08c801 109003 3002"
-                             .replace(" ", ""))  # fmt: skip
+    expected = bytes.fromhex(
+        "0da41e0000 0818 1204 08061008 1a04 08021004 2204 08141028 2a06 08c801 109003 3002".replace(" ", "")
+    )
     assert encode_frame(env) == expected
     assert decode_frame(expected) == env
 
@@ -102,8 +109,7 @@ def test_d3_first_duplicate_field_wins() -> None:
 
 
 def test_d4_fields_in_reverse_order() -> None:
-    env = decode_frame(bytes.fromhex(
-        "0da422000030072a0808808290d90c100a121219cdcccccccccc2740099a99999999d94c400826"))  # fmt: skip
+    env = decode_frame(bytes.fromhex("0da422000030072a0808808290d90c100a121219cdcccccccccc2740099a99999999d94c400826"))
     assert (env.data_type, env.sender_stamp) == (19, 7)
     assert env.sample == TimeStamp(1704067200, 5)
     assert env.sent == TimeStamp(0, 0) and env.received == TimeStamp(0, 0)
@@ -148,9 +154,16 @@ def test_frame_size_limit() -> None:
 
 @pytest.mark.parametrize(
     "data",
-    [b"", b"\x0d", b"\x0d\xa4\x05\x00", b"\x0c\xa4\x00\x00\x00", b"\x0d\xa5\x00\x00\x00",
-     b"\x0d\xa4\x10\x00\x00\x08\x26", b"\x0d\xa4\xff\xff\xff" + b"\x00" * 100],
-)  # fmt: skip
+    [
+        b"",
+        b"\x0d",
+        b"\x0d\xa4\x05\x00",
+        b"\x0c\xa4\x00\x00\x00",
+        b"\x0d\xa5\x00\x00\x00",
+        b"\x0d\xa4\x10\x00\x00\x08\x26",
+        b"\x0d\xa4\xff\xff\xff" + b"\x00" * 100,
+    ],
+)
 def test_bad_frames_raise_frame_error(data: bytes) -> None:
     with pytest.raises(FrameError):
         decode_frame(data)
@@ -161,8 +174,9 @@ def test_trailing_bytes_after_a_datagram_frame_are_ignored() -> None:
 
 
 def test_iter_frames_reads_back_to_back_frames_and_rejects_a_cut_tail() -> None:
-    frames = [ms.frame(ms.new("opendlv.proxy.GroundSpeedReading", groundSpeed=float(i)), sender_stamp=i)
-              for i in range(5)]  # fmt: skip
+    frames = [
+        ms.frame(ms.new("opendlv.proxy.GroundSpeedReading", groundSpeed=float(i)), sender_stamp=i) for i in range(5)
+    ]
     buf = b"".join(frames)
     assert [e.sender_stamp for e in iter_frames(buf)] == list(range(5))
     got = []
@@ -175,10 +189,16 @@ def test_iter_frames_reads_back_to_back_frames_and_rejects_a_cut_tail() -> None:
 # --- property tests ------------------------------------------------------------------------------
 
 _INT_LIMITS = {
-    "int8": (-(2**7), 2**7 - 1), "int16": (-(2**15), 2**15 - 1), "int32": (-(2**31), 2**31 - 1),
-    "int64": (-(2**63), 2**63 - 1), "uint8": (0, 255), "uint16": (0, 65535), "uint32": (0, 2**32 - 1),
-    "uint64": (0, 2**64 - 1), "char": (0, 255),
-}  # fmt: skip
+    "int8": (-(2**7), 2**7 - 1),
+    "int16": (-(2**15), 2**15 - 1),
+    "int32": (-(2**31), 2**31 - 1),
+    "int64": (-(2**63), 2**63 - 1),
+    "uint8": (0, 255),
+    "uint16": (0, 65535),
+    "uint32": (0, 2**32 - 1),
+    "uint64": (0, 2**64 - 1),
+    "char": (0, 255),
+}
 
 
 def _f32(x: float) -> float:
@@ -208,8 +228,12 @@ def _message_strategy(spec: MessageSpec) -> st.SearchStrategy[dict[str, object]]
 
 @pytest.mark.parametrize("name", ms.names)
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(data=st.data(), stamp=st.integers(0, 2**32 - 1), sec=st.integers(-(2**31), 2**31 - 1),
-       usec=st.integers(-(2**31), 2**31 - 1))  # fmt: skip
+@given(
+    data=st.data(),
+    stamp=st.integers(0, 2**32 - 1),
+    sec=st.integers(-(2**31), 2**31 - 1),
+    usec=st.integers(-(2**31), 2**31 - 1),
+)
 def test_round_trip_every_message_type(name: str, data: st.DataObject, stamp: int, sec: int, usec: int) -> None:
     values = data.draw(_message_strategy(ms.spec(name)))
     msg = ms.from_dict(name, values)
@@ -246,8 +270,12 @@ def test_random_bytes_raise_only_frame_error(data: bytes) -> None:
             env = decode_frame(candidate)
         except FrameError:
             continue
-        for name in ("opendlv.proxy.GeodeticWgs84Reading", "cic.VehicleStatus", "cic.NeighbourState",
-                     "opendlv.system.LogMessage"):  # fmt: skip
+        for name in (
+            "opendlv.proxy.GeodeticWgs84Reading",
+            "cic.VehicleStatus",
+            "cic.NeighbourState",
+            "opendlv.system.LogMessage",
+        ):
             try:
                 ms.decode(name, env.payload)
             except FrameError:
@@ -324,8 +352,12 @@ def test_decode_frame_applies_first_wins_and_narrow_rules() -> None:
 
 
 @settings(max_examples=200, deadline=None)
-@given(dt=st.integers(-(2**31), 2**31 - 1), payload=st.binary(max_size=300), stamp=st.integers(0, 2**32 - 1),
-       ts=st.tuples(*[st.integers(-(2**31), 2**31 - 1)] * 6))  # fmt: skip
+@given(
+    dt=st.integers(-(2**31), 2**31 - 1),
+    payload=st.binary(max_size=300),
+    stamp=st.integers(0, 2**32 - 1),
+    ts=st.tuples(*[st.integers(-(2**31), 2**31 - 1)] * 6),
+)
 def test_frame_payload_equals_the_envelope_path(dt: int, payload: bytes, stamp: int, ts: tuple[int, ...]) -> None:
     sent, received, sample = TimeStamp(*ts[0:2]), TimeStamp(*ts[2:4]), TimeStamp(*ts[4:6])
     fast = frame_payload(dt, payload, sender_stamp=stamp, sent=sent, received=received, sample=sample)

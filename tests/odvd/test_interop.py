@@ -41,8 +41,9 @@ def test_libcluon_receives_our_frames_unchanged(live_exchange: dict[str, list[di
         assert abs(float(r["sent"]) - float(s["sent"])) < 1e-6  # type: ignore[arg-type]
         assert abs(float(r["sample"]) - float(s["sample"])) < 1e-6  # type: ignore[arg-type]
     # libcluon's generated protobuf classes decode our payloads to the values we sent.
-    by_type = {m["dataType"]: d for m, d in zip(live_exchange["from_ours"], live_exchange["decoded_by_ref"],
-                                                strict=True)}  # fmt: skip
+    by_type = {
+        m["dataType"]: d for m, d in zip(live_exchange["from_ours"], live_exchange["decoded_by_ref"], strict=True)
+    }
     assert by_type[19] == {"latitude": 57.7, "longitude": 11.9}
     assert by_type[7402]["whoami"] == "XC90" and by_type[7402]["localSequence"] == 42
     assert by_type[7402]["localTimestamp"] == -5 and by_type[7402]["inputsStale"] is True
@@ -74,8 +75,9 @@ def _recording(tmp_path: Path) -> tuple[Path, list[Envelope]]:
         ms.new("cic.VehicleStatus", whoami="S90", heading=3.14159, localTimestamp=-12345678901234, inputsStale=True),
     ]
     for i, (msg, s) in enumerate(zip(msgs, samples, strict=True)):
-        env = ms.envelope(msg, sender_stamp=i % 3, sent=TimeStamp(1704067200 + i, 123456),
-                          sample=TimeStamp(1704067300 + s, 5))  # fmt: skip
+        env = ms.envelope(
+            msg, sender_stamp=i % 3, sent=TimeStamp(1704067200 + i, 123456), sample=TimeStamp(1704067300 + s, 5)
+        )
         env.received = TimeStamp(1704067400 + i, 7)
         envs.append(env)
     path = tmp_path / "t.rec"
@@ -100,8 +102,12 @@ def test_cluon_rec2csv_reads_our_recording_as_we_do(tmp_path: Path, pycluon_bin:
     for odvd in DEFAULT_ODVD_FILES:
         out = tmp_path / odvd.stem
         out.mkdir()
-        subprocess.run([str(pycluon_bin / "cluon-rec2csv"), f"--rec={path}", f"--odvd={odvd}"], cwd=out,
-                       check=True, capture_output=True)  # fmt: skip
+        subprocess.run(
+            [str(pycluon_bin / "cluon-rec2csv"), f"--rec={path}", f"--odvd={odvd}"],
+            cwd=out,
+            check=True,
+            capture_output=True,
+        )
         theirs.update({p.name: p.read_text() for p in out.glob("*.csv")})
     assert sorted(theirs) == sorted(ours)
     for name in ours:
@@ -110,8 +116,12 @@ def test_cluon_rec2csv_reads_our_recording_as_we_do(tmp_path: Path, pycluon_bin:
 
 def test_cluon_replay_re_encodes_our_frames_byte_for_byte(tmp_path: Path, pycluon_bin: Path) -> None:
     path, envs = _recording(tmp_path)
-    r = subprocess.run([str(pycluon_bin / "cluon-replay"), "--stdout", "--nodelay", str(path)],
-                       capture_output=True, timeout=60, check=True)  # fmt: skip
+    r = subprocess.run(
+        [str(pycluon_bin / "cluon-replay"), "--stdout", "--nodelay", str(path)],
+        capture_output=True,
+        timeout=60,
+        check=True,
+    )
     out = list(iter_frames(r.stdout))
     assert [e.data_type for e in out[:2]] == [10, 10]  # cluon-replay starts with two PlayerStatus ...
     replayed = [e for e in out if e.data_type != 10]  # ... and sends more of them as it goes

@@ -38,7 +38,12 @@ def test_grammar_package_comments_ids_defaults_nested() -> None:
     assert [(f.name, f.id) for f in inner.fields] == [("a", 1), ("s", 2)]
     assert inner.fields[1].default == "hi there"
     assert [(f.name, f.id, f.default) for f in outer.fields] == [
-        ("inner", 1, None), ("big", 2, 2**64 - 1), ("d", 3, -1.5), ("flag", 4, True), ("f", 5, 2.0), ("k", 6, None),
+        ("inner", 1, None),
+        ("big", 2, 2**64 - 1),
+        ("d", 3, -1.5),
+        ("flag", 4, True),
+        ("f", 5, 2.0),
+        ("k", 6, None),
     ]
     assert outer.fields[0].type == "demo.pkg.Inner"
     assert empty.fields == ()
@@ -111,20 +116,21 @@ def test_extension_ids_collide_with_nothing_in_the_standard_set() -> None:
         assert [(f.type, f.name, f.id) for f in m.fields] == [(f.type, f.name, f.id) for f in ref.fields]
 
 
-@pytest.mark.parametrize("text", [GRAMMAR,
-                                  "message A [id = 1] {}", "message a.b.C [id = 7] { a.b.C2 x [id = 1]; }"])
+@pytest.mark.parametrize("text", [GRAMMAR, "message A [id = 1] {}", "message a.b.C [id = 7] { a.b.C2 x [id = 1]; }"])
 def test_proto_text_equals_cluon_msc(tmp_path: Path, pycluon_bin: Path, text: str) -> None:
     src = tmp_path / "spec.odvd"
     src.write_text(text)
-    ref = subprocess.run([str(pycluon_bin / "cluon-msc"), "--proto", str(src)], capture_output=True, text=True,
-                         check=True).stdout  # fmt: skip
+    ref = subprocess.run(
+        [str(pycluon_bin / "cluon-msc"), "--proto", str(src)], capture_output=True, text=True, check=True
+    ).stdout
     assert to_proto(parse_odvd(text)) == ref
 
 
 @pytest.mark.parametrize("path", DEFAULT_ODVD_FILES, ids=lambda p: p.name)
 def test_cic_odvd_proto_command_equals_cluon_msc(pycluon_bin: Path, path: Path, cic: list[str]) -> None:
-    ref = subprocess.run([str(pycluon_bin / "cluon-msc"), "--proto", str(path)], capture_output=True, text=True,
-                         check=True).stdout  # fmt: skip
+    ref = subprocess.run(
+        [str(pycluon_bin / "cluon-msc"), "--proto", str(path)], capture_output=True, text=True, check=True
+    ).stdout
     ours = subprocess.run([*cic, "odvd", "proto", str(path)], capture_output=True, text=True, check=True).stdout
     assert ours == ref
 

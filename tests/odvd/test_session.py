@@ -56,8 +56,7 @@ async def test_own_datagrams_are_filtered_but_other_sessions_in_process_receive_
 
 
 async def test_a_session_does_not_see_another_cid() -> None:
-    async with OD4Session(103, mcast_if=LO) as a, OD4Session(104, mcast_if=LO) as b, \
-            OD4Session(104, mcast_if=LO) as c:  # fmt: skip
+    async with OD4Session(103, mcast_if=LO) as a, OD4Session(104, mcast_if=LO) as b, OD4Session(104, mcast_if=LO) as c:
         seen_a = []
         a.on_envelope(seen_a.append)
         seen_b = []
@@ -142,8 +141,11 @@ async def test_a_plain_socket_bound_to_the_group_gets_libcluon_framing() -> None
     rx.bind((group_address(109), 12175))
     import struct
 
-    rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
-                  struct.pack("=4s4s", socket.inet_aton(group_address(109)), socket.inet_aton(LO)))  # fmt: skip
+    rx.setsockopt(
+        socket.IPPROTO_IP,
+        socket.IP_ADD_MEMBERSHIP,
+        struct.pack("=4s4s", socket.inet_aton(group_address(109)), socket.inet_aton(LO)),
+    )
     rx.settimeout(2)
     try:
         async with OD4Session(109, mcast_if=LO) as a:

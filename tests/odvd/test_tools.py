@@ -20,8 +20,12 @@ def _spawn(cic: list[str], *args: str) -> subprocess.Popen[str]:
 
 
 def _send(cic: list[str], cid: int, type_: str, fields: dict[str, object], stamp: int = 0) -> None:
-    subprocess.run([*cic, "od4", "send", f"--cid={cid}", *LO, "--type", type_, "--json", json.dumps(fields),
-                    "--id", str(stamp)], check=True, capture_output=True, timeout=30)  # fmt: skip
+    subprocess.run(
+        [*cic, "od4", "send", f"--cid={cid}", *LO, "--type", type_, "--json", json.dumps(fields), "--id", str(stamp)],
+        check=True,
+        capture_output=True,
+        timeout=30,
+    )
 
 
 def test_send_is_seen_by_dump(cic: list[str]) -> None:
@@ -33,7 +37,9 @@ def test_send_is_seen_by_dump(cic: list[str]) -> None:
     assert dump.returncode == 0, err
     docs = [json.loads(line) for line in out.splitlines()]
     assert [(d["type"], d["senderStamp"]) for d in docs] == [
-        ("opendlv.proxy.GeodeticWgs84Reading", 3), ("cic.ControllerState", 5)]  # fmt: skip
+        ("opendlv.proxy.GeodeticWgs84Reading", 3),
+        ("cic.ControllerState", 5),
+    ]
     assert docs[0]["message"] == {"latitude": 57.7, "longitude": 11.9}
     assert docs[1]["message"]["platoonRank"] == 1 and docs[1]["message"]["reason"] == "ok"
     assert docs[0]["dataType"] == 19 and docs[0]["received"] >= docs[0]["sent"] > 1.7e9
@@ -41,8 +47,12 @@ def test_send_is_seen_by_dump(cic: list[str]) -> None:
 
 def test_send_rejects_bad_json_and_unknown_fields(cic: list[str]) -> None:
     for payload in ("{not json", '{"nosuchfield": 1}'):
-        r = subprocess.run([*cic, "od4", "send", "--cid=111", *LO, "--type", "opendlv.proxy.GroundSpeedReading",
-                            "--json", payload], capture_output=True, text=True, timeout=30)  # fmt: skip
+        r = subprocess.run(
+            [*cic, "od4", "send", "--cid=111", *LO, "--type", "opendlv.proxy.GroundSpeedReading", "--json", payload],
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
         assert r.returncode == 1
         assert "cic od4 send" in r.stderr
     r = subprocess.run([*cic, "od4", "send", "--cid=111", *LO, "--type", "no.Such"], capture_output=True, text=True)
@@ -54,15 +64,17 @@ def test_record_then_replay_in_sample_time_order(cic: list[str], tmp_path: Path)
     samples = [3.0, 1.0, 2.0]
     with RecordingWriter(src) as w:
         for i, s in enumerate(samples):
-            env = ms.envelope(ms.new("opendlv.proxy.GroundSpeedReading", groundSpeed=float(i)), sender_stamp=i,
-                              sample=TimeStamp.from_float(1_700_000_000 + s * 0.1))  # fmt: skip
+            env = ms.envelope(
+                ms.new("opendlv.proxy.GroundSpeedReading", groundSpeed=float(i)),
+                sender_stamp=i,
+                sample=TimeStamp.from_float(1_700_000_000 + s * 0.1),
+            )
             w.write(env)
     out = tmp_path / "out.rec"
     rec = _spawn(cic, "od4", "record", "--cid=112", *LO, "-o", str(out), "--count", "3", "--timeout", "20")
     time.sleep(1.0)
     t0 = time.monotonic()
-    r = subprocess.run([*cic, "od4", "replay", str(src), "--cid=112", *LO], capture_output=True, text=True,
-                       timeout=30)  # fmt: skip
+    r = subprocess.run([*cic, "od4", "replay", str(src), "--cid=112", *LO], capture_output=True, text=True, timeout=30)
     replay_time = time.monotonic() - t0
     assert r.returncode == 0, r.stderr
     rec.communicate(timeout=30)
@@ -74,8 +86,9 @@ def test_record_then_replay_in_sample_time_order(cic: list[str], tmp_path: Path)
     out2 = tmp_path / "out2.rec"
     rec = _spawn(cic, "od4", "record", "--cid=113", *LO, "-o", str(out2), "--count", "3", "--timeout", "20")
     time.sleep(1.0)
-    subprocess.run([*cic, "od4", "replay", str(src), "--cid=113", *LO, "--nodelay"], check=True, timeout=30,
-                   capture_output=True)  # fmt: skip
+    subprocess.run(
+        [*cic, "od4", "replay", str(src), "--cid=113", *LO, "--nodelay"], check=True, timeout=30, capture_output=True
+    )
     rec.communicate(timeout=30)
     assert [e.sender_stamp for e in read_recording(out2)] == [1, 2, 0]
 
@@ -95,10 +108,38 @@ def test_record_stops_cleanly_on_sigterm(cic: list[str], tmp_path: Path) -> None
 def test_flags_accept_both_forms_and_odvd_option(cic: list[str], tmp_path: Path) -> None:
     spec = tmp_path / "extra.odvd"
     spec.write_text("message lab.Thing [id = 9001] { float x [id = 1]; string note [id = 2]; }\n")
-    dump = _spawn(cic, "od4", "dump", "--cid", "115", "--mcast_if=127.0.0.1", "--odvd", str(spec), "--count", "1",
-                  "--timeout", "20")  # fmt: skip
+    dump = _spawn(
+        cic,
+        "od4",
+        "dump",
+        "--cid",
+        "115",
+        "--mcast_if=127.0.0.1",
+        "--odvd",
+        str(spec),
+        "--count",
+        "1",
+        "--timeout",
+        "20",
+    )
     time.sleep(1.0)
-    subprocess.run([*cic, "od4", "send", "--cid=115", *LO, "--odvd", str(spec), "--type", "lab.Thing",
-                    "--json", '{"x": 1.5, "note": "n"}'], check=True, capture_output=True, timeout=30)  # fmt: skip
+    subprocess.run(
+        [
+            *cic,
+            "od4",
+            "send",
+            "--cid=115",
+            *LO,
+            "--odvd",
+            str(spec),
+            "--type",
+            "lab.Thing",
+            "--json",
+            '{"x": 1.5, "note": "n"}',
+        ],
+        check=True,
+        capture_output=True,
+        timeout=30,
+    )
     out, err = dump.communicate(timeout=30)
     assert json.loads(out.splitlines()[0])["message"] == {"x": 1.5, "note": "n"}, err

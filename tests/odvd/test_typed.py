@@ -77,8 +77,9 @@ def test_cli_writes_the_same_modules_only_when_changed_and_removes_stale_ones(
 def test_checked_in_modules_pass_ruff() -> None:
     paths = [str(TYPES), str(REPO / "odvd" / "typed.py"), str(REPO / "odvd" / "stubs.py")]
     for args in (["check"], ["format", "--check"]):
-        r = subprocess.run([sys.executable, "-m", "ruff", *args, "--config", str(PYPROJECT), *paths],
-                           capture_output=True, text=True)  # fmt: skip
+        r = subprocess.run(
+            [sys.executable, "-m", "ruff", *args, "--config", str(PYPROJECT), *paths], capture_output=True, text=True
+        )
         assert r.returncode == 0, r.stdout + r.stderr
 
 
@@ -188,11 +189,24 @@ def test_mypy_strict_accepts_correct_use_and_reports_typos(tmp_path: Path, monke
     (tmp_path / "good.py").write_text(GOOD)
     (tmp_path / "bad.py").write_text(BAD)
     monkeypatch.chdir(REPO)  # the odvd package as the working copy has it, not as installed
-    stdout, stderr, _ = mypy.api.run([
-        "--config-file", str(PYPROJECT), "--strict", "--follow-imports=silent", "--no-error-summary",
-        "--cache-dir", str(tmp_path / "cache"), "--hide-error-context", "--no-pretty",
-        "odvd/types", "odvd/typed.py", "odvd/stubs.py", str(tmp_path / "good.py"), str(tmp_path / "bad.py"),
-    ])  # fmt: skip
+    stdout, stderr, _ = mypy.api.run(
+        [
+            "--config-file",
+            str(PYPROJECT),
+            "--strict",
+            "--follow-imports=silent",
+            "--no-error-summary",
+            "--cache-dir",
+            str(tmp_path / "cache"),
+            "--hide-error-context",
+            "--no-pretty",
+            "odvd/types",
+            "odvd/typed.py",
+            "odvd/stubs.py",
+            str(tmp_path / "good.py"),
+            str(tmp_path / "bad.py"),
+        ]
+    )
     assert stderr == ""
     lines = [line.replace(str(tmp_path) + "/", "") for line in stdout.splitlines()]
     assert lines == [
@@ -329,8 +343,9 @@ def test_generator_output_for_other_specs_imports_and_is_ruff_clean(tmp_path: Pa
     assert "from . import demo_b" in a and "def inner(self) -> demo_b.Inner:" in a
     assert "uint8 [id 1, implicit, default = 6]" in a and 'string [id = 2, default = "http://example.com/x"]' in a
     for args in (["check"], ["format", "--check"]):
-        r = subprocess.run([sys.executable, "-m", "ruff", *args, "--config", str(PYPROJECT), str(pkg)],
-                           capture_output=True, text=True)  # fmt: skip
+        r = subprocess.run(
+            [sys.executable, "-m", "ruff", *args, "--config", str(PYPROJECT), str(pkg)], capture_output=True, text=True
+        )
         assert r.returncode == 0, r.stdout + r.stderr
     sys.path.insert(0, str(tmp_path))
     try:

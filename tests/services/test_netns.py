@@ -30,12 +30,24 @@ NETNS_FILES = ("tests/services/common/canbus/test_port.py", "tests/services/vehi
 def test_udp_multicast_cases_in_a_private_network_namespace() -> None:
     require_netns()
     r = run_in_netns(
-        [sys.executable, "-m", "pytest", *NETNS_FILES, "-q", "-m", "not vcan", "-p", "no:cacheprovider",
-         "-o", "addopts=", "-rfE"],
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            *NETNS_FILES,
+            "-q",
+            "-m",
+            "not vcan",
+            "-p",
+            "no:cacheprovider",
+            "-o",
+            "addopts=",
+            "-rfE",
+        ],
         env={"CIC_DEVICES_NETNS": "1"},
         cwd=str(REPO),
         timeout=240,
-    )  # fmt: skip
+    )
     tail = (r.stdout + r.stderr)[-6000:]
     assert r.returncode == 0, tail
     m = re.search(r"(\d+) passed", r.stdout)

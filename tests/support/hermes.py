@@ -29,8 +29,14 @@ class RecordingTransport:
 # --- frames Hermes sends, built for tests ------------------------------------------------------------
 def vehicle_status(whoami: str = "XC90", seq: int = 0, ts: int = 1_000_000, **kw: object) -> object:
     """A cic.VehicleStatus (localSequence ``seq``, localTimestamp ``ts``), active unless told otherwise."""
-    return MS.new("cic.VehicleStatus", whoami=whoami, localSequence=seq, localTimestamp=ts,
-                  connectionStatus=kw.pop("connectionStatus", 1), **kw)  # fmt: skip
+    return MS.new(
+        "cic.VehicleStatus",
+        whoami=whoami,
+        localSequence=seq,
+        localTimestamp=ts,
+        connectionStatus=kw.pop("connectionStatus", 1),
+        **kw,
+    )
 
 
 def forwarded_status_frame(node: int, st_msg: object) -> bytes:
@@ -40,6 +46,13 @@ def forwarded_status_frame(node: int, st_msg: object) -> bytes:
 
 def update_frame(gseq: int, epoch: int = 1000, count: int = 0, connected: int = 0, gts: int = 5_000_000) -> bytes:
     """A cic.TrafficUpdate frame (count: how many status frames follow it)."""
-    tu = MS.new("cic.TrafficUpdate", connectedNodes=connected, globalSequence=gseq, globalTimestamp=gts,
-                serverEpoch=epoch, vehicleCount=count, intersection="astazero")  # fmt: skip
+    tu = MS.new(
+        "cic.TrafficUpdate",
+        connectedNodes=connected,
+        globalSequence=gseq,
+        globalTimestamp=gts,
+        serverEpoch=epoch,
+        vehicleCount=count,
+        intersection="astazero",
+    )
     return MS.frame(tu)

@@ -41,28 +41,56 @@ async def main(cid: int) -> dict[str, object]:
     from_ours: list[dict[str, object]] = []
 
     def delegate(env: pycluon.Envelope) -> None:
-        from_ours.append({
-            "dataType": env.data_type, "senderStamp": env.sender_stamp, "payload": env.serialized_data.hex(),
-            "sent": env.sent_at.timestamp(), "sample": env.sampled_at.timestamp(),
-        })  # fmt: skip
+        from_ours.append(
+            {
+                "dataType": env.data_type,
+                "senderStamp": env.sender_stamp,
+                "payload": env.serialized_data.hex(),
+                "sent": env.sent_at.timestamp(),
+                "sample": env.sampled_at.timestamp(),
+            }
+        )
 
     ref = pycluon.OD4Session(cid, delegate)
     from_ref: list[dict[str, object]] = []
     async with OD4Session(cid, mcast_if="127.0.0.1") as ours:
-        ours.on_envelope(lambda env: from_ref.append({
-            "dataType": env.data_type, "senderStamp": env.sender_stamp, "payload": env.payload.hex(),
-            "sent": env.sent.to_float(), "sample": env.sample.to_float(),
-            "message": ms.to_dict(ms.unpack(env)),
-        }))  # fmt: skip
+        ours.on_envelope(
+            lambda env: from_ref.append(
+                {
+                    "dataType": env.data_type,
+                    "senderStamp": env.sender_stamp,
+                    "payload": env.payload.hex(),
+                    "sent": env.sent.to_float(),
+                    "sample": env.sample.to_float(),
+                    "message": ms.to_dict(ms.unpack(env)),
+                }
+            )
+        )
         await asyncio.sleep(0.2)
         sent_by_ours = [
-            ours.send(ms.new("opendlv.proxy.GeodeticWgs84Reading", latitude=57.7, longitude=11.9), sender_stamp=3,
-                      sample=TimeStamp(1704067200, 100000)),
-            ours.send(ms.new("cic.VehicleStatus", whoami="XC90", vehicleType=1, automation=1, latitude=57.78,
-                             longitude=12.78, speedLongitudinal=9.7, pathPosition=-235.0, localSequence=42,
-                             localTimestamp=-5, inputsStale=True), sender_stamp=2),
+            ours.send(
+                ms.new("opendlv.proxy.GeodeticWgs84Reading", latitude=57.7, longitude=11.9),
+                sender_stamp=3,
+                sample=TimeStamp(1704067200, 100000),
+            ),
+            ours.send(
+                ms.new(
+                    "cic.VehicleStatus",
+                    whoami="XC90",
+                    vehicleType=1,
+                    automation=1,
+                    latitude=57.78,
+                    longitude=12.78,
+                    speedLongitudinal=9.7,
+                    pathPosition=-235.0,
+                    localSequence=42,
+                    localTimestamp=-5,
+                    inputsStale=True,
+                ),
+                sender_stamp=2,
+            ),
             ours.send(ms.new("opendlv.proxy.SwitchStateReading", state=-300), sender_stamp=1),
-        ]  # fmt: skip
+        ]
         # libcluon -> ours: payloads from pycluon's own generated classes.
         payloads = [
             (19, pb["opendlv_proxy_GeodeticWgs84Reading"](latitude=1.25, longitude=-2.5).SerializeToString(), 7),
@@ -91,10 +119,18 @@ async def main(cid: int) -> dict[str, object]:
     return {
         "from_ours": from_ours,
         "decoded_by_ref": decoded_by_ref,
-        "sent_by_ours": [{"dataType": e.data_type, "senderStamp": e.sender_stamp, "payload": e.payload.hex(),
-                          "sent": e.sent.to_float(), "sample": e.sample.to_float()} for e in sent_by_ours],
+        "sent_by_ours": [
+            {
+                "dataType": e.data_type,
+                "senderStamp": e.sender_stamp,
+                "payload": e.payload.hex(),
+                "sent": e.sent.to_float(),
+                "sample": e.sample.to_float(),
+            }
+            for e in sent_by_ours
+        ],
         "from_ref": from_ref,
-    }  # fmt: skip
+    }
 
 
 if __name__ == "__main__":

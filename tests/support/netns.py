@@ -23,11 +23,18 @@ def netns_available() -> tuple[bool, str]:
     return True, ""
 
 
-def run_in_netns(cmd: Sequence[str], *, timeout: float = 60.0, env: dict[str, str] | None = None,
-                 cwd: str | None = None) -> subprocess.CompletedProcess[str]:  # fmt: skip
+def run_in_netns(
+    cmd: Sequence[str], *, timeout: float = 60.0, env: dict[str, str] | None = None, cwd: str | None = None
+) -> subprocess.CompletedProcess[str]:
     """Run ``cmd`` in a new network namespace with loopback multicast; returns the completed process."""
     script = NETNS_SETUP + ' && exec "$@"'
     full_env = dict(os.environ)
     full_env.update(env or {})
-    return subprocess.run(["unshare", "-n", "sh", "-c", script, "sh", *cmd], capture_output=True, text=True,
-                          timeout=timeout, env=full_env, cwd=cwd)  # fmt: skip
+    return subprocess.run(
+        ["unshare", "-n", "sh", "-c", script, "sh", *cmd],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=full_env,
+        cwd=cwd,
+    )

@@ -46,5 +46,7 @@ def require_netns() -> None:
 
     ok, why = netns_available()
     if not ok:
-        skip_or_fail(f"no private network namespace here ({why}); multicast that cannot pin 127.0.0.1 must not "
-                     "run on the host network")  # fmt: skip
+        skip_or_fail(
+            f"no private network namespace here ({why}); multicast that cannot pin 127.0.0.1 must not "
+            "run on the host network"
+        )

@@ -18,8 +18,14 @@ import numpy.typing as npt
 from services.controller import law
 from services.controller.law import LawConfig
 
-__all__ = ["SETTLE_SPACING_M", "SETTLE_SPEED_MPS", "SimResult", "compute_metrics", "spacing_error_series",
-           "summarise_monte_carlo"]  # fmt: skip
+__all__ = [
+    "SETTLE_SPACING_M",
+    "SETTLE_SPEED_MPS",
+    "SimResult",
+    "compute_metrics",
+    "spacing_error_series",
+    "summarise_monte_carlo",
+]
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
@@ -207,4 +213,3 @@ def summarise_monte_carlo(metrics: Sequence[Mapping[str, Any]]) -> dict[str, Any
         "steady_accel_rms_mean": _json_num(np.mean(acc_rms)) if acc_rms else None,
         "steady_jerk_rms_mean": _json_num(np.mean(jerk_rms)) if jerk_rms else None,
     }
-

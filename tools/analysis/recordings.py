@@ -65,10 +65,16 @@ def load_track(
 ) -> Track:
     """Read one vehicle's recording.  ``project(lat, lon)`` gives the path position of a WGS84 fix."""
     ms = default_message_set()
-    ids = {name: ms.id_of(name) for name in (
-        "opendlv.proxy.GeodeticWgs84Reading", "opendlv.proxy.GroundSpeedReading",
-        "opendlv.proxy.AccelerationReading", "cic.ControllerState", "cic.LinkStatus",
-    )}  # fmt: skip
+    ids = {
+        name: ms.id_of(name)
+        for name in (
+            "opendlv.proxy.GeodeticWgs84Reading",
+            "opendlv.proxy.GroundSpeedReading",
+            "opendlv.proxy.AccelerationReading",
+            "cic.ControllerState",
+            "cic.LinkStatus",
+        )
+    }
     tr = Track(whoami)
     lat: list[float] = []
     lon: list[float] = []
@@ -104,9 +110,7 @@ def load_track(
         elif dt == ids["opendlv.proxy.AccelerationReading"] and env.sender_stamp == can_id:
             tr.accel_t.append(t)
             tr.accel_a.append(float(msg.accelerationX))
-        elif dt == ids["cic.ControllerState"] and (
-            controller_id is None or env.sender_stamp == controller_id
-        ):
+        elif dt == ids["cic.ControllerState"] and (controller_id is None or env.sender_stamp == controller_id):
             tr.rank_t.append(t)
             tr.rank.append(int(msg.platoonRank))
             if int(msg.mode) != last_mode:
@@ -119,9 +123,7 @@ def load_track(
     if lat:
         order = np.argsort(np.asarray(tr.pos_t), kind="stable")
         tr.pos_t = [tr.pos_t[i] for i in order]
-        tr.pos_p = [
-            float(x) for x in np.asarray(project(np.asarray(lat), np.asarray(lon)), dtype=float)[order]
-        ]
+        tr.pos_p = [float(x) for x in np.asarray(project(np.asarray(lat), np.asarray(lon)), dtype=float)[order]]
     if not tr.speed_t and gnss_speed:  # no CAN speed: the receiver's
         tr.speed_t, tr.speed_v = [t for t, _ in gnss_speed], [v for _, v in gnss_speed]
     return tr
@@ -183,9 +185,7 @@ def crossing_metrics(scenario: Any, tracks: Sequence[Track], *, t_start: float |
     # the platoon order the controllers used: their ranks when all of them had one; else from the start
     order = _recorded_order(trs)
     if order is None:
-        infos = [
-            MemberInfo(n, float(p[0, i]), float(length[i]), float(ca_exit[i])) for i, n in enumerate(names)
-        ]
+        infos = [MemberInfo(n, float(p[0, i]), float(length[i]), float(ca_exit[i])) for i, n in enumerate(names)]
         order = [names.index(w) for w in virtual_platoon_order(infos)]
     t = grid - t0
     res = SimResult(

@@ -182,10 +182,7 @@ def render(
     rows: Sequence[dict[str, Any]], *, t: float, order: Sequence[str], conflicts: int, note: str = ""
 ) -> list[str]:
     """The table as lines: one per vehicle, a header and a status line."""
-    head = (
-        f"{'vehicle':<8} {'CID':>4} {'to centre':>10} {'speed':>9} {'mode':<12} {'rank':>4} {'state RTT':>10}"
-        "  phase"
-    )
+    head = f"{'vehicle':<8} {'CID':>4} {'to centre':>10} {'speed':>9} {'mode':<12} {'rank':>4} {'state RTT':>10}  phase"
     lines = [
         f"t = {t:6.1f} s   crossing order so far: {' > '.join(order) or '-'}   conflicts: {conflicts}",
         head,

@@ -71,20 +71,17 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cic demo", description=__doc__.split("\n\n")[0].replace("``", ""))
     p.add_argument("--scenario", type=Path, default=None, help=f"scenario file (default {REPO_SCENARIO})")
     p.add_argument("--out", type=Path, default=None, help="output folder (default out/demo-<date>-<time>)")
+    p.add_argument("--time-scale", type=float, default=1.0, help="scenario seconds per real second (default 1)")
     p.add_argument(
-        "--time-scale", type=float, default=1.0, help="scenario seconds per real second (default 1)"
+        "--duration", type=float, default=None, help="most scenario seconds to run (default: the scenario's duration_s)"
     )
-    p.add_argument("--duration", type=float, default=None,
-                   help="most scenario seconds to run (default: the scenario's duration_s)")  # fmt: skip
     p.add_argument(
         "--port",
         type=int,
         default=None,
         help=f"Hermes/monitor port on 127.0.0.1 (default {MONITOR_DEFAULT_PORT})",
     )
-    p.add_argument(
-        "--no-monitor", action="store_true", help="do not announce the monitor page (any free port)"
-    )
+    p.add_argument("--no-monitor", action="store_true", help="do not announce the monitor page (any free port)")
     p.add_argument("--cid-base", type=int, default=211, help="OD4 CID of the first vehicle (default 211)")
     p.add_argument(
         "--law",
@@ -130,10 +127,6 @@ class DemoPlan:
         return self.out / f"{v.whoami}.rec"
 
 
-
-
-
-
 def _intersection_file(scenario_file: Path) -> Path:
     import yaml
 
@@ -177,9 +170,7 @@ def plan_demo(
             raise ValueError(f"--cid-base {cid_base}: CID {cid} of {vs.whoami} is outside 1..254")
         vtype = vs.type if vs.type in ("car", "truck", "bus", "emergency") else "car"
         vehicles.append(
-            VehiclePlan(
-                vs.whoami, cid, vtype, vs.automation, vs.length, vs.path, CAN_PORT_BASE + cid, free_port()
-            )
+            VehiclePlan(vs.whoami, cid, vtype, vs.automation, vs.length, vs.path, CAN_PORT_BASE + cid, free_port())
         )
     inter = _intersection_file(scenario_file)
     flags = law_flags(law_overrides or {})
@@ -203,9 +194,7 @@ def child_commands(plan: DemoPlan, hermes_url: str, *, verbose: bool = False) ->
             f"port={v.can_port}",
         ]
 
-        def service(
-            name: str, sub: str, sender: int, *flags: str, w: str = w, cid: str = cid
-        ) -> tuple[str, list[str]]:
+        def service(name: str, sub: str, sender: int, *flags: str, w: str = w, cid: str = cid) -> tuple[str, list[str]]:
             hf = ["--health-file", str(plan.health_file(f"{w}-{name}"))]
             return f"{w}-{name}", [sub, "--cid", cid, "--id", str(sender), *common, *flags, *hf]
 
@@ -216,24 +205,66 @@ def child_commands(plan: DemoPlan, hermes_url: str, *, verbose: bool = False) ->
         # a human-driven vehicle: the actuation only logs (--dry-run), nothing may command it
         dry = ["--dry-run"] if v.human else []
         out.append(
-            service(
-                "actuation", "actuation", lan.ACTUATION, *can, "--request-sender", str(lan.CONTROLLER), *dry
-            )
+            service("actuation", "actuation", lan.ACTUATION, *can, "--request-sender", str(lan.CONTROLLER), *dry)
         )
         ids = ["--gnss-id", str(lan.GNSS), "--can-id", str(lan.CAN)]
         out.append(
-            service("controller", "controller", lan.CONTROLLER, "--scenario", sc, "--intersection", inter,
-                    "--whoami", w, *ids, *plan.law_flags)
-        )  # fmt: skip
-        vehicle = ["--whoami", w, "--vehicle-type", v.vehicle_type, "--automation", v.automation,
-                   "--length", f"{v.length:g}", "--path", v.path]  # fmt: skip
-        link = ["--hermes", f"{hermes_url}/v1/vehicles", "--intersection", inter, "--gnss-id", str(lan.GNSS),
-                "--controller-id", str(lan.CONTROLLER)]  # fmt: skip
+            service(
+                "controller",
+                "controller",
+                lan.CONTROLLER,
+                "--scenario",
+                sc,
+                "--intersection",
+                inter,
+                "--whoami",
+                w,
+                *ids,
+                *plan.law_flags,
+            )
+        )
+        vehicle = [
+            "--whoami",
+            w,
+            "--vehicle-type",
+            v.vehicle_type,
+            "--automation",
+            v.automation,
+            "--length",
+            f"{v.length:g}",
+            "--path",
+            v.path,
+        ]
+        link = [
+            "--hermes",
+            f"{hermes_url}/v1/vehicles",
+            "--intersection",
+            inter,
+            "--gnss-id",
+            str(lan.GNSS),
+            "--controller-id",
+            str(lan.CONTROLLER),
+        ]
         out.append(service("comm_5g", "comm-5g", lan.COMM_5G, *vehicle, *link))
         delay = f"{SIM_START_DELAY_S * plan.time_scale:g}"  # warped seconds
-        sim = ["vehicle-sim", "--scenario", sc, "--vehicle", w, "--intersection", inter,
-               "--nmea-host", "127.0.0.1", "--nmea-tcp-port", str(v.nmea_port), *can, "--start-delay", delay,
-               "--health-file", str(plan.health_file(f"{w}-vehicle_sim"))]  # fmt: skip
+        sim = [
+            "vehicle-sim",
+            "--scenario",
+            sc,
+            "--vehicle",
+            w,
+            "--intersection",
+            inter,
+            "--nmea-host",
+            "127.0.0.1",
+            "--nmea-tcp-port",
+            str(v.nmea_port),
+            *can,
+            "--start-delay",
+            delay,
+            "--health-file",
+            str(plan.health_file(f"{w}-vehicle_sim")),
+        ]
         sims.append((f"{w}-vehicle_sim", sim + (["--verbose"] if verbose else [])))
     return out + sims
 
@@ -297,16 +328,24 @@ class Demo:
     def _died(self) -> None:
         dead = self.procs.check()
         if dead is not None:
-            raise DemoFailed(
-                f"{dead.name} exited with code {dead.poll()}; its log ({dead.log_path}):\n{dead.tail()}"
-            )
+            raise DemoFailed(f"{dead.name} exited with code {dead.poll()}; its log ({dead.log_path}):\n{dead.tail()}")
 
     async def start_hermes(self) -> None:
         plan = self.plan
         hf = plan.health_file("hermes")
-        args = ["hermes", "--host", "127.0.0.1", "--port", str(plan.hermes_port),
-                "--intersection", str(plan.intersection_file), "--log", str(plan.out / "hermes.log"),
-                "--health-file", str(hf)]  # fmt: skip
+        args = [
+            "hermes",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(plan.hermes_port),
+            "--intersection",
+            str(plan.intersection_file),
+            "--log",
+            str(plan.out / "hermes.log"),
+            "--health-file",
+            str(hf),
+        ]
         self.procs.start("hermes", args)
         t0 = time.monotonic()
         while time.monotonic() - t0 < STARTUP_TIMEOUT_S:
@@ -387,10 +426,7 @@ class Demo:
         from tools.demo.live import LiveView, VehicleView, render
 
         sc = self.scenario
-        views = [
-            VehicleView(v.whoami, v.cid, v.path, v.length, v.human, gnss_id=lan.GNSS)
-            for v in self.plan.vehicles
-        ]
+        views = [VehicleView(v.whoami, v.cid, v.path, v.length, v.human, gnss_id=lan.GNSS) for v in self.plan.vehicles]
         live = LiveView(sc.intersection, sc.r_cz, views, time_scale=self.plan.time_scale)
         duration = self.args.duration if self.args.duration is not None else sc.duration_s
         sessions = []
@@ -483,10 +519,15 @@ def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True)
         path_name = v.path
         tracks.append(
             load_track(
-                rec, v.whoami, lambda la, lo, pn=path_name: scenario.intersection.path_position(pn, la, lo),
-                gnss_id=lan.GNSS, can_id=lan.CAN, controller_id=lan.CONTROLLER, time_scale=plan.time_scale,
+                rec,
+                v.whoami,
+                lambda la, lo, pn=path_name: scenario.intersection.path_position(pn, la, lo),
+                gnss_id=lan.GNSS,
+                can_id=lan.CAN,
+                controller_id=lan.CONTROLLER,
+                time_scale=plan.time_scale,
             )
-        )  # fmt: skip
+        )
     crossing = crossing_metrics(scenario, tracks)
     law = LawConfig.from_mapping(scenario.law, source=scenario.source)
     metrics: dict[str, Any] = {
@@ -516,13 +557,19 @@ def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True)
 
         names = [vs.whoami for vs in scenario.vehicles]
         files = plot_crossing(
-            crossing.t, crossing.p, crossing.v, crossing.a, names,
+            crossing.t,
+            crossing.p,
+            crossing.v,
+            crossing.a,
+            names,
             [vs.length for vs in scenario.vehicles],
             [float(scenario.intersection.path(vs.path).ca_entry) for vs in scenario.vehicles],
             [float(scenario.intersection.path(vs.path).ca_exit) for vs in scenario.vehicles],
-            plan.out, order=crossing.order, law_cfg=law,
+            plan.out,
+            order=crossing.order,
+            law_cfg=law,
             title=f"recorded: virtual platoon {' > '.join(names[i] for i in crossing.order)}",
-        )  # fmt: skip
+        )
         metrics["plots"] = [f.name for f in files]
     with open(plan.out / "metrics.json", "w", encoding="utf-8") as fh:
         json.dump(metrics, fh, indent=2)
@@ -535,8 +582,12 @@ def _rtt_summary(values: Sequence[float]) -> dict[str, float | int | None]:
     from services.common.stats import percentile
 
     srt = sorted(values)
-    return {"count": len(srt), "p50": round(percentile(srt, 50), 3), "p99": round(percentile(srt, 99), 3),
-            "max": round(srt[-1], 3)}  # fmt: skip
+    return {
+        "count": len(srt),
+        "p50": round(percentile(srt, 50), 3),
+        "p99": round(percentile(srt, 99), 3),
+        "max": round(srt[-1], 3),
+    }
 
 
 def verdict(metrics: dict[str, Any]) -> tuple[bool, str]:
@@ -544,9 +595,7 @@ def verdict(metrics: dict[str, Any]) -> tuple[bool, str]:
     order, expected = metrics.get("crossing_order") or [], metrics.get("expected_order") or []
     conflicts = metrics.get("ca_conflicts")
     stuck = [
-        o["vehicle"]
-        for o in metrics.get("ca_occupancy") or []
-        if o.get("enter_s") is None or o.get("exit_s") is None
+        o["vehicle"] for o in metrics.get("ca_occupancy") or [] if o.get("enter_s") is None or o.get("exit_s") is None
     ]
     if stuck:
         return False, f"not crossed: {', '.join(stuck)}"
@@ -560,17 +609,16 @@ def verdict(metrics: dict[str, Any]) -> tuple[bool, str]:
 def main(argv: Sequence[str]) -> int:
     args = build_parser().parse_args(normalise_flags(list(argv)))
     # the terminal belongs to the live table: this process logs warnings only (children log to their files)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")  # fmt: skip
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s"
+    )
     from services.common.geometry import IntersectionError
     from services.common.scenario import Scenario, ScenarioError
     from services.controller.law import LawConfig
 
     scenario_file = args.scenario
     if scenario_file is None:
-        scenario_file = (
-            REPO_SCENARIO if REPO_SCENARIO.exists() else Path(__file__).resolve().parents[2] / REPO_SCENARIO
-        )
+        scenario_file = REPO_SCENARIO if REPO_SCENARIO.exists() else Path(__file__).resolve().parents[2] / REPO_SCENARIO
     if not 0.1 <= args.time_scale <= 20.0:
         print(f"cic demo: --time-scale must be in 0.1..20, got {args.time_scale}", file=sys.stderr)
         return 2

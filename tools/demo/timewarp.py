@@ -85,11 +85,11 @@ def install(spec: WarpSpec) -> None:
     time.perf_counter_ns = lambda: int(warped_mono() * 1e9)
     time.sleep = warped_sleep
 
-    class WarpSelector(selectors.DefaultSelector):  # type: ignore[misc,valid-type]
+    class WarpSelector(selectors.DefaultSelector):
         def select(self, timeout: float | None = None) -> list[tuple[selectors.SelectorKey, int]]:
             if timeout is not None and timeout > 0:
                 timeout = timeout / s
-            return super().select(timeout)  # type: ignore[no-any-return]
+            return super().select(timeout)
 
     class WarpPolicy(asyncio.DefaultEventLoopPolicy):
         def new_event_loop(self) -> asyncio.AbstractEventLoop:
@@ -150,9 +150,7 @@ def main(argv: list[str]) -> int:
     return cic_main(argv)
 
 
-def _wait_start_file(
-    path: str, real_time: Any, real_sleep: Any, timeout: float = START_FILE_TIMEOUT_S
-) -> float:
+def _wait_start_file(path: str, real_time: Any, real_sleep: Any, timeout: float = START_FILE_TIMEOUT_S) -> float:
     """Announce readiness (``PATH.ready-<host>-<pid>``), then wait for PATH to hold the start time."""
     import socket
 

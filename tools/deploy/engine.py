@@ -75,9 +75,7 @@ def find_containers(
     if vehicle:
         labels.append(f"{LABEL_VEHICLE}={vehicle}")
     found = cl.containers.list(all=include_stopped, filters={"label": labels})
-    return sorted(
-        found, key=lambda c: (c.labels.get(LABEL_VEHICLE, ""), c.labels.get(LABEL_SERVICE, ""), c.name)
-    )
+    return sorted(found, key=lambda c: (c.labels.get(LABEL_VEHICLE, ""), c.labels.get(LABEL_SERVICE, ""), c.name))
 
 
 def health_of(attrs: dict[str, Any]) -> str:
@@ -175,7 +173,5 @@ def wait_healthy(
             if time.monotonic() - running_since >= settle:
                 return HealthWait(True, f"running {settle:g} s (no healthcheck)", waited)
         if waited >= timeout:
-            return HealthWait(
-                False, f"not healthy after {timeout:g} s (state {status}, health {health})", waited
-            )
+            return HealthWait(False, f"not healthy after {timeout:g} s (state {status}, health {health})", waited)
         sleep(poll)

@@ -147,13 +147,10 @@ HEALTH_PROBE = (
 
 
 def _healthcheck(test: str = HEALTH_PROBE, start_period: str = "30s") -> dict[str, Any]:
-    return {"test": ["CMD-SHELL", test], "interval": "10s", "timeout": "5s", "retries": 3,
-            "start_period": start_period}  # fmt: skip
+    return {"test": ["CMD-SHELL", test], "interval": "10s", "timeout": "5s", "retries": 3, "start_period": start_period}
 
 
-def _base(
-    vehicle: str, service: str, command: list[str], networks: Any, env: dict[str, str]
-) -> dict[str, Any]:
+def _base(vehicle: str, service: str, command: list[str], networks: Any, env: dict[str, str]) -> dict[str, Any]:
     return {
         "image": "${CIC_IMAGE:-cic:latest}",
         "entrypoint": list(LAUNCHER),
@@ -184,11 +181,22 @@ def fleet_compose(plan: FleetPlan, *, law_flags: Sequence[str] = ()) -> dict[str
         "edge": {},  # Hermes' published monitor port
     }
     services["hermes"] = _base(
-        "", "hermes",
-        ["hermes", "--host", "0.0.0.0", "--port", str(HERMES_PORT_IN_CONTAINER), "--intersection", inter,
-         "--log", f"{DATA_DIR}/hermes.log"],
-        {"g5": {"aliases": ["hermes"]}, "edge": {}}, {},
-    )  # fmt: skip
+        "",
+        "hermes",
+        [
+            "hermes",
+            "--host",
+            "0.0.0.0",
+            "--port",
+            str(HERMES_PORT_IN_CONTAINER),
+            "--intersection",
+            inter,
+            "--log",
+            f"{DATA_DIR}/hermes.log",
+        ],
+        {"g5": {"aliases": ["hermes"]}, "edge": {}},
+        {},
+    )
     services["hermes"]["labels"] = {LABEL_SERVICE: "hermes"}
     services["hermes"]["ports"] = [f"127.0.0.1:${{CIC_HERMES_PORT:-8080}}:{HERMES_PORT_IN_CONTAINER}"]
     services["hermes"]["volumes"].append(DATA_VOLUME)
@@ -201,14 +209,25 @@ def fleet_compose(plan: FleetPlan, *, law_flags: Sequence[str] = ()) -> dict[str
         def od4(*args: str, sender: int, cid: str = cid) -> list[str]:
             return [args[0], "--cid", cid, "--id", str(sender), *args[1:]]
 
-        def add(
-            name: str, command: list[str], nets: Any, env: dict[str, str] | None = None, v: Any = v
-        ) -> None:
+        def add(name: str, command: list[str], nets: Any, env: dict[str, str] | None = None, v: Any = v) -> None:
             services[f"{v.slug}-{name}"] = _base(v.whoami, name, command, nets, env or {})
 
-        sim = ["vehicle-sim", "--scenario", scen, "--vehicle", v.whoami, "--intersection", inter,
-               "--nmea-host", "0.0.0.0", "--nmea-tcp-port", str(NMEA_PORT), *can,
-               "--start-delay", f"${{CIC_SIM_START_DELAY:-{SIM_START_DELAY_S:g}}}"]  # fmt: skip
+        sim = [
+            "vehicle-sim",
+            "--scenario",
+            scen,
+            "--vehicle",
+            v.whoami,
+            "--intersection",
+            inter,
+            "--nmea-host",
+            "0.0.0.0",
+            "--nmea-tcp-port",
+            str(NMEA_PORT),
+            *can,
+            "--start-delay",
+            f"${{CIC_SIM_START_DELAY:-{SIM_START_DELAY_S:g}}}",
+        ]
         barrier = {"CIC_START_FILE": "${CIC_FLEET_START_FILE:-}", "CIC_PREIMPORT": SIM_PREIMPORT}
         add("vehicle_sim", sim, {lan: {"aliases": ["vehicle-sim"]}}, barrier)
         services[f"{v.slug}-vehicle_sim"]["volumes"].append(DATA_VOLUME)  # the start file
@@ -218,13 +237,42 @@ def fleet_compose(plan: FleetPlan, *, law_flags: Sequence[str] = ()) -> dict[str
         if v.automation == "human":
             act.append("--dry-run")  # nothing may command a human-driven vehicle
         add("actuation", od4(*act, sender=stamps.ACTUATION), on_lan)
-        ctl = ["controller", "--scenario", scen, "--intersection", inter, "--whoami", v.whoami,
-               "--gnss-id", str(stamps.GNSS), "--can-id", str(stamps.CAN), *law_flags]  # fmt: skip
+        ctl = [
+            "controller",
+            "--scenario",
+            scen,
+            "--intersection",
+            inter,
+            "--whoami",
+            v.whoami,
+            "--gnss-id",
+            str(stamps.GNSS),
+            "--can-id",
+            str(stamps.CAN),
+            *law_flags,
+        ]
         add("controller", od4(*ctl, sender=stamps.CONTROLLER), on_lan)
-        link = ["comm-5g", "--hermes", f"ws://hermes:{HERMES_PORT_IN_CONTAINER}/v1/vehicles",
-                "--whoami", v.whoami, "--vehicle-type", v.vehicle_type, "--automation", v.automation,
-                "--length", f"{v.length:g}", "--intersection", inter, "--path", v.path,
-                "--gnss-id", str(stamps.GNSS), "--controller-id", str(stamps.CONTROLLER)]  # fmt: skip
+        link = [
+            "comm-5g",
+            "--hermes",
+            f"ws://hermes:{HERMES_PORT_IN_CONTAINER}/v1/vehicles",
+            "--whoami",
+            v.whoami,
+            "--vehicle-type",
+            v.vehicle_type,
+            "--automation",
+            v.automation,
+            "--length",
+            f"{v.length:g}",
+            "--intersection",
+            inter,
+            "--path",
+            v.path,
+            "--gnss-id",
+            str(stamps.GNSS),
+            "--controller-id",
+            str(stamps.CONTROLLER),
+        ]
         add("comm_5g", od4(*link, sender=stamps.COMM_5G), {lan: {}, "g5": {}})
         services[f"{v.slug}-comm_5g"]["depends_on"] = ["hermes"]
         rec = f"{DATA_DIR}/{v.whoami}.rec"
@@ -261,28 +309,38 @@ _Dumper.add_representer(list, _list)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="cic fleet", description="a scenario's fleet (Hermes + vehicles) in Docker"
-    )
+    p = argparse.ArgumentParser(prog="cic fleet", description="a scenario's fleet (Hermes + vehicles) in Docker")
     sub = p.add_subparsers(dest="cmd", required=True)
-    for name, text in (("up", "generate the fleet's compose file and start it"),
-                       ("down", "stop and remove the fleet's containers and networks"),
-                       ("compose", "write the fleet's compose file (stdout, or -o FILE)")):  # fmt: skip
+    for name, text in (
+        ("up", "generate the fleet's compose file and start it"),
+        ("down", "stop and remove the fleet's containers and networks"),
+        ("compose", "write the fleet's compose file (stdout, or -o FILE)"),
+    ):
         s = sub.add_parser(name, help=text)
         s.add_argument("scenario", type=Path, help="scenario file, e.g. scenarios/astazero.yaml")
+        s.add_argument("--project", default=DEFAULT_PROJECT, help=f"compose project (default {DEFAULT_PROJECT})")
         s.add_argument(
-            "--project", default=DEFAULT_PROJECT, help=f"compose project (default {DEFAULT_PROJECT})"
+            "--cid-base",
+            type=int,
+            default=DEFAULT_CID_BASE,
+            help=f"OD4 CID of the first vehicle (default {DEFAULT_CID_BASE})",
         )
-        s.add_argument("--cid-base", type=int, default=DEFAULT_CID_BASE,
-                       help=f"OD4 CID of the first vehicle (default {DEFAULT_CID_BASE})")  # fmt: skip
-        s.add_argument("--law", choices=("robust", "scenario"), default="robust",
-                       help="robust (default: predict, boundary layers) or the scenario's law")  # fmt: skip
+        s.add_argument(
+            "--law",
+            choices=("robust", "scenario"),
+            default="robust",
+            help="robust (default: predict, boundary layers) or the scenario's law",
+        )
         if name == "compose":
             s.add_argument("-o", "--output", type=Path, default=None, help="write here instead of stdout")
         if name == "up":
             s.add_argument("--image", default=os.environ.get("CIC_IMAGE", "cic:latest"), help="service image")
-            s.add_argument("--out", type=Path, default=Path("out") / "fleet",
-                           help="recordings and the Hermes log (default out/fleet)")  # fmt: skip
+            s.add_argument(
+                "--out",
+                type=Path,
+                default=Path("out") / "fleet",
+                help="recordings and the Hermes log (default out/fleet)",
+            )
             s.add_argument("--port", type=int, default=8080, help="monitor port on 127.0.0.1 (default 8080)")
             s.add_argument("--time-scale", type=float, default=1.0, help="run the fleet faster (default 1)")
             s.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for the fleet")
@@ -303,16 +361,12 @@ def _compose_cmd() -> list[str]:
     return [docker, "compose"]
 
 
-def _compose(
-    args: Sequence[str], *, env: dict[str, str], capture: bool = False
-) -> subprocess.CompletedProcess[str]:
+def _compose(args: Sequence[str], *, env: dict[str, str], capture: bool = False) -> subprocess.CompletedProcess[str]:
     cmd = [*_compose_cmd(), "--progress", "quiet", *args]
     res = subprocess.run(cmd, env=env, text=True, capture_output=capture, check=False)
     if res.returncode != 0:
         tail = (res.stderr or "").strip()[-2000:] if capture else ""
-        raise DeployError(
-            f"{' '.join(cmd[1:])} failed with code {res.returncode}" + (f":\n{tail}" if tail else "")
-        )
+        raise DeployError(f"{' '.join(cmd[1:])} failed with code {res.returncode}" + (f":\n{tail}" if tail else ""))
     return res
 
 
@@ -387,9 +441,7 @@ def up(args: argparse.Namespace) -> int:
     try:
         cl.images.get(args.image)
     except Exception as exc:
-        raise DeployError(
-            f"image {args.image} is not on this machine: build it (scripts/build-image)"
-        ) from exc
+        raise DeployError(f"image {args.image} is not on this machine: build it (scripts/build-image)") from exc
     doc = yaml.safe_load(files.compose.read_text())
     names = list(doc["services"])
     sims = [n for n in names if n.endswith("-vehicle_sim")]
@@ -407,17 +459,27 @@ def up(args: argparse.Namespace) -> int:
     start_at = time.time() + SIM_RELEASE_S
     release(files.out / START_FILE, start_at)
     move_at = start_at + SIM_START_DELAY_S
-    print(f"fleet {args.project}: {len(names)} containers; the vehicles start at "
-          f"{time.strftime('%H:%M:%S', time.localtime(move_at))}")  # fmt: skip
+    print(
+        f"fleet {args.project}: {len(names)} containers; the vehicles start at "
+        f"{time.strftime('%H:%M:%S', time.localtime(move_at))}"
+    )
     print(f"monitor: http://127.0.0.1:{args.port}/   recordings: {files.out}")
     if args.no_wait:
         return 0
     _wait(cl, args.project, names, args.timeout, healthy=True)
     print(f"all {len(names)} containers healthy after {time.monotonic() - t0:.0f} s")
     (files.out / "fleet.json").write_text(
-        json.dumps({"project": args.project, "start_at": start_at, "move_at": move_at,
-                    "time_scale": args.time_scale, "vehicles": [v.__dict__ for v in plan.vehicles]}, indent=2)
-    )  # fmt: skip
+        json.dumps(
+            {
+                "project": args.project,
+                "start_at": start_at,
+                "move_at": move_at,
+                "time_scale": args.time_scale,
+                "vehicles": [v.__dict__ for v in plan.vehicles],
+            },
+            indent=2,
+        )
+    )
     return 0
 
 
@@ -430,8 +492,7 @@ def down(args: argparse.Namespace) -> int:
         if args.out is None:
             args.out = Path(tmp)
         files = prepare(args, plan)
-        _compose(["-p", args.project, "-f", str(files.compose), "down", "--remove-orphans", "-t", "10"],
-                 env=files.env)  # fmt: skip
+        _compose(["-p", args.project, "-f", str(files.compose), "down", "--remove-orphans", "-t", "10"], env=files.env)
     # containers a swap parked (renamed, stopped) still carry the project label
     cl = connect()
     for c in cl.containers.list(all=True, filters={"label": f"com.docker.compose.project={args.project}"}):

@@ -174,9 +174,7 @@ def swap_container(
             new_id = str(created["Id"])
             for net, ep in rep.extra_networks:
                 ipv4 = (ep.get("IPAMConfig") or {}).get("IPv4Address")
-                cl.api.connect_container_to_network(
-                    new_id, net, aliases=ep.get("Aliases") or None, ipv4_address=ipv4
-                )
+                cl.api.connect_container_to_network(new_id, net, aliases=ep.get("Aliases") or None, ipv4_address=ipv4)
             say(f"starting {name} from {image}")
             cl.api.start(new_id)
             result.health = wait_healthy(cl, new_id, timeout=timeout, settle=settle)
@@ -206,9 +204,7 @@ def swap_container(
     return result
 
 
-def _roll_back(
-    cl: DockerClient, old: Container, name: str, new_id: str | None, say: Callable[[str], None]
-) -> None:
+def _roll_back(cl: DockerClient, old: Container, name: str, new_id: str | None, say: Callable[[str], None]) -> None:
     """Remove the new container (showing the end of its log) and start the old one under its name again."""
     from docker.errors import APIError, NotFound
 

@@ -52,9 +52,7 @@ RATE_KEYS = ("sent", "received")
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cic vehicle", description="a vehicle's containers: status, swap")
-    p.add_argument(
-        "--project", default=None, help="compose project (default: $COMPOSE_PROJECT_NAME or the only one)"
-    )
+    p.add_argument("--project", default=None, help="compose project (default: $COMPOSE_PROJECT_NAME or the only one)")
     p.add_argument("--vehicle", default=None, help="whoami of the vehicle (needed in a fleet project)")
     sub = p.add_subparsers(dest="cmd", required=True)
     st = sub.add_parser("status", help="containers, health, restarts and OD4 message rates")
@@ -62,20 +60,12 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument(
         "--listen", metavar="ADDR", default=None, help="also count the LAN's OD4 traffic per sender, on ADDR"
     )
-    st.add_argument(
-        "--cid", type=int, default=None, help="OD4 session for --listen (default: the services' CIC_CID)"
-    )
+    st.add_argument("--cid", type=int, default=None, help="OD4 session for --listen (default: the services' CIC_CID)")
     st.add_argument("--json", action="store_true", help="one JSON document instead of a table")
-    sw = sub.add_parser(
-        "swap", help="replace one service's container with another image; roll back if unhealthy"
-    )
-    sw.add_argument(
-        "service", help="service name (gnss_proxy, can_proxy, comm_5g, controller, actuation, ...)"
-    )
+    sw = sub.add_parser("swap", help="replace one service's container with another image; roll back if unhealthy")
+    sw.add_argument("service", help="service name (gnss_proxy, can_proxy, comm_5g, controller, actuation, ...)")
     sw.add_argument("image", help="image to run in its place (must be on this machine unless --pull)")
-    sw.add_argument(
-        "--timeout", type=float, default=60.0, help="seconds the new container has to become healthy"
-    )
+    sw.add_argument("--timeout", type=float, default=60.0, help="seconds the new container has to become healthy")
     sw.add_argument(
         "--settle",
         type=float,
@@ -106,9 +96,7 @@ def _project(cl: DockerClient, project: str | None, vehicle: str | None) -> str:
         return projects.pop()
     if not projects:
         raise DeployError("no cic containers on this engine (is the vehicle up? docker compose up -d)")
-    raise DeployError(
-        f"several compose projects hold cic containers ({', '.join(sorted(projects))}): give --project"
-    )
+    raise DeployError(f"several compose projects hold cic containers ({', '.join(sorted(projects))}): give --project")
 
 
 def _vehicle_containers(cl: DockerClient, project: str, vehicle: str | None) -> list[Container]:
@@ -163,9 +151,7 @@ def service_rows(containers: Sequence[Container], interval: float) -> list[dict[
                 "restarts": int(attrs.get("RestartCount") or 0),
                 "started": (attrs.get("State") or {}).get("StartedAt", ""),
                 "od4_sent_per_s": sum(v for k, v in rates.items() if k.endswith("sent")) if rates else None,
-                "od4_received_per_s": sum(v for k, v in rates.items() if k.endswith("received"))
-                if rates
-                else None,
+                "od4_received_per_s": sum(v for k, v in rates.items() if k.endswith("received")) if rates else None,
                 "rates": rates,
                 "detail": (a or {}).get("detail"),
             }
@@ -181,12 +167,18 @@ def print_table(rows: Sequence[dict[str, Any]], out: Any = sys.stdout) -> None:
     head = ("VEHICLE", "SERVICE", "STATE", "HEALTH", "RESTARTS", "OD4 OUT/s", "OD4 IN/s", "IMAGE", "DETAIL")
     body = [
         (
-            r["vehicle"], r["service"], r["state"], r["health"], str(r["restarts"]),
-            _fmt_rate(r["od4_sent_per_s"]), _fmt_rate(r["od4_received_per_s"]), r["image"],
+            r["vehicle"],
+            r["service"],
+            r["state"],
+            r["health"],
+            str(r["restarts"]),
+            _fmt_rate(r["od4_sent_per_s"]),
+            _fmt_rate(r["od4_received_per_s"]),
+            r["image"],
             str(r["detail"] or r["health_detail"] or ""),
         )
         for r in rows
-    ]  # fmt: skip
+    ]
     widths = [max(len(h), *(len(row[i]) for row in body)) if body else len(h) for i, h in enumerate(head)]
     for row in (head, *body):
         print("  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)).rstrip(), file=out)
@@ -256,9 +248,16 @@ def _swap(cl: DockerClient, args: argparse.Namespace) -> int:
         )
     entry = [args.entrypoint] if args.entrypoint else None
     res = swap_container(
-        cl, found[0], args.image, command=args.command, entrypoint=entry, timeout=args.timeout,
-        settle=args.settle, keep_old=args.keep_old, pull=args.pull,
-    )  # fmt: skip
+        cl,
+        found[0],
+        args.image,
+        command=args.command,
+        entrypoint=entry,
+        timeout=args.timeout,
+        settle=args.settle,
+        keep_old=args.keep_old,
+        pull=args.pull,
+    )
     print(res.message)
     return 0 if res.ok else 1
 

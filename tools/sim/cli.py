@@ -111,4 +111,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         + (f"; monte-carlo {mc['runs_with_conflict']}/{mc['runs']} with conflict" if mc else "")
     )
     return 0
-

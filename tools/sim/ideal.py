@@ -215,4 +215,3 @@ def simulate(
         law=cfg,
         wall_s=time.perf_counter() - t_wall,
     )
-

@@ -55,4 +55,3 @@ def monte_carlo(
         with ProcessPoolExecutor(max_workers=n_workers) as ex:
             parts = list(ex.map(_mc_chunk, jobs))
     return [m for part in parts for m in part]
-

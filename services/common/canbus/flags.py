@@ -11,20 +11,33 @@ from services.common.runtime import ConfigError
 __all__ = ["add_can_args", "can_config_from_args", "mapping_from_args"]
 
 
-def add_can_args(p: argparse.ArgumentParser, *, default_interface: str = "socketcan",
-                 default_channel: str = "can0") -> None:  # fmt: skip
+def add_can_args(
+    p: argparse.ArgumentParser, *, default_interface: str = "socketcan", default_channel: str = "can0"
+) -> None:
     g = p.add_argument_group("CAN bus")
-    g.add_argument("--can-interface", default=default_interface,
-                   help=f"python-can interface: socketcan, udp_multicast, virtual, pcan, ... "
-                        f"(default {default_interface})")  # fmt: skip
-    g.add_argument("--can-channel", default=default_channel,
-                   help=f"channel: can0 / vcan0 for socketcan, a multicast group for udp_multicast "
-                        f"(default {default_channel})")  # fmt: skip
+    g.add_argument(
+        "--can-interface",
+        default=default_interface,
+        help=f"python-can interface: socketcan, udp_multicast, virtual, pcan, ... (default {default_interface})",
+    )
+    g.add_argument(
+        "--can-channel",
+        default=default_channel,
+        help=f"channel: can0 / vcan0 for socketcan, a multicast group for udp_multicast (default {default_channel})",
+    )
     g.add_argument("--bitrate", type=int, default=None, help="bit rate, for interfaces that set it")
-    g.add_argument("--can-option", action="append", default=[], metavar="KEY=VALUE",
-                   help="other keyword argument of the python-can interface (repeatable), e.g. port=43114")  # fmt: skip
-    g.add_argument("--can-mapping", default=None,
-                   help="signal mapping YAML (default: the packaged services/common/dbc/cic-mapping.yaml)")  # fmt: skip
+    g.add_argument(
+        "--can-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="other keyword argument of the python-can interface (repeatable), e.g. port=43114",
+    )
+    g.add_argument(
+        "--can-mapping",
+        default=None,
+        help="signal mapping YAML (default: the packaged services/common/dbc/cic-mapping.yaml)",
+    )
     g.add_argument("--dbc", default=None, help="DBC file (default: the one the mapping names)")
 
 

@@ -300,8 +300,9 @@ class CanMapping:
         counters = d.get("counters") or {}
         if not isinstance(counters, Mapping):
             raise MappingError(f"{source}: counters: expected a mapping of message to signal")
-        return cls(db, readings, command, {str(k): str(v) for k, v in counters.items()}, source=source,
-                   dbc_path=str(dbc_path))  # fmt: skip
+        return cls(
+            db, readings, command, {str(k): str(v) for k, v in counters.items()}, source=source, dbc_path=str(dbc_path)
+        )
 
     def _message(self, name: str, key: str) -> Any:
         try:

@@ -117,8 +117,16 @@ class CanCounters(Counters):
     callback_errors: int = 0  # frame callbacks that raised
 
 
-_DEVICE_GONE = {errno.ENODEV, errno.ENETDOWN, errno.EBADF, errno.ENXIO, errno.EPIPE, errno.EIO, errno.ENOTCONN,
-                errno.ENETUNREACH}  # fmt: skip
+_DEVICE_GONE = {
+    errno.ENODEV,
+    errno.ENETDOWN,
+    errno.EBADF,
+    errno.ENXIO,
+    errno.EPIPE,
+    errno.EIO,
+    errno.ENOTCONN,
+    errno.ENETUNREACH,
+}
 MAX_CONSECUTIVE_ERRORS = 20
 MAX_PENDING = 10_000  # received frames handed to the event loop and not yet processed
 
@@ -265,8 +273,14 @@ class CanPort:
                 consecutive += 1
                 gone = _device_gone(exc, bus)
                 if gone or consecutive >= MAX_CONSECUTIVE_ERRORS:
-                    self._warn("gone", logging.WARNING, "%s: CAN bus %s failed: %s (reopening with backoff)", self.name,
-                                   self.config.describe(), exc)  # fmt: skip
+                    self._warn(
+                        "gone",
+                        logging.WARNING,
+                        "%s: CAN bus %s failed: %s (reopening with backoff)",
+                        self.name,
+                        self.config.describe(),
+                        exc,
+                    )
                     self._close_bus()
                     self._halt.wait(self._backoff.next())
                 else:

@@ -1,11 +1,9 @@
-"""Fixtures of the comm_5g tests: OD4 CIDs from this suite's range (120-139) and an asyncio runner."""
+"""Fixtures of the comm_5g tests: OD4 CIDs from this suite's range (120-139)."""
 
 from __future__ import annotations
 
-import asyncio
 import itertools
-from collections.abc import Callable, Coroutine, Iterator
-from typing import Any
+from collections.abc import Callable
 
 import pytest
 
@@ -29,16 +27,3 @@ def cids() -> Callable[[int], list[int]]:
         return [next(_cids) for _ in range(n)]
 
     return take
-
-
-@pytest.fixture
-def run() -> Iterator[Callable[..., Any]]:
-    """``run(coro, timeout=30)``: run a coroutine on a fresh event loop, failing it after ``timeout`` s."""
-
-    def runner(coro: Coroutine[Any, Any, Any], timeout: float = 30.0) -> Any:
-        async def bounded() -> Any:
-            return await asyncio.wait_for(coro, timeout)
-
-        return asyncio.run(bounded())
-
-    yield runner

@@ -38,8 +38,17 @@ CIC_IDS = {ID_NEIGHBOUR, ID_UPDATE, ID_LINK}
 
 
 def hermes_config(**kw: Any) -> HermesConfig:
-    base: dict[str, Any] = dict(host="127.0.0.1", port=0, rate=20.0, stale_ms=500, relay="periodic", auth_file=None,
-                                tls_cert=None, tls_key=None, intersections=())  # fmt: skip
+    base: dict[str, Any] = dict(
+        host="127.0.0.1",
+        port=0,
+        rate=20.0,
+        stale_ms=500,
+        relay="periodic",
+        auth_file=None,
+        tls_cert=None,
+        tls_key=None,
+        intersections=(),
+    )
     base.update(kw)
     return HermesConfig(**base)
 
@@ -101,11 +110,14 @@ class Lan:
         while True:
             if self.feeding:
                 lat, lon = INTERSECTION.wgs84_at(self.path, self.position())
-                self.od4.send(ms.new("opendlv.proxy.GeodeticWgs84Reading", latitude=lat, longitude=lon),
-                              sender_stamp=self.gnss_stamp)  # fmt: skip
+                self.od4.send(
+                    ms.new("opendlv.proxy.GeodeticWgs84Reading", latitude=lat, longitude=lon),
+                    sender_stamp=self.gnss_stamp,
+                )
                 heading = INTERSECTION.path(self.path).heading_at(self.position())
-                self.od4.send(ms.new("opendlv.proxy.GeodeticHeadingReading", northHeading=heading),
-                              sender_stamp=self.gnss_stamp)  # fmt: skip
+                self.od4.send(
+                    ms.new("opendlv.proxy.GeodeticHeadingReading", northHeading=heading), sender_stamp=self.gnss_stamp
+                )
                 self.od4.send(ms.new("opendlv.proxy.GroundSpeedReading", groundSpeed=self.speed), sender_stamp=1)
             await asyncio.sleep(1.0 / self.rate)
 
@@ -150,9 +162,17 @@ def link_inactive(s: Seen) -> bool:
 
 
 def comm_config(cid: int, whoami: str, urls: tuple[str, ...], **kw: Any) -> Comm5GConfig:
-    base: dict[str, Any] = dict(cid=cid, sender_stamp=9, hermes_urls=urls, whoami=whoami, vehicle_type="car",
-                                automation="autonomous", length=4.6, intersection=INTERSECTION,
-                                mcast_if="127.0.0.1")  # fmt: skip
+    base: dict[str, Any] = dict(
+        cid=cid,
+        sender_stamp=9,
+        hermes_urls=urls,
+        whoami=whoami,
+        vehicle_type="car",
+        automation="autonomous",
+        length=4.6,
+        intersection=INTERSECTION,
+        mcast_if="127.0.0.1",
+    )
     base.update(kw)
     return Comm5GConfig(**base)
 
@@ -168,8 +188,9 @@ class Vehicle:
 
 
 @contextlib.asynccontextmanager
-async def fleet(specs: list[tuple[str, int, str, float]], urls: tuple[str, ...] | Callable[[int], tuple[str, ...]],
-                **kw: Any) -> AsyncIterator[list[Vehicle]]:  # fmt: skip
+async def fleet(
+    specs: list[tuple[str, int, str, float]], urls: tuple[str, ...] | Callable[[int], tuple[str, ...]], **kw: Any
+) -> AsyncIterator[list[Vehicle]]:
     """Vehicles ``(whoami, cid, path, p0)``, each with its LAN and comm_5g, all started."""
     out: list[Vehicle] = []
     try:
@@ -248,8 +269,10 @@ class TamperRelay:
                         self.forwarded += 1
 
         try:
-            tasks = [asyncio.create_task(pump(client, upstream, False)),
-                     asyncio.create_task(pump(upstream, client, True))]  # fmt: skip
+            tasks = [
+                asyncio.create_task(pump(client, upstream, False)),
+                asyncio.create_task(pump(upstream, client, True)),
+            ]
             await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
             for t in tasks:
                 t.cancel()
@@ -281,5 +304,3 @@ def without_link_session(message: bytes) -> bytes:
     sub = ms.unpack(env)
     sub.linkSession = 0
     return ms.frame(sub, sender_stamp=env.sender_stamp)
-
-

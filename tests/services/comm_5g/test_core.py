@@ -35,9 +35,17 @@ class Clock:
 
 
 def config(whoami: str, urls: tuple[str, ...] = ("ws://hermes/v1/vehicles",), **kw: Any) -> Comm5GConfig:
-    base: dict[str, Any] = dict(cid=120, sender_stamp=4, hermes_urls=urls, whoami=whoami, vehicle_type="car",
-                                automation="autonomous", length=4.6, intersection=INTERSECTION,
-                                path_name="south_north")  # fmt: skip
+    base: dict[str, Any] = dict(
+        cid=120,
+        sender_stamp=4,
+        hermes_urls=urls,
+        whoami=whoami,
+        vehicle_type="car",
+        automation="autonomous",
+        length=4.6,
+        intersection=INTERSECTION,
+        path_name="south_north",
+    )
     base.update(kw)
     return Comm5GConfig(**base)
 

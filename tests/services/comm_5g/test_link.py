@@ -131,8 +131,7 @@ def test_stale_inputs_and_controller_state_reach_the_others(run, cids) -> None:
             for _ in range(5):
                 fh.lan.od4.send(ms.new("cic.ControllerState", pathPosition=-123.5, mode=1, platoonRank=0))
                 await asyncio.sleep(0.05)
-            seen = await xc.lan.wait_for(lambda s: s.env.data_type == ID_NEIGHBOUR and
-                                         s.msg.status.controlMode == 1, 2)  # fmt: skip
+            seen = await xc.lan.wait_for(lambda s: s.env.data_type == ID_NEIGHBOUR and s.msg.status.controlMode == 1, 2)
             assert seen.msg.status.pathPosition == pytest.approx(-123.5)
             # the GNSS stops: after the freshness bound, the status is flagged, still sent
             fh.lan.feeding = False
@@ -286,9 +285,12 @@ def test_two_links_of_different_delay_to_two_edge_servers(run, cids) -> None:
     goes away, the other one takes over."""
 
     async def main() -> None:
-        async with hermes() as ha, hermes() as hb, \
-                LinkEmulator(target_port=ha.port, delay_ms=5) as ea, \
-                LinkEmulator(target_port=hb.port, delay_ms=40, jitter_ms=10) as eb:  # fmt: skip
+        async with (
+            hermes() as ha,
+            hermes() as hb,
+            LinkEmulator(target_port=ha.port, delay_ms=5) as ea,
+            LinkEmulator(target_port=hb.port, delay_ms=40, jitter_ms=10) as eb,
+        ):
             urls = (f"ws://127.0.0.1:{ea.port}/v1/vehicles", f"ws://127.0.0.1:{eb.port}/v1/vehicles")
             async with fleet(three(cids(3)), urls, failover_after_s=0.5) as vs:
                 await wait_until(lambda: all(v.comm.active_links() == 2 for v in vs), 5)
@@ -338,8 +340,10 @@ def test_every_link_subscribes_with_the_one_link_session(run, cids) -> None:
             rb = await TamperRelay(vehicles_url(h.url)).start()
             try:
                 a, b = cids(2)
-                async with Comm5G(comm_config(a, "XC90", (ra.url, rb.url))) as comm, \
-                        Comm5G(comm_config(b, "S90", (vehicles_url(h.url),))) as other:  # fmt: skip
+                async with (
+                    Comm5G(comm_config(a, "XC90", (ra.url, rb.url))) as comm,
+                    Comm5G(comm_config(b, "S90", (vehicles_url(h.url),))) as other,
+                ):
                     await wait_until(lambda: bool(subscribes(ra.from_client) and subscribes(rb.from_client)), 5)
                     sa, sb = subscribes(ra.from_client)[0], subscribes(rb.from_client)[0]
                     assert sa.linkSession == sb.linkSession == comm.link_session
@@ -360,8 +364,11 @@ def test_two_links_to_one_hermes_both_stay_connected(run, cids, relay) -> None:
     both cut: inactive within 200 ms."""
 
     async def main() -> None:
-        async with hermes(relay=relay) as h, LinkEmulator(target_port=h.port, delay_ms=2) as ea, \
-                LinkEmulator(target_port=h.port, delay_ms=30) as eb:  # fmt: skip
+        async with (
+            hermes(relay=relay) as h,
+            LinkEmulator(target_port=h.port, delay_ms=2) as ea,
+            LinkEmulator(target_port=h.port, delay_ms=30) as eb,
+        ):
             urls = (f"ws://127.0.0.1:{ea.port}/v1/vehicles", f"ws://127.0.0.1:{eb.port}/v1/vehicles")
             async with fleet(three(cids(2)), urls) as vs:
                 await wait_until(lambda: all(v.comm.active_links() == 2 for v in vs), 5)
@@ -439,8 +446,10 @@ def test_a_hermes_that_refuses_the_second_link_leaves_it_a_standby(run, cids, ca
         async with hermes() as h:
             relays = [await TamperRelay(vehicles_url(h.url), without_link_session).start() for _ in range(2)]
             try:
-                async with LinkEmulator(target_port=relays[0].port, delay_ms=2) as ea, \
-                        LinkEmulator(target_port=relays[1].port, delay_ms=2) as eb:  # fmt: skip
+                async with (
+                    LinkEmulator(target_port=relays[0].port, delay_ms=2) as ea,
+                    LinkEmulator(target_port=relays[1].port, delay_ms=2) as eb,
+                ):
                     emus = (ea, eb)
                     urls = tuple(f"ws://127.0.0.1:{e.port}/v1/vehicles" for e in emus)
                     async with fleet(three(cids(2)), urls) as vs:
@@ -465,8 +474,9 @@ def test_a_hermes_that_refuses_the_second_link_leaves_it_a_standby(run, cids, ca
                             ups = [u.msg.globalSequence for u in v.lan.updates()]
                             assert ups == sorted(set(ups))
                         for v in vs:
-                            logged = [r for r in caplog.records if "standby" in r.getMessage()
-                                      and v.whoami in r.getMessage()]  # fmt: skip
+                            logged = [
+                                r for r in caplog.records if "standby" in r.getMessage() and v.whoami in r.getMessage()
+                            ]
                             assert 1 <= len(logged) <= 2  # once per link that was refused
             finally:
                 for r in relays:
@@ -485,8 +495,9 @@ def test_malformed_frames_from_the_server_are_counted_and_dropped(run, cids) -> 
                     xc = vs[1]
                     await wait_until(lambda: len(xc.lan.neighbours()) > 5, 5)
                     good_status = ms.frame(ms.new("cic.VehicleStatus", whoami="FAKE", localSequence=1), sender_stamp=77)
-                    update = ms.frame(ms.new("cic.TrafficUpdate", serverEpoch=h.server_epoch, globalSequence=10**9,
-                                             vehicleCount=1))  # fmt: skip
+                    update = ms.frame(
+                        ms.new("cic.TrafficUpdate", serverEpoch=h.server_epoch, globalSequence=10**9, vehicleCount=1)
+                    )
                     bad = [
                         b"",  # empty
                         b"\x00\x01\x02garbage",  # no OD4 header
@@ -569,10 +580,28 @@ def test_wss_with_a_private_ca(run, cids, tmp_path) -> None:
     """Hermes over TLS: comm_5g verifies it with the given CA file, and refuses it without."""
     cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
     subprocess.run(
-        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out", str(cert),
-         "-days", "2", "-subj", "/CN=localhost", "-addext", "subjectAltName=IP:127.0.0.1,DNS:localhost"],
-        check=True, capture_output=True, timeout=60,
-    )  # fmt: skip
+        [
+            "openssl",
+            "req",
+            "-x509",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            str(key),
+            "-out",
+            str(cert),
+            "-days",
+            "2",
+            "-subj",
+            "/CN=localhost",
+            "-addext",
+            "subjectAltName=IP:127.0.0.1,DNS:localhost",
+        ],
+        check=True,
+        capture_output=True,
+        timeout=60,
+    )
 
     async def main() -> None:
         async with hermes(tls_cert=str(cert), tls_key=str(key)) as h:

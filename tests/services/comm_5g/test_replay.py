@@ -23,9 +23,17 @@ def remote(node: int, st_msg: object) -> RemoteStatus:
 
 def test_replay_of_an_update() -> None:
     r = Replayer(ms, "XC90", sender_stamp=7)
-    tu = ms.new("cic.TrafficUpdate", connectedNodes=3, globalSequence=12, globalTimestamp=1_700_000_000_500_000,
-                serverEpoch=900, priorityVehicle="FH16", forcedOrder="FH16,XC90,S90", vehicleCount=3,
-                intersection="astazero")  # fmt: skip
+    tu = ms.new(
+        "cic.TrafficUpdate",
+        connectedNodes=3,
+        globalSequence=12,
+        globalTimestamp=1_700_000_000_500_000,
+        serverEpoch=900,
+        priorityVehicle="FH16",
+        forcedOrder="FH16,XC90,S90",
+        vehicleCount=3,
+        intersection="astazero",
+    )
     own = status("XC90", 1, 10)
     fh = status("FH16", 4, 20, sampleTimestamp=1_700_000_000_400_000)
     s90 = status("S90", 2, 30, connectionStatus=0)
@@ -80,10 +88,24 @@ def test_neighbour_state_bytes_equal_the_codec(
     """The replay embeds the forwarded status bytes as they are (a pre-encoded sub-message): the NeighbourState
     must be exactly what the message set's (libcluon-identical) encoder writes for the decoded messages."""
     r = Replayer(ms, "OWN", sender_stamp=1)
-    tu = ms.new("cic.TrafficUpdate", connectedNodes=connected, globalSequence=gseq, serverEpoch=epoch,
-                globalTimestamp=gts, vehicleCount=1)  # fmt: skip
+    tu = ms.new(
+        "cic.TrafficUpdate",
+        connectedNodes=connected,
+        globalSequence=gseq,
+        serverEpoch=epoch,
+        globalTimestamp=gts,
+        vehicleCount=1,
+    )
     vs = status("n" + who, seq, 5, connectionStatus=conn, latitude=1.5)
     (env, _) = r.update(ServerUpdate(tu, (remote(node, vs),)), TimeStamp(1, 0))
-    expected = ms.new("cic.NeighbourState", status=vs, nodeId=node, connectedNodes=connected, globalSequence=gseq,
-                      serverEpoch=epoch, globalTimestamp=gts, active=conn == 1)  # fmt: skip
+    expected = ms.new(
+        "cic.NeighbourState",
+        status=vs,
+        nodeId=node,
+        connectedNodes=connected,
+        globalSequence=gseq,
+        serverEpoch=epoch,
+        globalTimestamp=gts,
+        active=conn == 1,
+    )
     assert env.payload == ms.encode(expected)

@@ -31,15 +31,45 @@ ENV = {k: v for k, v in os.environ.items() if not k.startswith("CIC_")}
 
 
 def base_args(cid: int, url: str = "ws://127.0.0.1:9/v1/vehicles") -> list[str]:
-    return [f"--cid={cid}", "--id=4", "--hermes", url, "--whoami", "XC90", "--vehicle-type", "car",
-            "--automation", "autonomous", "--length", "4.6", "--intersection", str(INTERSECTION_FILE),
-            "--mcast-if", "127.0.0.1"]  # fmt: skip
+    return [
+        f"--cid={cid}",
+        "--id=4",
+        "--hermes",
+        url,
+        "--whoami",
+        "XC90",
+        "--vehicle-type",
+        "car",
+        "--automation",
+        "autonomous",
+        "--length",
+        "4.6",
+        "--intersection",
+        str(INTERSECTION_FILE),
+        "--mcast-if",
+        "127.0.0.1",
+    ]
 
 
 def test_flags_make_the_config(cid) -> None:
-    args = parse_args(build_parser(), base_args(cid) + ["--hermes", "wss://b:1/v1/vehicles", "--gnss_id=3",
-                      "--speed-id", "any", "--accel-id=5", "--path", "south_north", "--freq=10",
-                      "--input-max-age-ms", "300"], environ={})  # fmt: skip
+    args = parse_args(
+        build_parser(),
+        base_args(cid)
+        + [
+            "--hermes",
+            "wss://b:1/v1/vehicles",
+            "--gnss_id=3",
+            "--speed-id",
+            "any",
+            "--accel-id=5",
+            "--path",
+            "south_north",
+            "--freq=10",
+            "--input-max-age-ms",
+            "300",
+        ],
+        environ={},
+    )
     cfg = config_from_args(args)
     assert cfg.cid == cid and cfg.sender_stamp == 4 and cfg.freq == 10.0
     assert cfg.hermes_urls == ("ws://127.0.0.1:9/v1/vehicles", "wss://b:1/v1/vehicles")
@@ -68,19 +98,40 @@ def test_bad_config_is_a_clear_error(cid, extra, why) -> None:
 
 
 def test_bad_config_in_the_api() -> None:
-    good = dict(cid=130, sender_stamp=0, hermes_urls=("ws://h/v1/vehicles",), whoami="A", vehicle_type="car",
-                automation="human", length=4.0, intersection=INTERSECTION)  # fmt: skip
+    good = dict(
+        cid=130,
+        sender_stamp=0,
+        hermes_urls=("ws://h/v1/vehicles",),
+        whoami="A",
+        vehicle_type="car",
+        automation="human",
+        length=4.0,
+        intersection=INTERSECTION,
+    )
     Comm5GConfig(**good).validate()  # type: ignore[arg-type]
-    for bad in ({"hermes_urls": ()}, {"vehicle_type": "tank"}, {"vehicle_type": 9}, {"automation": "robot"},
-                {"length": -1.0}, {"freq": 0.0}, {"link_timeout_ms": 0.0},
-                {"hermes_urls": ("ws://h/v1/vehicles", "ws://h/v1/vehicles")}):  # fmt: skip
+    for bad in (
+        {"hermes_urls": ()},
+        {"vehicle_type": "tank"},
+        {"vehicle_type": 9},
+        {"automation": "robot"},
+        {"length": -1.0},
+        {"freq": 0.0},
+        {"link_timeout_ms": 0.0},
+        {"hermes_urls": ("ws://h/v1/vehicles", "ws://h/v1/vehicles")},
+    ):
         with pytest.raises(Comm5GError):
             Comm5GConfig(**{**good, **bad}).validate()  # type: ignore[arg-type]
 
 
 def test_exit_code_2_on_a_config_error(cid) -> None:
-    r = subprocess.run(CIC + ["comm-5g"] + base_args(cid) + ["--path", "nowhere"], cwd=ROOT, env=ENV,
-                       capture_output=True, text=True, timeout=30)  # fmt: skip
+    r = subprocess.run(
+        CIC + ["comm-5g"] + base_args(cid) + ["--path", "nowhere"],
+        cwd=ROOT,
+        env=ENV,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert r.returncode == 2 and "no such path" in r.stderr
     r = subprocess.run(CIC + ["comm-5g", "--cid=130"], cwd=ROOT, env=ENV, capture_output=True, text=True, timeout=30)
     assert r.returncode == 2 and "required" in r.stderr
@@ -96,16 +147,34 @@ def test_the_process_against_hermes_seen_by_od4_dump(run, cids, tmp_path: Path) 
         async with hermes() as h:
             url = vehicles_url(h.url)
             proc = await asyncio.create_subprocess_exec(
-                *CIC, "comm-5g", *base_args(lan_cid, url), "--health-file", str(health), "--speed-id=1",
-                cwd=ROOT, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+                *CIC,
+                "comm-5g",
+                *base_args(lan_cid, url),
+                "--health-file",
+                str(health),
+                "--speed-id=1",
+                cwd=ROOT,
+                env=ENV,
+                stdout=subprocess.DEVNULL,
+                stderr=subprocess.PIPE,
+            )
             try:
                 lan = await Lan(lan_cid, path="south_north", p0=-235.0).start()
                 try:
                     async with fleet([("FH16", other_cid, "west_east", -220.0)], (url,)):
                         await wait_until(lambda: any(s.env.data_type == 7404 for s in lan.seen), 15)
                         dump = await asyncio.create_subprocess_exec(
-                            *CIC, "od4", "dump", f"--cid={lan_cid}", "--mcast-if=127.0.0.1", "--timeout=1.0",
-                            cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE)  # fmt: skip
+                            *CIC,
+                            "od4",
+                            "dump",
+                            f"--cid={lan_cid}",
+                            "--mcast-if=127.0.0.1",
+                            "--timeout=1.0",
+                            cwd=ROOT,
+                            env=ENV,
+                            stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE,
+                        )
                         out, err = await dump.communicate()
                         assert dump.returncode == 0, err
                         docs = [json.loads(line) for line in out.decode().splitlines() if line.strip()]

@@ -92,9 +92,14 @@ def test_controller_path_position_wins_while_fresh(inter: Intersection) -> None:
 
 def test_bad_inputs_are_refused(inter: Intersection) -> None:
     b = builder(inter)
-    for call in (lambda: b.on_position(math.nan, 0, 1, 0), lambda: b.on_position(91, 0, 1, 0),
-                 lambda: b.on_speed(math.inf, 0), lambda: b.on_heading(math.nan, 0),
-                 lambda: b.on_acceleration(math.nan, 0), lambda: b.on_controller(math.nan, 1, 0)):  # fmt: skip
+    for call in (
+        lambda: b.on_position(math.nan, 0, 1, 0),
+        lambda: b.on_position(91, 0, 1, 0),
+        lambda: b.on_speed(math.inf, 0),
+        lambda: b.on_heading(math.nan, 0),
+        lambda: b.on_acceleration(math.nan, 0),
+        lambda: b.on_controller(math.nan, 1, 0),
+    ):
         with pytest.raises(ValueError):
             call()
     assert not b.has_position

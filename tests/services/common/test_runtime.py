@@ -38,8 +38,10 @@ def test_environment_fills_flags_and_command_line_wins() -> None:
     assert b.cid == 5
 
 
-@pytest.mark.parametrize(("argv", "env"), [(["--cid=0"], {}), (["--cid=300"], {}), ([], {}),
-                                           ([], {"CIC_CID": "abc"}), (["--cid=1", "--freq=-1"], {})])
+@pytest.mark.parametrize(
+    ("argv", "env"),
+    [(["--cid=0"], {}), (["--cid=300"], {}), ([], {}), ([], {"CIC_CID": "abc"}), (["--cid=1", "--freq=-1"], {})],
+)
 def test_bad_configuration_is_a_clear_error(argv: list[str], env: dict[str, str], capsys) -> None:
     with pytest.raises(SystemExit) as e:
         parse_args(parser(), argv, environ=env)
@@ -47,7 +49,7 @@ def test_bad_configuration_is_a_clear_error(argv: list[str], env: dict[str, str]
     assert "error" in capsys.readouterr().err
 
 
-SERVICE = textwrap.dedent('''
+SERVICE = textwrap.dedent("""
     import asyncio, sys
     from services.common.runtime import service_parser, add_od4_args, run_service
     async def run(args, stop, health):
@@ -61,15 +63,19 @@ SERVICE = textwrap.dedent('''
     p = service_parser("cic dummy", "dummy")
     add_od4_args(p)
     sys.exit(run_service(p, run, sys.argv[1:]))
-''')
+""")
 
 
 def test_service_health_record_and_clean_sigterm(tmp_path: Path, cic: list[str]) -> None:
     script = tmp_path / "svc.py"
     script.write_text(SERVICE)
     health = tmp_path / "health.json"
-    proc = subprocess.Popen([sys.executable, str(script), "--cid=111", f"--health-file={health}"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, str(script), "--cid=111", f"--health-file={health}"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.time() + 10
         while not health.exists() and time.time() < deadline:

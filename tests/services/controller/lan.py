@@ -92,36 +92,58 @@ class LanStandIn:
         lat, lon = self.inter.wgs84_at(self.own.path, self.own.p)
         heading = self.inter.path(self.own.path).heading_at(self.own.p) % (2 * math.pi)
         sample = TimeStamp.from_float(now)
-        self.od4.send(ms.new("opendlv.proxy.GeodeticWgs84Reading", latitude=lat, longitude=lon),
-                      sender_stamp=self.gnss_id, sample=sample)  # fmt: skip
-        self.od4.send(ms.new("opendlv.proxy.GeodeticHeadingReading", northHeading=heading),
-                      sender_stamp=self.gnss_id, sample=sample)  # fmt: skip
-        self.od4.send(ms.new("opendlv.proxy.GroundSpeedReading", groundSpeed=self.own.v),
-                      sender_stamp=self.gnss_id, sample=sample)  # fmt: skip
+        self.od4.send(
+            ms.new("opendlv.proxy.GeodeticWgs84Reading", latitude=lat, longitude=lon),
+            sender_stamp=self.gnss_id,
+            sample=sample,
+        )
+        self.od4.send(
+            ms.new("opendlv.proxy.GeodeticHeadingReading", northHeading=heading),
+            sender_stamp=self.gnss_id,
+            sample=sample,
+        )
+        self.od4.send(
+            ms.new("opendlv.proxy.GroundSpeedReading", groundSpeed=self.own.v), sender_stamp=self.gnss_id, sample=sample
+        )
         self.last_sent["gnss"] = now
 
     def send_can(self, now: float) -> None:
         ms = self.od4.messages
         sample = TimeStamp.from_float(now)
-        self.od4.send(ms.new("opendlv.proxy.GroundSpeedReading", groundSpeed=self.own.v),
-                      sender_stamp=self.can_id, sample=sample)  # fmt: skip
-        self.od4.send(ms.new("opendlv.proxy.AccelerationReading", accelerationX=self.own.a),
-                      sender_stamp=self.can_id, sample=sample)  # fmt: skip
+        self.od4.send(
+            ms.new("opendlv.proxy.GroundSpeedReading", groundSpeed=self.own.v), sender_stamp=self.can_id, sample=sample
+        )
+        self.od4.send(
+            ms.new("opendlv.proxy.AccelerationReading", accelerationX=self.own.a),
+            sender_stamp=self.can_id,
+            sample=sample,
+        )
         self.last_sent["can"] = now
 
-    def neighbour_state(self, veh: Vehicle, now: float, *, global_sequence: int | None = None,
-                        active: bool = True, **status: Any) -> Any:  # fmt: skip
+    def neighbour_state(
+        self, veh: Vehicle, now: float, *, global_sequence: int | None = None, active: bool = True, **status: Any
+    ) -> Any:
         """The ``cic.NeighbourState`` comm_5g would replay for ``veh`` (``status`` overrides fields)."""
         lat, lon = self.inter.wgs84_at(veh.path, veh.p)
         e, n = self.inter.path(veh.path).position_at(veh.p)
         us = int(now * 1e6)
         st = dict(
-            whoami=veh.whoami, vehicleType=2 if veh.length > 6 else 1, automation=veh.automation,
-            latitude=lat, longitude=lon, heading=self.inter.path(veh.path).heading_at(veh.p) % (2 * math.pi),
-            speedLongitudinal=veh.v, acceleration=veh.a, proximity=math.hypot(e, n), pathPosition=veh.p,
-            length=veh.length, connectionStatus=1 if active else 0, localTimestamp=us,
-            localSequence=veh.local_sequence, sampleTimestamp=us,
-        )  # fmt: skip
+            whoami=veh.whoami,
+            vehicleType=2 if veh.length > 6 else 1,
+            automation=veh.automation,
+            latitude=lat,
+            longitude=lon,
+            heading=self.inter.path(veh.path).heading_at(veh.p) % (2 * math.pi),
+            speedLongitudinal=veh.v,
+            acceleration=veh.a,
+            proximity=math.hypot(e, n),
+            pathPosition=veh.p,
+            length=veh.length,
+            connectionStatus=1 if active else 0,
+            localTimestamp=us,
+            localSequence=veh.local_sequence,
+            sampleTimestamp=us,
+        )
         st.update(status)
         return self.od4.messages.new(
             "cic.NeighbourState",
@@ -142,18 +164,33 @@ class LanStandIn:
     def send_link(self, status: int) -> None:
         self.last_sent["link"] = time.time()  # before sending: the receiver's clock reads later
         ms = self.od4.messages
-        self.od4.send(ms.new("cic.LinkStatus", status=status, stateRtt=12.0, connectedNodes=3,
-                             serverEpoch=self.server_epoch, globalSequence=self.global_sequence))  # fmt: skip
+        self.od4.send(
+            ms.new(
+                "cic.LinkStatus",
+                status=status,
+                stateRtt=12.0,
+                connectedNodes=3,
+                serverEpoch=self.server_epoch,
+                globalSequence=self.global_sequence,
+            )
+        )
 
-    def send_traffic_update(
-        self, priority: str = "", forced: str = "", intersection: str = "astazero"
-    ) -> None:
+    def send_traffic_update(self, priority: str = "", forced: str = "", intersection: str = "astazero") -> None:
         self.global_sequence += 1
         ms = self.od4.messages
-        self.od4.send(ms.new("cic.TrafficUpdate", connectedNodes=3, globalSequence=self.global_sequence,
-                             globalTimestamp=int(time.time() * 1e6), serverEpoch=self.server_epoch,
-                             priorityVehicle=priority, forcedOrder=forced, vehicleCount=0,
-                             intersection=intersection))  # fmt: skip
+        self.od4.send(
+            ms.new(
+                "cic.TrafficUpdate",
+                connectedNodes=3,
+                globalSequence=self.global_sequence,
+                globalTimestamp=int(time.time() * 1e6),
+                serverEpoch=self.server_epoch,
+                priorityVehicle=priority,
+                forcedOrder=forced,
+                vehicleCount=0,
+                intersection=intersection,
+            )
+        )
 
     def publish_once(self) -> None:
         now = time.time()
@@ -197,9 +234,7 @@ class LanStandIn:
         dec = self.received["opendlv.proxy.GroundDecelerationRequest"]
         return sorted((r for r in acc + dec if r.t >= since), key=lambda r: r.t)
 
-    async def wait_state(
-        self, pred: Callable[[Any], bool], *, since: float = 0.0, timeout: float = 3.0
-    ) -> Received:
+    async def wait_state(self, pred: Callable[[Any], bool], *, since: float = 0.0, timeout: float = 3.0) -> Received:
         """The first ControllerState received after ``since`` that satisfies ``pred``."""
         deadline = time.monotonic() + timeout
         seen = 0

@@ -23,8 +23,19 @@ INTER = Intersection.load(INTERSECTION_FILE)
 T0 = 1_800_000_000.0
 
 
-def neighbour_msg(whoami: str, path: str, p: float, v: float, t: float, *, node: int, seq: int,
-                  length: float = 4.6, automation: int = 1, active: bool = True) -> Any:  # fmt: skip
+def neighbour_msg(
+    whoami: str,
+    path: str,
+    p: float,
+    v: float,
+    t: float,
+    *,
+    node: int,
+    seq: int,
+    length: float = 4.6,
+    automation: int = 1,
+    active: bool = True,
+) -> Any:
     lat, lon = INTER.wgs84_at(path, p)
     us = int(t * 1e6)
     return MS.new(
@@ -41,7 +52,7 @@ def neighbour_msg(whoami: str, path: str, p: float, v: float, t: float, *, node:
             localSequence=seq,
             sampleTimestamp=us,
             localTimestamp=us,
-        ),  # fmt: skip
+        ),
         nodeId=node,
         globalSequence=seq,
         serverEpoch=1,
@@ -63,9 +74,7 @@ def feed(core: ControllerCore, t: float, own: Own, others: dict[str, Own], seq: 
         core.on_neighbour(neighbour_msg(w, op, pp, vv, t, node=10 + k, seq=seq), 10 + k, t, t)
 
 
-@pytest.mark.parametrize(
-    "cfg", [LawConfig(), LawConfig(topology="chain", eps_p=0.5, eps_v=0.2, predict=True)]
-)
+@pytest.mark.parametrize("cfg", [LawConfig(), LawConfig(topology="chain", eps_p=0.5, eps_v=0.2, predict=True)])
 def test_cached_graph_command_equals_step_one(cfg: LawConfig) -> None:
     rng = np.random.default_rng(1)
     for trial in range(20):
@@ -82,8 +91,9 @@ def test_cached_graph_command_equals_step_one(cfg: LawConfig) -> None:
         for k, w in enumerate(names):
             if k == own_k:
                 continue
-            msg = neighbour_msg(w, paths[k % 2], float(ps[k]), float(vs[k]), t - 0.05, node=k + 1, seq=1,
-                                length=float(lens[k]))  # fmt: skip
+            msg = neighbour_msg(
+                w, paths[k % 2], float(ps[k]), float(vs[k]), t - 0.05, node=k + 1, seq=1, length=float(lens[k])
+            )
             assert core.on_neighbour(msg, k + 1, t - 0.05, t - 0.05)
         lat, lon = INTER.wgs84_at("west_east", float(ps[own_k]))
         core.on_wgs84(lat, lon, t, t)
@@ -140,9 +150,7 @@ def test_own_path_without_heading_waits_then_uses_the_direction_of_motion() -> N
         core.on_speed("can", 15.0, t, t)
         res = core.step(t)
         if k < 2:  # not yet 2 m of motion: the road's two directions cannot be told apart
-            assert (
-                not accepted and core.path_name is None and res.mode == Mode.IDLE and "waiting" in res.reason
-            )
+            assert not accepted and core.path_name is None and res.mode == Mode.IDLE and "waiting" in res.reason
     assert core.path_name == "north_south" and core.counters["waiting_for_path"] == 2
     assert res.p == pytest.approx(-242.5, abs=1e-6)
 
@@ -177,8 +185,13 @@ def test_stale_speed_is_dead_reckoned_with_the_braking_command() -> None:
 def test_silent_member_is_forgotten_after_forget_s() -> None:
     cfg = ControllerConfig(whoami="XC90", path="west_east", forget_s=2.0)
     core = ControllerCore(cfg, INTER)
-    feed(core, T0, ("west_east", -235.0, 9.7), {"FH16": ("south_north", -220.0, 10.0), "S90": ("north_south",
-         -250.0, 9.8)}, 1)  # fmt: skip
+    feed(
+        core,
+        T0,
+        ("west_east", -235.0, 9.7),
+        {"FH16": ("south_north", -220.0, 10.0), "S90": ("north_south", -250.0, 9.8)},
+        1,
+    )
     assert core.step(T0).platoon_size == 3
     modes = []
     t, seq = T0, 1

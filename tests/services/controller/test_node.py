@@ -60,9 +60,7 @@ async def controller(
     p_own, p_nbs = paper_vehicles()
     own = own or p_own
     nbs = p_nbs if neighbours is None else neighbours
-    kw: dict[str, Any] = dict(
-        whoami=own.whoami, path=own.path, length=own.length, freq=FREQ, stale_ms=STALE_MS
-    )
+    kw: dict[str, Any] = dict(whoami=own.whoami, path=own.path, length=own.length, freq=FREQ, stale_ms=STALE_MS)
     kw.update(node_kw)
     node = ControllerNode(cid=cid, intersection=INTER, sender_stamp=ID, mcast_if="127.0.0.1", **kw)
     async with OD4Session(cid, mcast_if="127.0.0.1") as od4:
@@ -236,9 +234,7 @@ def test_neighbour_silence_fallback_and_recovery(cid: int, run: Any) -> None:
             decels = lan.received["opendlv.proxy.GroundDecelerationRequest"]
             after = [r.msg.groundDeceleration for r in decels if r.t > fb.t]
             assert after and all(d == pytest.approx(2.5) for d in after)  # comfortable: far from the line
-            assert not [
-                r for r in lan.received["opendlv.proxy.GroundAccelerationRequest"] if r.t > fb.t + 0.03
-            ]
+            assert not [r for r in lan.received["opendlv.proxy.GroundAccelerationRequest"] if r.t > fb.t + 0.03]
             t_back = time.time()
             lan.neighbours["S90"].publish = True
             back = await lan.wait_state(lambda m: m.mode == Mode.COOPERATIVE, since=t_back)
@@ -430,8 +426,9 @@ def test_traffic_update_priority_and_forced_order(cid: int, run: Any) -> None:
             await cooperative(lan, rank=2, size=3)
             assert node.core.last is not None and node.core.last.order == ("S90", "FH16", "XC90")
             # an out-of-sequence update and one for another intersection change nothing
-            lan.od4.send(lan.od4.messages.new("cic.TrafficUpdate", globalSequence=1, serverEpoch=1,
-                                              priorityVehicle="XC90"))  # fmt: skip
+            lan.od4.send(
+                lan.od4.messages.new("cic.TrafficUpdate", globalSequence=1, serverEpoch=1, priorityVehicle="XC90")
+            )
             lan.send_traffic_update(priority="XC90", intersection="elsewhere")
             await asyncio.sleep(0.15)
             assert lan.states()[-1].msg.platoonRank == 2
@@ -475,13 +472,16 @@ def test_bad_inputs_are_counted_not_fatal(cid: int, run: Any) -> None:
             good = encode_frame(ms.envelope(ms.new("cic.LinkStatus", status=1)))
             od4.send_frame(good[: len(good) // 2])
             od4.send_frame(encode_frame(Envelope(7404, b"\xff\xff\xff\xff", ts, TimeStamp(0, 0), ts, 13)))
-            od4.send_frame(
-                encode_frame(Envelope(7399, b"\x08\x01", ts, TimeStamp(0, 0), ts, 13))
-            )  # unknown id
+            od4.send_frame(encode_frame(Envelope(7399, b"\x08\x01", ts, TimeStamp(0, 0), ts, 13)))  # unknown id
             # NaN and absurd values
             s90 = lan.neighbours["S90"]  # keeps publishing valid states meanwhile
-            for status in ({"pathPosition": math.nan}, {"speedLongitudinal": math.inf}, {"whoami": ""},
-                           {"length": -3.0}, {"speedLongitudinal": 1e6}):  # fmt: skip
+            for status in (
+                {"pathPosition": math.nan},
+                {"speedLongitudinal": math.inf},
+                {"whoami": ""},
+                {"length": -3.0},
+                {"speedLongitudinal": 1e6},
+            ):
                 s90.local_sequence += 1
                 lan.send_neighbour(s90, time.time(), global_sequence=lan.global_sequence + 100, **status)
             od4.send(

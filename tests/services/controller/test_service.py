@@ -29,8 +29,20 @@ CLI = [sys.executable, "-m", "tools.cli", "controller"]
 
 def test_main_runs_publishes_and_fills_the_health_record(cid: int, run: Any, tmp_path: Path) -> None:
     health = tmp_path / "health.json"
-    argv = CLI + [f"--cid={cid}", "--mcast-if", "127.0.0.1", "--id", "9", "--scenario", str(SCENARIO_FILE),
-                  "--whoami", "XC90", "--stale_ms=250", "--health-file", str(health)]  # fmt: skip
+    argv = CLI + [
+        f"--cid={cid}",
+        "--mcast-if",
+        "127.0.0.1",
+        "--id",
+        "9",
+        "--scenario",
+        str(SCENARIO_FILE),
+        "--whoami",
+        "XC90",
+        "--stale_ms=250",
+        "--health-file",
+        str(health),
+    ]
     proc = subprocess.Popen(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
     async def body() -> dict[str, Any]:
@@ -39,9 +51,7 @@ def test_main_runs_publishes_and_fills_the_health_record(cid: int, run: Any, tmp
         async with OD4Session(cid, mcast_if="127.0.0.1") as od4:
             lan = LanStandIn(od4, inter, own, nbs).start()
             try:
-                st = await lan.wait_state(
-                    lambda m: m.mode == Mode.COOPERATIVE and m.platoonRank == 1, timeout=15
-                )
+                st = await lan.wait_state(lambda m: m.mode == Mode.COOPERATIVE and m.platoonRank == 1, timeout=15)
                 assert st.env.sender_stamp == 9 and st.msg.platoonSize == 3
                 doc: dict[str, Any] = {}
                 deadline = time.monotonic() + 10.0
@@ -95,8 +105,11 @@ def test_main_runs_publishes_and_fills_the_health_record(cid: int, run: Any, tmp
     ],
 )
 def test_bad_configuration_exits_2(cid: int, extra: list[str], message: str) -> None:
-    argv = CLI + [f"--cid={cid}", "--mcast-if=127.0.0.1", "--intersection", str(INTERSECTION_FILE),
-                  "--whoami", "XC90"] + extra  # fmt: skip
+    argv = (
+        CLI
+        + [f"--cid={cid}", "--mcast-if=127.0.0.1", "--intersection", str(INTERSECTION_FILE), "--whoami", "XC90"]
+        + extra
+    )
     res = subprocess.run(argv, cwd=REPO, capture_output=True, text=True, timeout=30)
     assert res.returncode == 2, res.stderr
     assert message in res.stderr
@@ -128,18 +141,34 @@ def test_flags_override_the_scenario_and_env_works() -> None:
     assert cfg.law.alpha == 0.1 and cfg.law.j_max is None and cfg.r_cz == 300.0 and inter.name == "astazero"
     args = parse_args(
         p,
-        ["--cid=140", f"--scenario={SCENARIO_FILE}", "--whoami=FH16", "--automation=autonomous",
-         "--alpha=0.5", "--no-include-length", "--jerk-max=4", "--eps_p=0.5", "--topology", "chain",
-         "--exponents=homogeneous"],
+        [
+            "--cid=140",
+            f"--scenario={SCENARIO_FILE}",
+            "--whoami=FH16",
+            "--automation=autonomous",
+            "--alpha=0.5",
+            "--no-include-length",
+            "--jerk-max=4",
+            "--eps_p=0.5",
+            "--topology",
+            "chain",
+            "--exponents=homogeneous",
+        ],
         environ={"CIC_PREDICT": "true", "CIC_B_MAX": "5"},
-    )  # fmt: skip
+    )
     cfg, _ = resolve_config(args)
     assert cfg.automation == "autonomous" and cfg.b_max == 5.0 and cfg.law.exponents == "homogeneous"
     law = cfg.law
     assert (law.alpha, law.include_length, law.j_max, law.eps_p, law.topology, law.predict) == (
-        0.5, False, 4.0, 0.5, "chain", True,
-    )  # fmt: skip
-    args = parse_args(p, ["--cid=140", f"--intersection={INTERSECTION_FILE}", "--whoami=X"],
-                      environ={"CIC_INCLUDE_LENGTH": "false"})  # fmt: skip
+        0.5,
+        False,
+        4.0,
+        0.5,
+        "chain",
+        True,
+    )
+    args = parse_args(
+        p, ["--cid=140", f"--intersection={INTERSECTION_FILE}", "--whoami=X"], environ={"CIC_INCLUDE_LENGTH": "false"}
+    )
     cfg, _ = resolve_config(args)
     assert cfg.law.include_length is False and cfg.path is None and cfg.freq == 50.0

@@ -106,13 +106,26 @@ def main(plan_path: str, binary: str, out_path: str) -> None:
     logs = {name: open(work / f"{name}.stderr", "wb") for name in ("ours", "theirs")}  # noqa: SIM115
     procs = {
         "ours": subprocess.Popen(
-            [sys.executable, "-m", "services.cli", "gnss-proxy", f"--cid={cid}", f"--id={plan['ours_id']}",
-             "--mcast-if=127.0.0.1", f"--nmea-tcp=127.0.0.1:{port}", f"--health-file={work / 'ours.health'}"],
-            stdout=subprocess.DEVNULL, stderr=logs["ours"]),
+            [
+                sys.executable,
+                "-m",
+                "tools.cli",
+                "gnss-proxy",
+                f"--cid={cid}",
+                f"--id={plan['ours_id']}",
+                "--mcast-if=127.0.0.1",
+                f"--nmea-tcp=127.0.0.1:{port}",
+                f"--health-file={work / 'ours.health'}",
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=logs["ours"],
+        ),
         "theirs": subprocess.Popen(
             [binary, f"--cid={cid}", f"--id={plan['theirs_id']}", "--nmea_ip=127.0.0.1", f"--nmea_port={port}"],
-            stdout=subprocess.DEVNULL, stderr=logs["theirs"]),
-    }  # fmt: skip
+            stdout=subprocess.DEVNULL,
+            stderr=logs["theirs"],
+        ),
+    }
     writes: list[float] = []
     failed = False
     try:
@@ -144,8 +157,11 @@ def main(plan_path: str, binary: str, out_path: str) -> None:
             fh.close()
         if failed:
             for name in logs:
-                print(f"--- {name} (exit {rcs[name]}):", (work / f"{name}.stderr").read_text(errors="replace")[-2000:],
-                      file=sys.stderr)  # fmt: skip
+                print(
+                    f"--- {name} (exit {rcs[name]}):",
+                    (work / f"{name}.stderr").read_text(errors="replace")[-2000:],
+                    file=sys.stderr,
+                )
     ms = default_message_set()
     frames: list[dict[str, Any]] = []
     for t, src_port, data in rec.datagrams:
@@ -153,18 +169,27 @@ def main(plan_path: str, binary: str, out_path: str) -> None:
             env = decode_frame(data)
             msg = ms.to_dict(ms.unpack(env))
         except WireError as exc:  # reported, and the test fails on it
-            frames.append({"recv": t, "src_port": src_port, "error": f"{type(exc).__name__}: {exc}",
-                           "hex": data.hex()})  # fmt: skip
+            frames.append({"recv": t, "src_port": src_port, "error": f"{type(exc).__name__}: {exc}", "hex": data.hex()})
             continue
-        frames.append({
-            "recv": t, "src_port": src_port, "dataType": env.data_type, "senderStamp": env.sender_stamp,
-            "sent_us": env.sent.to_micros(), "sample_us": env.sample.to_micros(),
-            "received_us": env.received.to_micros(), "payload": env.payload.hex(), "message": msg,
-        })  # fmt: skip
+        frames.append(
+            {
+                "recv": t,
+                "src_port": src_port,
+                "dataType": env.data_type,
+                "senderStamp": env.sender_stamp,
+                "sent_us": env.sent.to_micros(),
+                "sample_us": env.sample.to_micros(),
+                "received_us": env.received.to_micros(),
+                "payload": env.payload.hex(),
+                "message": msg,
+            }
+        )
     report = {
-        "writes": writes, "frames": frames, "returncodes": rcs,
+        "writes": writes,
+        "frames": frames,
+        "returncodes": rcs,
         "stderr": {name: (work / f"{name}.stderr").read_text(errors="replace")[-4000:] for name in logs},
-    }  # fmt: skip
+    }
     Path(out_path).write_text(json.dumps(report))
 
 

@@ -17,8 +17,9 @@ NOW = T.timestamp() + 0.05
 
 
 def fix(t: dt.datetime = T, **kw: object) -> Fix:
-    base: dict[str, object] = dict(time=t, lat=57.7831, lon=12.7802, speed=9.7, course=math.pi / 2,
-                                   heading=math.pi / 2 + 0.01)  # fmt: skip
+    base: dict[str, object] = dict(
+        time=t, lat=57.7831, lon=12.7802, speed=9.7, course=math.pi / 2, heading=math.pi / 2 + 0.01
+    )
     base.update(kw)
     return Fix(**base)  # type: ignore[arg-type]
 

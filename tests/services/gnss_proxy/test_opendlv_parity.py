@@ -81,8 +81,6 @@ DOCUMENTED = {
 }
 
 
-
-
 # --- the NMEA stream ------------------------------------------------------------------------------------
 
 
@@ -132,8 +130,15 @@ def build_stream(fix0_cs: int) -> list[Epoch]:
     north = east = 0.0
     epochs: list[Epoch] = []
 
-    def add(phase: str, knots: float, course: str, *, sentences: tuple[str, ...], hdt: float | None = None,
-            nudge: float = 0.0) -> None:  # fmt: skip
+    def add(
+        phase: str,
+        knots: float,
+        course: str,
+        *,
+        sentences: tuple[str, ...],
+        hdt: float | None = None,
+        nudge: float = 0.0,
+    ) -> None:
         nonlocal north, east
         i = len(epochs)
         fix_cs = fix0_cs + 10 * i
@@ -229,14 +234,22 @@ def parity_run(opendlv_gps_nmea: Path, tmp_path_factory: pytest.TempPathFactory)
     work = tmp_path_factory.mktemp("opendlv-parity")
     fix0_cs = int((time.time() - LATENCY_S) * 10) * 10
     epochs = build_stream(fix0_cs)
-    plan = {"cid": CID, "rate_hz": RATE_HZ, "ours_id": OURS_ID, "theirs_id": THEIRS_ID,
-            "epochs": [{"phase": e.phase, "data": e.data} for e in epochs]}  # fmt: skip
+    plan = {
+        "cid": CID,
+        "rate_hz": RATE_HZ,
+        "ours_id": OURS_ID,
+        "theirs_id": THEIRS_ID,
+        "epochs": [{"phase": e.phase, "data": e.data} for e in epochs],
+    }
     (work / "plan.json").write_text(json.dumps(plan))
     (work / "stream.nmea").write_text("".join(e.data for e in epochs))  # the bytes both were fed, to look at
     t0 = time.monotonic()
-    r = run_in_netns([sys.executable, str(PEER), str(work / "plan.json"), str(opendlv_gps_nmea),
-                      str(work / "report.json")], env={"PYTHONPATH": str(REPO), "TZ": "UTC"}, cwd=str(REPO),
-                     timeout=120)  # fmt: skip
+    r = run_in_netns(
+        [sys.executable, str(PEER), str(work / "plan.json"), str(opendlv_gps_nmea), str(work / "report.json")],
+        env={"PYTHONPATH": str(REPO), "TZ": "UTC"},
+        cwd=str(REPO),
+        timeout=120,
+    )
     seconds = time.monotonic() - t0
     assert r.returncode == 0, f"parity_peer.py failed ({r.returncode}):\n{r.stdout}\n{r.stderr}"
     return Run(epochs, json.loads((work / "report.json").read_text()), seconds)
@@ -323,14 +336,18 @@ def analyse(run: Run) -> Analysis:
     if sorted(map(sorted, stamps_by_port.values())) != [[OURS_ID], [THEIRS_ID]]:
         note("sender_stamp", f"senderStamps per sender port: { {p: sorted(s) for p, s in stamps_by_port.items()} }")
     else:
-        agreements["senderStamp"] = (f"each sends every message with its --id as senderStamp: ours {OURS_ID}, "
-                                     f"theirs {THEIRS_ID}, from one sender port each")  # fmt: skip
+        agreements["senderStamp"] = (
+            f"each sends every message with its --id as senderStamp: ours {OURS_ID}, "
+            f"theirs {THEIRS_ID}, from one sender port each"
+        )
     ids = {name: sorted({f["dataType"] for f in s.frames}) for name, s in (("ours", ours), ("theirs", theirs))}
     if ids["ours"] != ids["theirs"] or set(ids["ours"]) != set(KIND_OF):
         note("message_ids", f"message ids: ours {ids['ours']}, theirs {ids['theirs']}")
     else:
-        agreements["message ids"] = (f"both send {ids['ours']} = GeodeticWgs84Reading (19), GroundSpeedReading "
-                                     "(1046), GeodeticHeadingReading (1051), and nothing else")  # fmt: skip
+        agreements["message ids"] = (
+            f"both send {ids['ours']} = GeodeticWgs84Reading (19), GroundSpeedReading "
+            "(1046), GeodeticHeadingReading (1051), and nothing else"
+        )
 
     # Ours: by sample time, which must be the fix time of an epoch.
     by_fix = {e.fix_us: e.index for e in epochs}
@@ -362,19 +379,36 @@ def analyse(run: Run) -> Analysis:
 
     # Timestamps: ours = the fix time; theirs = when the bytes were read (just after they were written).
     writes = report["writes"]
-    theirs_lag = [f["sample_us"] / 1e6 - writes[i] for f, i in zip(theirs.frames, theirs.epoch_of_frame, strict=True)
-                  if i is not None]  # fmt: skip
-    theirs_vs_fix = [f["sample_us"] / 1e6 - epochs[i].fix_cs / 100 for f, i in
-                     zip(theirs.frames, theirs.epoch_of_frame, strict=True) if i is not None]  # fmt: skip
-    ours_vs_fix = [f["sample_us"] - epochs[i].fix_us for f, i in zip(ours.frames, ours.epoch_of_frame, strict=True)
-                   if i is not None]  # fmt: skip
+    theirs_lag = [
+        f["sample_us"] / 1e6 - writes[i]
+        for f, i in zip(theirs.frames, theirs.epoch_of_frame, strict=True)
+        if i is not None
+    ]
+    theirs_vs_fix = [
+        f["sample_us"] / 1e6 - epochs[i].fix_cs / 100
+        for f, i in zip(theirs.frames, theirs.epoch_of_frame, strict=True)
+        if i is not None
+    ]
+    ours_vs_fix = [
+        f["sample_us"] - epochs[i].fix_us
+        for f, i in zip(ours.frames, ours.epoch_of_frame, strict=True)
+        if i is not None
+    ]
     # (Every write is more than LATENCY_S after its epoch's fix time; a late reader may lag its write a little.)
-    if ours_vs_fix and theirs_lag and all(d == 0 for d in ours_vs_fix) and all(0 <= d < 1.0 for d in theirs_lag) \
-            and min(theirs_vs_fix) > LATENCY_S:  # fmt: skip
+    if (
+        ours_vs_fix
+        and theirs_lag
+        and all(d == 0 for d in ours_vs_fix)
+        and all(0 <= d < 1.0 for d in theirs_lag)
+        and min(theirs_vs_fix) > LATENCY_S
+    ):
         note("sample_time", f"ours: sample - fix time = 0 us in all {len(ours_vs_fix)} messages")
-        note("sample_time", f"theirs: sample - write time {min(theirs_lag) * 1e3:.2f}..{max(theirs_lag) * 1e3:.2f} ms, "
-                            f"sample - fix time {min(theirs_vs_fix):.3f}..{max(theirs_vs_fix):.3f} s "
-                            f"(the stream ran {LATENCY_S:g} s+ behind its fix times)")  # fmt: skip
+        note(
+            "sample_time",
+            f"theirs: sample - write time {min(theirs_lag) * 1e3:.2f}..{max(theirs_lag) * 1e3:.2f} ms, "
+            f"sample - fix time {min(theirs_vs_fix):.3f}..{max(theirs_vs_fix):.3f} s "
+            f"(the stream ran {LATENCY_S:g} s+ behind its fix times)",
+        )
     else:
         note(
             "unexplained: sampleTimeStamp",
@@ -383,8 +417,11 @@ def analyse(run: Run) -> Analysis:
         )
     sent_lag: dict[str, list[float]] = {}
     for name, side in (("ours", ours), ("theirs", theirs)):
-        lags = [f["sent_us"] / 1e6 - writes[i] for f, i in zip(side.frames, side.epoch_of_frame, strict=True)
-                if i is not None]  # fmt: skip
+        lags = [
+            f["sent_us"] / 1e6 - writes[i]
+            for f, i in zip(side.frames, side.epoch_of_frame, strict=True)
+            if i is not None
+        ]
         sent_lag[name] = lags
         if not lags or not all(0 <= d < 1.0 for d in lags):
             note(
@@ -393,9 +430,10 @@ def analyse(run: Run) -> Analysis:
             )
         if any(f["received_us"] != 0 for f in side.frames):
             note(f"unexplained: {name} received", "a sender filled in the received timestamp")
-    agreements["sent"] = ("both stamp 'sent' with the time of sending and leave 'received' at 0; sent - write "
-                          + ", ".join(f"{n} {min(v, default=0) * 1e3:.1f}..{max(v, default=0) * 1e3:.1f} ms"
-                                      for n, v in sent_lag.items()))  # fmt: skip
+    agreements["sent"] = (
+        "both stamp 'sent' with the time of sending and leave 'received' at 0; sent - write "
+        + ", ".join(f"{n} {min(v, default=0) * 1e3:.1f}..{max(v, default=0) * 1e3:.1f} ms" for n, v in sent_lag.items())
+    )
 
     # Values, epoch by epoch: each difference must be explained by name.
     rc = report["returncodes"]
@@ -418,38 +456,57 @@ def analyse(run: Run) -> Analysis:
             note(why or f"unexplained: {e.phase} {kind}", evidence)
     _agreements_on_values(epochs, ours, theirs, agreements)
     # Same values, same bytes: the payload encodings agree wherever the values are equal bit for bit.
-    equal_values = [(e.index, k, po, pt) for e in epochs for k in (POSITION, HEADING, SPEED)
-                    for vo, po in ours.per_epoch.get(e.index, {}).get(k, [])
-                    for vt, pt in theirs.per_epoch.get(e.index, {}).get(k, []) if vo == vt]  # fmt: skip
+    equal_values = [
+        (e.index, k, po, pt)
+        for e in epochs
+        for k in (POSITION, HEADING, SPEED)
+        for vo, po in ours.per_epoch.get(e.index, {}).get(k, [])
+        for vt, pt in theirs.per_epoch.get(e.index, {}).get(k, [])
+        if vo == vt
+    ]
     for i, k, po, pt in equal_values:
         if po != pt:
             note("unexplained: encoding", f"epoch {i} {k}: equal values, payloads ours {po}, theirs {pt}")
-    agreements["payload bytes"] = (f"the payloads of equal values are byte for byte the same ({len(equal_values)} "
-                                   f"pairs, e.g. {equal_values[0][1]} {equal_values[0][2]})"
-                                   if equal_values else "no equal values to compare")  # fmt: skip
+    agreements["payload bytes"] = (
+        f"the payloads of equal values are byte for byte the same ({len(equal_values)} "
+        f"pairs, e.g. {equal_values[0][1]} {equal_values[0][2]})"
+        if equal_values
+        else "no equal values to compare"
+    )
     found = {n: ([f"{cases[n]} cases, for example:"] if cases[n] > len(ev) else []) + ev for n, ev in found.items()}
     return Analysis(epochs, ours, theirs, found, agreements, report)
 
 
 def _agreements_on_values(epochs: list[Epoch], ours: Side, theirs: Side, agreements: dict[str, str]) -> None:
     """Evidence of what both do alike, for the report (the tests assert it)."""
-    both = [(o, t) for e in epochs if e.phase != "corrupt"
-            for o in ours.values(e.index, POSITION)[:1] for t in theirs.values(e.index, POSITION)]  # fmt: skip
+    both = [
+        (o, t)
+        for e in epochs
+        if e.phase != "corrupt"
+        for o in ours.values(e.index, POSITION)[:1]
+        for t in theirs.values(e.index, POSITION)
+    ]
     if both:
         worst = max(max(abs(o[0] - t[0]), abs(o[1] - t[1])) for o, t in both)
         exact = sum(o == t for o, t in both)
-        agreements["position"] = (f"latitude/longitude in degrees (WGS84), the same values: {exact} of {len(both)} "
-                                  f"pairs bit for bit, the others within {worst:.1e} deg")  # fmt: skip
+        agreements["position"] = (
+            f"latitude/longitude in degrees (WGS84), the same values: {exact} of {len(both)} "
+            f"pairs bit for bit, the others within {worst:.1e} deg"
+        )
     examples = []
     for e in epochs:
         if e.phase == "drive" and e.course in ("352.5", "7.5", "90.0", "180.0", "187.5", "247.5"):
             o, t = ours.values(e.index, HEADING), theirs.values(e.index, HEADING)
             examples.append(f"course {e.course} deg: ours {_fmt(o)}, theirs {_fmt(t)}")
-    agreements["heading"] = ("northHeading in radians clockwise from north, in [0, 2 pi) for both (except a course "
-                             "written as 360.0, see heading_at_360): " + "; ".join(examples))  # fmt: skip
+    agreements["heading"] = (
+        "northHeading in radians clockwise from north, in [0, 2 pi) for both (except a course "
+        "written as 360.0, see heading_at_360): " + "; ".join(examples)
+    )
     e = next(x for x in epochs if x.phase == "drive")
-    agreements["speed"] = (f"groundSpeed in m/s: {e.knots} kn -> ours {_fmt(ours.values(e.index, SPEED))}, theirs "
-                           f"{_fmt(theirs.values(e.index, SPEED))} (see speed_factor)")  # fmt: skip
+    agreements["speed"] = (
+        f"groundSpeed in m/s: {e.knots} kn -> ours {_fmt(ours.values(e.index, SPEED))}, theirs "
+        f"{_fmt(theirs.values(e.index, SPEED))} (see speed_factor)"
+    )
 
 
 def _fmt(values: list[Any]) -> str:
@@ -473,19 +530,29 @@ def _explainers(theirs_aborted: bool) -> list[tuple[str, Explainer]]:
         return k == POSITION and len(o) == 1 and len(t) == 2 and all(_close(k, x, o[0]) for x in t)
 
     def bad_checksum(e: Epoch, k: str, o: list[Any], t: list[Any]) -> bool:
-        return (e.phase == "corrupt" and k == POSITION and len(o) == 1 and len(t) == 2
-                and _close(k, t[0], e.written[1]) and _close(k, t[1], o[0]))  # fmt: skip
+        return (
+            e.phase == "corrupt"
+            and k == POSITION
+            and len(o) == 1
+            and len(t) == 2
+            and _close(k, t[0], e.written[1])
+            and _close(k, t[1], o[0])
+        )
 
     def speed_factor(e: Epoch, k: str, o: list[Any], t: list[Any]) -> bool:
-        return k == SPEED and len(o) == len(t) > 0 and all(_close(k, x * THEIRS_KNOT / KNOT, y)
-                                                           for x, y in zip(o, t, strict=True))  # fmt: skip
+        return (
+            k == SPEED
+            and len(o) == len(t) > 0
+            and all(_close(k, x * THEIRS_KNOT / KNOT, y) for x, y in zip(o, t, strict=True))
+        )
 
     def heading_at_360(e: Epoch, k: str, o: list[Any], t: list[Any]) -> bool:
         return k == HEADING and e.course == "360.0" and heading_is(o, 0.0) and heading_is(t, F32_TWO_PI)
 
     def heading_when_slow(e: Epoch, k: str, o: list[Any], t: list[Any]) -> bool:
-        return (k == HEADING and e.knots * KNOT < 0.5 and e.course != "" and not o
-                and heading_is(t, rad(float(e.course))))  # fmt: skip
+        return (
+            k == HEADING and e.knots * KNOT < 0.5 and e.course != "" and not o and heading_is(t, rad(float(e.course)))
+        )
 
     def empty_course(e: Epoch, k: str, o: list[Any], t: list[Any]) -> bool:
         date_as_course = rad(float(e.date))  # thousands of radians: compare to float32 precision
@@ -513,8 +580,11 @@ def _explainers(theirs_aborted: bool) -> list[tuple[str, Explainer]]:
         return theirs_aborted and e.phase == "after" and bool(o) and not t
 
     def heading_range(e: Epoch, k: str, o: list[Any], t: list[Any]) -> bool:  # not documented: must not happen
-        return (k == HEADING and len(o) == len(t) > 0
-                and all(abs(abs(x - y) - TWO_PI) < 1e-5 for x, y in zip(o, t, strict=True)))  # fmt: skip
+        return (
+            k == HEADING
+            and len(o) == len(t) > 0
+            and all(abs(abs(x - y) - TWO_PI) < 1e-5 for x, y in zip(o, t, strict=True))
+        )
 
     return [
         ("gns_vtg_hdt_only", only_ours("gns_only")),
@@ -551,8 +621,9 @@ def analysis(parity_run: Run, artifacts_dir: Path) -> Analysis:
 
 def test_differences_are_exactly_the_documented_ones(analysis: Analysis) -> None:
     found = analysis.found
-    report = "\n".join(f"- {n}: {DOCUMENTED.get(n, 'NOT DOCUMENTED')}\n    " + "\n    ".join(ev)
-                       for n, ev in sorted(found.items()))  # fmt: skip
+    report = "\n".join(
+        f"- {n}: {DOCUMENTED.get(n, 'NOT DOCUMENTED')}\n    " + "\n    ".join(ev) for n, ev in sorted(found.items())
+    )
     new = sorted(set(found) - set(DOCUMENTED))
     gone = sorted(set(DOCUMENTED) - set(found))
     assert not new and not gone, f"new differences: {new}; documented but not seen: {gone}\n{report}"

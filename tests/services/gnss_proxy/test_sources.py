@@ -46,8 +46,9 @@ async def _sim_and_proxy(transport: str, cid: int, scenario_path: str) -> tuple[
         src = UdpSource(0, LO)
         proxy = await GnssProxy(cid=cid, source=src, mcast_if=LO).start()
         await asyncio.wait_for(src.bound.wait(), 2.0)
-        sim = await VehicleSim(model=model, nmea_tcp=None, nmea_udp=(LO, src.port), control=(LO, 0),
-                               nmea_rate=20.0).start()  # fmt: skip
+        sim = await VehicleSim(
+            model=model, nmea_tcp=None, nmea_udp=(LO, src.port), control=(LO, 0), nmea_rate=20.0
+        ).start()
     return sim, proxy
 
 

@@ -22,16 +22,39 @@ def now_us() -> int:
     return time.time_ns() // 1000
 
 
-def subscribe_frame(whoami: str, *, intersection: str = "", token: str = "", vehicle_type: int = 1,
-                    automation: int = 1, length: float = 4.6, link_session: int = 0) -> bytes:  # fmt: skip
-    return MS.frame(MS.new("cic.Subscribe", whoami=whoami, vehicleType=vehicle_type, automation=automation,
-                           length=length, intersection=intersection, token=token,
-                           linkSession=link_session))  # fmt: skip
+def subscribe_frame(
+    whoami: str,
+    *,
+    intersection: str = "",
+    token: str = "",
+    vehicle_type: int = 1,
+    automation: int = 1,
+    length: float = 4.6,
+    link_session: int = 0,
+) -> bytes:
+    return MS.frame(
+        MS.new(
+            "cic.Subscribe",
+            whoami=whoami,
+            vehicleType=vehicle_type,
+            automation=automation,
+            length=length,
+            intersection=intersection,
+            token=token,
+            linkSession=link_session,
+        )
+    )
 
 
 def status_frame(whoami: str, seq: int, **fields: Any) -> bytes:
-    doc: dict[str, Any] = {"whoami": whoami, "localSequence": seq, "localTimestamp": now_us(),
-                           "connectionStatus": 1, "latitude": 57.783, "longitude": 12.78}  # fmt: skip
+    doc: dict[str, Any] = {
+        "whoami": whoami,
+        "localSequence": seq,
+        "localTimestamp": now_us(),
+        "connectionStatus": 1,
+        "latitude": 57.783,
+        "longitude": 12.78,
+    }
     doc.update(fields)
     return MS.frame(MS.new("cic.VehicleStatus", **doc))
 
@@ -118,8 +141,9 @@ class VehicleLink:
         await self.close()
 
 
-async def monitor_messages(url: str, n: int, *, path: str = "/v1/monitor", timeout: float = 5.0,
-                           **connect_kwargs: Any) -> list[dict[str, Any]]:  # fmt: skip
+async def monitor_messages(
+    url: str, n: int, *, path: str = "/v1/monitor", timeout: float = 5.0, **connect_kwargs: Any
+) -> list[dict[str, Any]]:
     out = []
     async with connect(url + path, compression=None, **connect_kwargs) as ws:
         while len(out) < n:
@@ -134,14 +158,23 @@ FLEET = (  # the paper's scenario: whoami, type, automation, path, length, p0, v
 )
 
 
-async def run_fleet(url: str, intersection_file: str, stop: asyncio.Event, *, rate: float = 20.0,
-                    intersection: str = "astazero", speedup: float = 1.0) -> None:  # fmt: skip
+async def run_fleet(
+    url: str,
+    intersection_file: str,
+    stop: asyncio.Event,
+    *,
+    rate: float = 20.0,
+    intersection: str = "astazero",
+    speedup: float = 1.0,
+) -> None:
     """Drive the three vehicles of the paper's scenario along their paths until ``stop`` is set."""
     from services.common.geometry import Intersection
 
     inter = Intersection.load(intersection_file)
-    links = [VehicleLink(url, w, intersection=intersection, vehicle_type=t, automation=a, length=ln)
-             for w, t, a, _p, ln, _p0, _v0 in FLEET]  # fmt: skip
+    links = [
+        VehicleLink(url, w, intersection=intersection, vehicle_type=t, automation=a, length=ln)
+        for w, t, a, _p, ln, _p0, _v0 in FLEET
+    ]
     for link in links:
         await link.open()
 
@@ -159,10 +192,19 @@ async def run_fleet(url: str, intersection_file: str, stop: asyncio.Event, *, ra
                 p = p0 + v0 * t
                 lat, lon = inter.wgs84_at(path, p)
                 heading = inter.path(path).heading_at(p)
-                await link.send_status(vehicleType=_t, automation=_a, latitude=float(lat), longitude=float(lon),
-                                       heading=float(heading), speedLongitudinal=v0, length=ln,
-                                       proximity=float(inter.proximity(lat, lon)), pathPosition=p,
-                                       latency=12.0 + 6.0 * k + 3.0 * (link.seq % 7), controlMode=1)  # fmt: skip
+                await link.send_status(
+                    vehicleType=_t,
+                    automation=_a,
+                    latitude=float(lat),
+                    longitude=float(lon),
+                    heading=float(heading),
+                    speedLongitudinal=v0,
+                    length=ln,
+                    proximity=float(inter.proximity(lat, lon)),
+                    pathPosition=p,
+                    latency=12.0 + 6.0 * k + 3.0 * (link.seq % 7),
+                    controlMode=1,
+                )
             try:
                 await asyncio.wait_for(stop.wait(), 1.0 / rate)
             except TimeoutError:

@@ -16,8 +16,16 @@ from .test_protocol import arun, hermes
 ROOT = Path(__file__).resolve().parents[3]
 INTERSECTION = str(ROOT / "scenarios" / "astazero-intersection.yaml")
 ARTIFACT = ROOT / "artifacts" / "hermes-monitor.png"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-quic",
-        "--no-first-run", "--disable-component-update", "--disable-sync"]  # fmt: skip
+ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-component-update",
+    "--disable-sync",
+]
 
 pytestmark = [
     pytest.mark.browser,
@@ -56,8 +64,7 @@ def test_monitor_page_shows_the_fleet_within_two_seconds() -> None:
                         await page.wait_for_selector(f'tr[data-whoami="{whoami}"]', timeout=2000)
                     shown_after = time.monotonic() - t0
                     assert shown_after <= 2.0
-                    await page.wait_for_function("document.getElementById('nodes').textContent === '3'",
-                                                 timeout=2000)  # fmt: skip
+                    await page.wait_for_function("document.getElementById('nodes').textContent === '3'", timeout=2000)
                     row = await page.inner_text('tr[data-whoami="FH16"]')
                     assert "truck" in row and "human" in row and "active" in row
                     await asyncio.sleep(2.5)  # let the chart and the rate fill in

@@ -24,8 +24,16 @@ INTERSECTION = "scenarios/astazero-intersection.yaml"
 Reply = tuple[int, dict[str, str], bytes]
 
 
-async def request(h: HermesServer, method: str, path: str, body: Any = None, *, token: str | None = None,
-                  raw: bytes | None = None, ctx: ssl.SSLContext | None = None) -> Reply:  # fmt: skip
+async def request(
+    h: HermesServer,
+    method: str,
+    path: str,
+    body: Any = None,
+    *,
+    token: str | None = None,
+    raw: bytes | None = None,
+    ctx: ssl.SSLContext | None = None,
+) -> Reply:
     """One HTTP request from a real client (http.client, in a thread so the server's loop keeps running)."""
 
     def go() -> Reply:
@@ -49,8 +57,10 @@ async def request(h: HermesServer, method: str, path: str, body: Any = None, *, 
 def test_control_round_trip_into_the_next_update() -> None:
     async def main() -> None:
         async with hermes(rate=50) as h:
-            async with VehicleLink(h.url, "XC90", intersection="astazero") as v, \
-                    VehicleLink(h.url, "S90", intersection="other") as other:  # fmt: skip
+            async with (
+                VehicleLink(h.url, "XC90", intersection="astazero") as v,
+                VehicleLink(h.url, "S90", intersection="other") as other,
+            ):
                 body = {"intersection": "astazero", "priorityVehicle": "S90", "forcedOrder": ["FH16", "XC90", "S90"]}
                 status, _, data = await request(h, "POST", "/v1/control", body)
                 assert status == 200
@@ -58,14 +68,16 @@ def test_control_round_trip_into_the_next_update() -> None:
                 upd = await v.update_after()
                 assert upd.tu.priorityVehicle == "S90" and upd.tu.forcedOrder == "FH16,XC90,S90"
                 assert (await other.update_after()).tu.priorityVehicle == ""  # per intersection
-                status, _, data = await request(h, "POST", "/v1/control", {"intersection": "astazero",
-                                                                           "forcedOrder": []})  # fmt: skip
+                status, _, data = await request(
+                    h, "POST", "/v1/control", {"intersection": "astazero", "forcedOrder": []}
+                )
                 assert status == 200 and json.loads(data)["priorityVehicle"] == "S90"  # a field left out stays
                 upd = await v.update_after()
                 assert upd.tu.priorityVehicle == "S90" and upd.tu.forcedOrder == ""
                 status, _, data = await request(h, "GET", "/v1/control")
-                assert json.loads(data)["controls"] == [{"intersection": "astazero", "priorityVehicle": "S90",
-                                                         "forcedOrder": []}]  # fmt: skip
+                assert json.loads(data)["controls"] == [
+                    {"intersection": "astazero", "priorityVehicle": "S90", "forcedOrder": []}
+                ]
                 mon = await monitor_messages(h.url, 1, path="/v1/monitor?intersection=astazero")
                 assert mon[0]["control"] == {"priorityVehicle": "S90", "forcedOrder": []}
                 assert h.counters["controls_set"] == 2
@@ -78,8 +90,15 @@ def test_control_rejects_bad_requests() -> None:
         async with hermes() as h:
             assert (await request(h, "POST", "/v1/control", raw=b"{not json"))[0] == 400
             assert (await request(h, "POST", "/v1/control", raw=b"\xff\xfe"))[0] == 400
-            for bad in ([], {"forcedOrder": "x"}, {"forcedOrder": [1]}, {"priorityVehicle": 5},
-                        {"forcedOrder": ["a", "a"]}, {"colour": "red"}, {"intersection": "a b"}):  # fmt: skip
+            for bad in (
+                [],
+                {"forcedOrder": "x"},
+                {"forcedOrder": [1]},
+                {"priorityVehicle": 5},
+                {"forcedOrder": ["a", "a"]},
+                {"colour": "red"},
+                {"intersection": "a b"},
+            ):
                 status, _, data = await request(h, "POST", "/v1/control", bad)
                 assert status == 400, bad
                 assert "error" in json.loads(data)
@@ -95,24 +114,55 @@ def test_control_rejects_bad_requests() -> None:
 def test_monitor_json_has_the_contract_fields() -> None:
     async def main() -> None:
         async with hermes(rate=50, intersections=(INTERSECTION,)) as h:
-            async with VehicleLink(h.url, "XC90", intersection="astazero", vehicle_type=1, automation=1) as v, \
-                    VehicleLink(h.url, "FH16", intersection="road") as w:  # fmt: skip
-                await v.send_status(latitude=57.7825, longitude=12.7795, speedLongitudinal=9.5, proximity=60.0,
-                                    pathPosition=-60.0, length=4.6, latency=17.0, controlMode=1, vehicleType=1,
-                                    automation=1, heading=1.57)  # fmt: skip
+            async with (
+                VehicleLink(h.url, "XC90", intersection="astazero", vehicle_type=1, automation=1) as v,
+                VehicleLink(h.url, "FH16", intersection="road") as w,
+            ):
+                await v.send_status(
+                    latitude=57.7825,
+                    longitude=12.7795,
+                    speedLongitudinal=9.5,
+                    proximity=60.0,
+                    pathPosition=-60.0,
+                    length=4.6,
+                    latency=17.0,
+                    controlMode=1,
+                    vehicleType=1,
+                    automation=1,
+                    heading=1.57,
+                )
                 await w.send_status()
                 await asyncio.sleep(0.05)
                 docs = await monitor_messages(h.url, 1, path="/v1/monitor?intersection=astazero")
                 doc = docs[0]
-                assert set(doc) >= {"connectedNodes", "globalSequence", "globalTimestamp", "serverEpoch",
-                                    "intersection", "control", "vehicles"}  # fmt: skip
+                assert set(doc) >= {
+                    "connectedNodes",
+                    "globalSequence",
+                    "globalTimestamp",
+                    "serverEpoch",
+                    "intersection",
+                    "control",
+                    "vehicles",
+                }
                 assert doc["serverEpoch"] == h.server_epoch and doc["intersection"] == "astazero"
                 assert doc["connectedNodes"] == 1
                 (veh,) = doc["vehicles"]
-                expect = {"nodeId": v.ack.nodeId, "whoami": "XC90", "vehicleType": 1, "automation": 1,
-                          "latitude": 57.7825, "longitude": 12.7795, "speed": 9.5, "proximity": 60.0,
-                          "pathPosition": -60.0, "length": 4.6, "active": True, "latency": 17.0,
-                          "localSequence": 0, "controlMode": 1}  # fmt: skip
+                expect = {
+                    "nodeId": v.ack.nodeId,
+                    "whoami": "XC90",
+                    "vehicleType": 1,
+                    "automation": 1,
+                    "latitude": 57.7825,
+                    "longitude": 12.7795,
+                    "speed": 9.5,
+                    "proximity": 60.0,
+                    "pathPosition": -60.0,
+                    "length": 4.6,
+                    "active": True,
+                    "latency": 17.0,
+                    "localSequence": 0,
+                    "controlMode": 1,
+                }
                 assert {k: veh[k] for k in expect} == expect
                 assert abs(veh["heading"] - 1.57) < 1e-3
                 alldocs = await monitor_messages(h.url, 15)  # default: every group, one object per group per tick

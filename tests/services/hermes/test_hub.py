@@ -73,7 +73,7 @@ def test_first_frame_rules_and_ack() -> None:
     c = Client("vehicle", None)
     hub.connect(c)
     hub.on_message(c, status_frame("XC90", 0))
-    (client, code, reason), = tr.closed  # fmt: skip
+    ((client, code, reason),) = tr.closed
     assert code == CLOSE_PROTOCOL and "cic.Subscribe" in reason
     env = next(iter_frames(tr.sent[0][1]))  # type: ignore[arg-type]
     assert env.data_type == ID_ACK and not MS.unpack(env).accepted
@@ -104,13 +104,22 @@ def test_stale_status_is_re_encoded_with_connection_status_zero() -> None:
 
 def test_set_control_validation() -> None:
     hub, _, _ = make_hub()
-    assert hub.set_control({"priorityVehicle": "S90"}) == {"intersection": "default", "priorityVehicle": "S90",
-                                                           "forcedOrder": []}  # fmt: skip
+    assert hub.set_control({"priorityVehicle": "S90"}) == {
+        "intersection": "default",
+        "priorityVehicle": "S90",
+        "forcedOrder": [],
+    }
     assert hub.set_control({"intersection": "a", "forcedOrder": ["X", "Y"]})["forcedOrder"] == ["X", "Y"]
     assert hub.set_control({"intersection": "a", "priorityVehicle": None, "forcedOrder": None})["forcedOrder"] == []
     assert "a" not in hub.controls  # cleared
-    for bad in ("x", [], {"forcedOrder": ["a,b"]}, {"priorityVehicle": "a b"}, {"forcedOrder": ["x"] * 300},
-                {"intersection": 3}):  # fmt: skip
+    for bad in (
+        "x",
+        [],
+        {"forcedOrder": ["a,b"]},
+        {"priorityVehicle": "a b"},
+        {"forcedOrder": ["x"] * 300},
+        {"intersection": 3},
+    ):
         with pytest.raises(ControlError):
             hub.set_control(bad)
 
@@ -121,8 +130,25 @@ def test_names() -> None:
     # NFC: a decomposed Å is the same name as the composed one
     assert normalise_name("A\u030a1") == "Å1"
     # controls, invisible and bidirectional format characters, every kind of space, commas, too long
-    for bad in ("", "a b", "a,b", "x" * 65, "tab\t", "nl\n", "\x00", "XC90\u200b", "\u202eXC90", "\ufeffXC90",
-                "XC\u009b90", "a\u00a0b", "a\u2028b", "a\u2029b", "a\u3000b", 5, None):  # fmt: skip
+    for bad in (
+        "",
+        "a b",
+        "a,b",
+        "x" * 65,
+        "tab\t",
+        "nl\n",
+        "\x00",
+        "XC90\u200b",
+        "\u202eXC90",
+        "\ufeffXC90",
+        "XC\u009b90",
+        "a\u00a0b",
+        "a\u2028b",
+        "a\u2029b",
+        "a\u3000b",
+        5,
+        None,
+    ):
         assert normalise_name(bad) is None, repr(bad)  # type: ignore[arg-type]
 
 
@@ -144,8 +170,9 @@ def test_token_file_errors(tmp_path: Path) -> None:
             TokenTable.load(p)
     with pytest.raises(ConfigError, match="cannot read"):
         TokenTable.load(tmp_path / "missing.yaml")
-    t = TokenTable.from_dict({"tokens": [{"token": "v", "role": "vehicle", "whoami": "XC90"},
-                                         {"token": "o", "role": "operator"}]})  # fmt: skip
+    t = TokenTable.from_dict(
+        {"tokens": [{"token": "v", "role": "vehicle", "whoami": "XC90"}, {"token": "o", "role": "operator"}]}
+    )
     assert t.allows_vehicle("v", "XC90") and not t.allows_vehicle("v", "S90") and not t.allows_vehicle(None, "XC90")
     assert t.allows_monitor("o") and t.allows_operator("o") and not t.allows_operator("v")
     assert not t.allows_monitor("x" * 5000)

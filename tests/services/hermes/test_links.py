@@ -53,8 +53,11 @@ def test_second_link_with_the_same_link_session_joins_with_the_same_node_id_and_
             (veh,) = doc["vehicles"]
             assert veh["whoami"] == "XC90" and veh["links"] == 2
             _, _, data = await request(h, "GET", "/metrics")
-            samples = {(s.name, tuple(sorted(s.labels.items()))): s.value
-                       for f in text_string_to_metric_families(data.decode()) for s in f.samples}  # fmt: skip
+            samples = {
+                (s.name, tuple(sorted(s.labels.items()))): s.value
+                for f in text_string_to_metric_families(data.decode())
+                for s in f.samples
+            }
             assert samples[("hermes_redundant_links", ())] == 1
             assert ("hermes_dropped_total", (("reason", "redundant_copy"),)) in samples
             queues = {labels for name, labels in samples if name == "hermes_client_queue_depth"}

@@ -198,8 +198,9 @@ def test_own_status_comes_back_byte_unchanged_with_node_id_as_sender_stamp() -> 
     async def main() -> None:
         async with hermes(rate=50) as h:
             async with VehicleLink(h.url, "XC90") as v:
-                frame = status_frame("XC90", 0, latitude=57.78311, longitude=12.78022, heading=1.5,
-                                     speedLongitudinal=9.7, latency=14.5)  # fmt: skip
+                frame = status_frame(
+                    "XC90", 0, latitude=57.78311, longitude=12.78022, heading=1.5, speedLongitudinal=9.7, latency=14.5
+                )
                 sent = next(iter_frames(frame))
                 assert v.ws is not None
                 await v.ws.send(frame)
@@ -300,9 +301,11 @@ def test_stale_vehicle_is_sent_inactive_and_leaves_connected_nodes() -> None:
 def test_relay_immediate_forwards_each_status_at_once() -> None:
     async def main() -> None:
         async with hermes(rate=1, relay="immediate") as h:  # 1 Hz ticks: a relay cannot be a tick
-            async with VehicleLink(h.url, "XC90", intersection="x") as a, \
-                    VehicleLink(h.url, "S90", intersection="x") as b, \
-                    VehicleLink(h.url, "FH16", intersection="y") as c:  # fmt: skip
+            async with (
+                VehicleLink(h.url, "XC90", intersection="x") as a,
+                VehicleLink(h.url, "S90", intersection="x") as b,
+                VehicleLink(h.url, "FH16", intersection="y") as c,
+            ):
                 assert a.ws is not None and b.ws is not None and c.ws is not None
                 await a.send_status(speedLongitudinal=4.0)
                 for link in (a, b):

@@ -237,8 +237,10 @@ def _masked(payload: bytes, opcode: int = 0x2, mask: bytes = b"\x11\x22\x33\x44"
 
 async def _raw(port: int, first: bytes) -> tuple[asyncio.StreamReader, asyncio.StreamWriter, bytes]:
     r, w = await asyncio.open_connection("127.0.0.1", port)
-    w.write(b"GET /v1/vehicles HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-            b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n" + first)  # fmt: skip
+    w.write(
+        b"GET /v1/vehicles HTTP/1.1\r\nHost: x\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+        b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n" + first
+    )
     head = await asyncio.wait_for(r.readuntil(b"\r\n\r\n"), 5)
     assert head.startswith(b"HTTP/1.1 101")
     return r, w, head

@@ -19,8 +19,13 @@ ROOT = Path(__file__).resolve().parents[3]
 
 
 def start(args: list[str], env: dict[str, str] | None = None) -> tuple[subprocess.Popen[str], str]:
-    p = subprocess.Popen([sys.executable, "-m", "tools.cli", "hermes", "--host", "127.0.0.1", "--port", "0", *args],
-                         cwd=ROOT, env={**os.environ, **(env or {})}, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    p = subprocess.Popen(
+        [sys.executable, "-m", "tools.cli", "hermes", "--host", "127.0.0.1", "--port", "0", *args],
+        cwd=ROOT,
+        env={**os.environ, **(env or {})},
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     assert p.stderr is not None
     lines = []
     deadline = time.monotonic() + 20
@@ -39,8 +44,17 @@ def start(args: list[str], env: dict[str, str] | None = None) -> tuple[subproces
 def test_cli_starts_warns_when_open_serves_and_stops_on_sigterm(tmp_path: Path) -> None:
     health = tmp_path / "health.json"
     log_file = tmp_path / "events.jsonl"
-    p, out = start(["--log", str(log_file), "--intersection", "scenarios/astazero-intersection.yaml",
-                    "--health-file", str(health)], env={"CIC_RATE": "10", "CIC_STALE_MS": "300"})  # fmt: skip
+    p, out = start(
+        [
+            "--log",
+            str(log_file),
+            "--intersection",
+            "scenarios/astazero-intersection.yaml",
+            "--health-file",
+            str(health),
+        ],
+        env={"CIC_RATE": "10", "CIC_STALE_MS": "300"},
+    )
     try:
         url = out.rsplit("\n", 1)[1]
         assert "runs OPEN" in out and "rate 10.0 Hz, stale 300 ms" in out
@@ -65,10 +79,20 @@ def test_cli_config_errors_exit_2(tmp_path: Path) -> None:
     bad = tmp_path / "auth.yaml"
     bad.write_text("tokens: [{token: x, role: nobody}]")
     for args in (["--auth", str(bad)], ["--tls-cert", str(bad)], ["--intersection", str(tmp_path / "none.yaml")]):
-        r = subprocess.run([sys.executable, "-m", "tools.cli", "hermes", "--port", "0", *args], cwd=ROOT,
-                           capture_output=True, text=True, timeout=30)  # fmt: skip
+        r = subprocess.run(
+            [sys.executable, "-m", "tools.cli", "hermes", "--port", "0", *args],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=30,
+        )
         assert r.returncode == 2, (args, r.stderr)
         assert "configuration error" in r.stderr
-    r = subprocess.run([sys.executable, "-m", "tools.cli", "hermes", "--relay", "sometimes"], cwd=ROOT,
-                       capture_output=True, text=True, timeout=30)  # fmt: skip
+    r = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "hermes", "--relay", "sometimes"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     assert r.returncode == 2 and "invalid choice" in r.stderr

@@ -38,8 +38,9 @@ class Fleet:
     def start(self, name: str, *args: str) -> Path:
         health = self.tmp / f"{name}.json"
         log = open(self.tmp / f"{name}.log", "wb")  # noqa: SIM115 (closed with the process)
-        self.procs[name] = subprocess.Popen([*CIC, name, *args, f"--health-file={health}"], cwd=REPO, stdout=log,
-                                            stderr=subprocess.STDOUT)  # fmt: skip
+        self.procs[name] = subprocess.Popen(
+            [*CIC, name, *args, f"--health-file={health}"], cwd=REPO, stdout=log, stderr=subprocess.STDOUT
+        )
         return health
 
     def health(self, name: str) -> dict[str, Any] | None:
@@ -79,8 +80,9 @@ async def test_commanded_deceleration_slows_the_simulated_vehicle(
     can = ["--can-interface=udp_multicast", f"--can-channel={NETNS_CAN_GROUP}", "--can-option=port=43190"]
     od4_args = [f"--cid={cid}", f"--mcast-if={LO}"]
     fleet.start("vehicle-sim", f"--scenario={scenario_path}", "--vehicle=XC90", "--nmea-tcp-port=0", *can)
-    assert await wait_for(lambda: (fleet.health("vehicle-sim") or {}).get("counters", {}).get("nmea_tcp_port"),
-                          timeout=20.0), fleet.logs()  # fmt: skip
+    assert await wait_for(
+        lambda: (fleet.health("vehicle-sim") or {}).get("counters", {}).get("nmea_tcp_port"), timeout=20.0
+    ), fleet.logs()
     nmea_port = fleet.health("vehicle-sim")["counters"]["nmea_tcp_port"]  # type: ignore[index]
     fleet.start("gnss-proxy", *od4_args, "--id=0", f"--nmea-tcp={LO}:{nmea_port}")
     fleet.start("can-proxy", *od4_args, "--id=1", *can)

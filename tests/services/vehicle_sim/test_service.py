@@ -51,8 +51,11 @@ def test_bad_configuration_exits_2_with_a_clear_message(
     root = logging.getLogger()
     saved = (root.handlers[:], root.level)
     try:
-        rc = main([*argv, f"--health-file={tmp_path / 'h.json'}", "--mcast-if=127.0.0.1"] if "--cid=160" in argv
-                  else [*argv, f"--health-file={tmp_path / 'h.json'}"])  # fmt: skip
+        rc = main(
+            [*argv, f"--health-file={tmp_path / 'h.json'}", "--mcast-if=127.0.0.1"]
+            if "--cid=160" in argv
+            else [*argv, f"--health-file={tmp_path / 'h.json'}"]
+        )
     finally:
         root.handlers[:] = saved[0]
         root.setLevel(saved[1])
@@ -69,9 +72,17 @@ def test_control_commands_parse() -> None:
     assert parse_control("driver override on").fault == "override"
     c = parse_control("driver enable off")
     assert (c.fault, c.on) == ("enable-off", True)
-    for bad in ("", "fly", "fault warp on", "fault can-silence maybe", "fault can-silence on x",
-                "fault gnss-dropout on sometimes", "fault nmea-corrupt on 2", "driver brake on",
-                "fault gnss-dropout off nofix"):  # fmt: skip
+    for bad in (
+        "",
+        "fly",
+        "fault warp on",
+        "fault can-silence maybe",
+        "fault can-silence on x",
+        "fault gnss-dropout on sometimes",
+        "fault nmea-corrupt on 2",
+        "driver brake on",
+        "fault gnss-dropout off nofix",
+    ):
         with pytest.raises(ControlError):
             parse_control(bad)
 
@@ -106,8 +117,14 @@ async def test_control_socket_answers_hostile_input(scenario_path: str) -> None:
 async def test_simulator_can_frames_rates_time_scale_and_can_silence(scenario_path: str, peer_factory: Any) -> None:
     bus = CanBusConfig("virtual", "sim-rates")
     peer = await peer_factory(bus)
-    sim = await VehicleSim(model=load_vehicle(scenario_path, "XC90"), nmea_tcp=None, can=bus, can_rate=50.0,
-                           time_scale=4.0, control=(LO, 0)).start()  # fmt: skip
+    sim = await VehicleSim(
+        model=load_vehicle(scenario_path, "XC90"),
+        nmea_tcp=None,
+        can=bus,
+        can_rate=50.0,
+        time_scale=4.0,
+        control=(LO, 0),
+    ).start()
     try:
         await asyncio.sleep(1.0)
         wheels, dyn, driver = len(peer.of(0x0B0)), len(peer.of(0x0C0)), len(peer.of(0x0E0))
@@ -140,8 +157,7 @@ async def test_simulator_can_frames_rates_time_scale_and_can_silence(scenario_pa
 async def test_start_delay_serves_nothing_until_the_vehicle_starts(scenario_path: str, peer_factory: Any) -> None:
     bus = CanBusConfig("virtual", "sim-delay")
     peer = await peer_factory(bus)
-    sim = await VehicleSim(model=load_vehicle(scenario_path, "S90"), nmea_tcp=(LO, 0), can=bus,
-                           start_delay=0.4).start()  # fmt: skip
+    sim = await VehicleSim(model=load_vehicle(scenario_path, "S90"), nmea_tcp=(LO, 0), can=bus, start_delay=0.4).start()
     try:
         await asyncio.sleep(0.3)
         assert not sim.started.is_set() and peer.frames == []
@@ -159,8 +175,7 @@ async def test_simulated_duration_ends_the_run(scenario_path: str) -> None:
 async def test_programmatic_construction_from_config_strings(scenario_path: str, peer_factory: Any) -> None:
     """What the demo does: build a vehicle from the scenario by name, buses as INTERFACE:CHANNEL strings."""
     peer = await peer_factory(CanBusConfig.parse("virtual:prog"))
-    sim = VehicleSim.from_scenario(scenario_path, "FH16", can="virtual:prog", nmea_tcp=None,
-                                   faults=["can-silence@100"])  # fmt: skip
+    sim = VehicleSim.from_scenario(scenario_path, "FH16", can="virtual:prog", nmea_tcp=None, faults=["can-silence@100"])
     await sim.start()
     try:
         assert sim.model.human and sim.model.schedule[0].name == "can-silence"

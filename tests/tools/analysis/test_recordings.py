@@ -27,8 +27,18 @@ SCENARIO = Scenario.load(REPO / "scenarios" / "astazero.yaml")
 T0 = 1_800_000_000.0  # sample time of t = 0
 
 
-def _write(path: Path, sc: Scenario, name: str, t: np.ndarray, p: np.ndarray, v: np.ndarray, a: np.ndarray,
-           rank: int, *, shift: float = 0.0) -> None:  # fmt: skip
+def _write(
+    path: Path,
+    sc: Scenario,
+    name: str,
+    t: np.ndarray,
+    p: np.ndarray,
+    v: np.ndarray,
+    a: np.ndarray,
+    rank: int,
+    *,
+    shift: float = 0.0,
+) -> None:
     vs = next(x for x in sc.vehicles if x.whoami == name)
     with RecordingWriter(path) as w:
         for k in range(0, len(t), 2):  # 50 Hz of CAN, 10 Hz of GNSS from a 100 Hz run
@@ -56,16 +66,14 @@ def _tracks(tmp: Path, shifts: dict[str, float] | None = None) -> tuple[list, di
     for i, vs in enumerate(SCENARIO.vehicles):
         f = tmp / f"{vs.whoami}.rec"
         p, v, a = res.p[:, 0, i], res.v[:, 0, i], res.a[:, 0, i]
-        _write(
-            f, SCENARIO, vs.whoami, res.t, p, v, a, ranks[vs.whoami], shift=(shifts or {}).get(vs.whoami, 0.0)
-        )
+        _write(f, SCENARIO, vs.whoami, res.t, p, v, a, ranks[vs.whoami], shift=(shifts or {}).get(vs.whoami, 0.0))
         tracks.append(
             load_track(
                 f,
                 vs.whoami,
                 lambda la, lo, pn=vs.path: SCENARIO.intersection.path_position(pn, la, lo),
                 controller_id=3,
-            )  # fmt: skip
+            )
         )
     return tracks, want
 
@@ -109,12 +117,13 @@ def test_a_cut_off_recording_still_reads_and_a_missing_vehicle_is_an_error(tmp_p
 def test_the_demo_verdict_needs_every_vehicle_across_in_order_alone() -> None:
     from tools.demo.main import verdict
 
-    occ = [
-        {"vehicle": w, "enter_s": t, "exit_s": t + 2.0}
-        for w, t in (("FH16", 20.0), ("XC90", 23.0), ("S90", 26.0))
-    ]
-    good = {"crossing_order": ["FH16", "XC90", "S90"], "expected_order": ["FH16", "XC90", "S90"],
-            "ca_conflicts": 0, "ca_occupancy": occ}  # fmt: skip
+    occ = [{"vehicle": w, "enter_s": t, "exit_s": t + 2.0} for w, t in (("FH16", 20.0), ("XC90", 23.0), ("S90", 26.0))]
+    good = {
+        "crossing_order": ["FH16", "XC90", "S90"],
+        "expected_order": ["FH16", "XC90", "S90"],
+        "ca_conflicts": 0,
+        "ca_occupancy": occ,
+    }
     assert verdict(good)[0]
     assert not verdict(good | {"ca_conflicts": 1})[0]
     assert not verdict(good | {"crossing_order": ["FH16", "S90", "XC90"]})[0]

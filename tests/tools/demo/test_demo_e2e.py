@@ -48,10 +48,29 @@ def _processes_naming(text: str) -> list[str]:
 
 
 def _demo(out: Path, cid_base: int, *extra: str) -> subprocess.Popen[str]:
-    cmd = [sys.executable, "-m", "tools.cli", "demo", "--out", str(out), "--port", "0",
-           "--cid-base", str(cid_base), "--time-scale", "2", *extra]  # fmt: skip
-    return subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=dict(os.environ, PYTHONPATH=str(REPO)))  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "tools.cli",
+        "demo",
+        "--out",
+        str(out),
+        "--port",
+        "0",
+        "--cid-base",
+        str(cid_base),
+        "--time-scale",
+        "2",
+        *extra,
+    ]
+    return subprocess.Popen(
+        cmd,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
 
 
 @pytest.mark.timeout(240)

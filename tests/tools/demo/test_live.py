@@ -54,16 +54,32 @@ def test_order_and_conflicts_from_occupancy() -> None:
 
 def test_render_shows_every_vehicle_and_the_status_line() -> None:
     rows = [
-        {"whoami": "FH16", "cid": 200, "distance": 120.0, "speed": 10.0, "mode": "passive", "rank": 0,
-         "rtt_ms": 12.3, "link": 1, "phase": "cooperating"},
-        {"whoami": "XC90", "cid": 201, "distance": None, "speed": None, "mode": None, "rank": -1,
-         "rtt_ms": None, "link": 0, "phase": "no data"},
-    ]  # fmt: skip
+        {
+            "whoami": "FH16",
+            "cid": 200,
+            "distance": 120.0,
+            "speed": 10.0,
+            "mode": "passive",
+            "rank": 0,
+            "rtt_ms": 12.3,
+            "link": 1,
+            "phase": "cooperating",
+        },
+        {
+            "whoami": "XC90",
+            "cid": 201,
+            "distance": None,
+            "speed": None,
+            "mode": None,
+            "rank": -1,
+            "rtt_ms": None,
+            "link": 0,
+            "phase": "no data",
+        },
+    ]
     lines = render(rows, t=12.34, order=["FH16"], conflicts=0)
     assert "12.3 s" in lines[0] and "FH16" in lines[0] and "conflicts: 0" in lines[0]
-    assert (
-        "FH16" in lines[2] and "120.0 m" in lines[2] and "12.3 ms" in lines[2] and "cooperating" in lines[2]
-    )
+    assert "FH16" in lines[2] and "120.0 m" in lines[2] and "12.3 ms" in lines[2] and "cooperating" in lines[2]
     assert "XC90" in lines[3] and "link down" in lines[3] and "no data" in lines[3]
 
 
@@ -80,13 +96,9 @@ def test_a_real_od4_session_feeds_the_view() -> None:
             live.attach(rx, v)
             for p in (-150.0, ent + 1.0):
                 lat, lon = INTER.wgs84_at("west_east", p)
-                tx.send(
-                    ms.new("opendlv.proxy.GeodeticWgs84Reading", latitude=lat, longitude=lon), sender_stamp=0
-                )
+                tx.send(ms.new("opendlv.proxy.GeodeticWgs84Reading", latitude=lat, longitude=lon), sender_stamp=0)
                 tx.send(ms.new("opendlv.proxy.GroundSpeedReading", groundSpeed=9.5), sender_stamp=1)
-                tx.send(
-                    ms.new("cic.ControllerState", pathPosition=p, platoonRank=1, mode=1, spacingError=0.2)
-                )
+                tx.send(ms.new("cic.ControllerState", pathPosition=p, platoonRank=1, mode=1, spacingError=0.2))
                 tx.send(ms.new("cic.LinkStatus", status=1, stateRtt=21.5))
                 for _ in range(100):
                     await asyncio.sleep(0.01)

@@ -34,11 +34,14 @@ def _wait_gone(pid: int, timeout: float = 5.0) -> bool:
 def test_stop_all_terms_then_kills_stragglers_and_their_children(tmp_path: Path) -> None:
     g = ProcessGroup(tmp_path / "logs", launcher=["-c"])
     polite = g.start("polite", ["import time; time.sleep(60)"])
-    stubborn = g.start("stubborn", [
-        "import signal, subprocess, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
-        "p = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)']); "
-        "print(p.pid, flush=True); time.sleep(60)"
-    ])  # fmt: skip
+    stubborn = g.start(
+        "stubborn",
+        [
+            "import signal, subprocess, sys, time; signal.signal(signal.SIGTERM, signal.SIG_IGN); "
+            "p = subprocess.Popen([sys.executable, '-c', 'import time; time.sleep(60)']); "
+            "print(p.pid, flush=True); time.sleep(60)"
+        ],
+    )
     t0 = time.monotonic()
     while not (tmp_path / "logs" / "stubborn.log").read_text().strip():
         assert time.monotonic() - t0 < 10

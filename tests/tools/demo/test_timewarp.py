@@ -48,8 +48,14 @@ def test_spec_round_trip_and_bad_specs() -> None:
 
 def test_a_warped_process_runs_its_sleeps_and_clocks_four_times_faster() -> None:
     spec = WarpSpec.now(4.0)
-    out = subprocess.run([sys.executable, "-c", PROBE], env=_env(**{ENV: str(spec)}), capture_output=True,
-                         text=True, timeout=30, check=True)  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-c", PROBE],
+        env=_env(**{ENV: str(spec)}),
+        capture_output=True,
+        text=True,
+        timeout=30,
+        check=True,
+    )
     d = json.loads(out.stdout)
     assert d["warped"] == pytest.approx(3.0, abs=0.25) and d["mono"] == pytest.approx(3.0, abs=0.25)
     assert d["real"] == pytest.approx(0.75, abs=0.25)  # 3 warped seconds took 3/4 s

@@ -67,8 +67,13 @@ def cic_image(docker_client: object) -> str:
         print(f"reusing image {tag}")
     except Exception:
         t0 = time.monotonic()
-        r = subprocess.run([str(REPO / "scripts" / "build-image"), tag, "cic:test"], cwd=REPO,
-                           capture_output=True, text=True, timeout=1200)  # fmt: skip
+        r = subprocess.run(
+            [str(REPO / "scripts" / "build-image"), tag, "cic:test"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=1200,
+        )
         if r.returncode != 0:
             pytest.fail(f"scripts/build-image failed:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}")
         print(f"built image {tag} in {time.monotonic() - t0:.0f} s: {r.stdout.strip().splitlines()[-1]}")

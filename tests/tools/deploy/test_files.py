@@ -60,8 +60,14 @@ def test_dockerfile_builds_offline_from_a_wheelhouse_as_a_non_root_user() -> Non
 
 
 def test_no_package_host_is_written_into_the_build_files() -> None:
-    for name in ("Dockerfile", "scripts/build-wheelhouse", "scripts/build-image", "docker-compose.yml",
-                 "deploy/compose.sim.yml", "deploy/fleet.yml"):  # fmt: skip
+    for name in (
+        "Dockerfile",
+        "scripts/build-wheelhouse",
+        "scripts/build-image",
+        "docker-compose.yml",
+        "deploy/compose.sim.yml",
+        "deploy/fleet.yml",
+    ):
         text = (REPO / name).read_text()
         urls = [u for u in re.findall(r"https?://[^\s\"')]+", text) if not u.startswith("http://127.0.0.1")]
         assert not urls, f"{name} names {urls}"
@@ -107,11 +113,14 @@ def test_the_simulated_hardware_override(tmp_path: Path) -> None:
 
 def test_the_fleet_file_is_what_the_scenario_generates(tmp_path: Path) -> None:
     out = tmp_path / "fleet.yml"
-    subprocess.run([sys.executable, "-m", "tools.cli", "fleet", "compose", "scenarios/astazero.yaml", "-o",
-                    str(out)], cwd=REPO, check=True)  # fmt: skip
-    assert (
-        out.read_text().replace(str(out), "deploy/fleet.yml") == (REPO / "deploy" / "fleet.yml").read_text()
-    ), "deploy/fleet.yml is stale: cic fleet compose scenarios/astazero.yaml -o deploy/fleet.yml"
+    subprocess.run(
+        [sys.executable, "-m", "tools.cli", "fleet", "compose", "scenarios/astazero.yaml", "-o", str(out)],
+        cwd=REPO,
+        check=True,
+    )
+    assert out.read_text().replace(str(out), "deploy/fleet.yml") == (REPO / "deploy" / "fleet.yml").read_text(), (
+        "deploy/fleet.yml is stale: cic fleet compose scenarios/astazero.yaml -o deploy/fleet.yml"
+    )
 
 
 def test_the_fleet_keeps_multicast_inside_each_vehicle(tmp_path: Path) -> None:
@@ -141,6 +150,7 @@ def test_the_fleet_keeps_multicast_inside_each_vehicle(tmp_path: Path) -> None:
     assert "--dry-run" not in services["xc90-actuation"]["command"]
     # docker accepts it
     compose_or_skip()
-    r = subprocess.run(["docker", "compose", "-f", str(REPO / "deploy" / "fleet.yml"), "config", "-q"],
-                       capture_output=True, text=True)  # fmt: skip
+    r = subprocess.run(
+        ["docker", "compose", "-f", str(REPO / "deploy" / "fleet.yml"), "config", "-q"], capture_output=True, text=True
+    )
     assert r.returncode == 0, r.stderr

@@ -58,8 +58,6 @@ class Fleet:
         return f"ws://127.0.0.1:{self.port}/v1/monitor?intersection={SCENARIO.intersection.name}"
 
 
-
-
 def _leftovers(cl: Any) -> list[str]:
     label = f"com.docker.compose.project={PROJECT}"
     return [c.name for c in cl.containers.list(all=True, filters={"label": label})] + [
@@ -73,8 +71,22 @@ def fleet(cic_image: str, docker_client: Any, tmp_path_factory: pytest.TempPathF
     f = Fleet(PROJECT, out, free_port())
     down = [*CIC, "fleet", "down", str(SCENARIO_FILE), "--project", PROJECT]
     subprocess.run(down, cwd=REPO, capture_output=True, timeout=120)  # a run killed half-way left some
-    up = [*CIC, "fleet", "up", str(SCENARIO_FILE), "--project", PROJECT, "--image", cic_image,
-          "--out", str(out), "--port", str(f.port), "--timeout", "300"]  # fmt: skip
+    up = [
+        *CIC,
+        "fleet",
+        "up",
+        str(SCENARIO_FILE),
+        "--project",
+        PROJECT,
+        "--image",
+        cic_image,
+        "--out",
+        str(out),
+        "--port",
+        str(f.port),
+        "--timeout",
+        "300",
+    ]
     t0 = time.monotonic()
     try:
         r = subprocess.run(up, cwd=REPO, capture_output=True, text=True, timeout=600)
@@ -92,9 +104,7 @@ def fleet(cic_image: str, docker_client: Any, tmp_path_factory: pytest.TempPathF
 def test_the_fleet_crosses_in_order_and_every_container_is_healthy(fleet: Fleet, docker_client: Any) -> None:
     t0 = time.monotonic()
     view = asyncio.run(watch(fleet.monitor, BOUNDS, timeout=150))
-    print(
-        f"crossing watched for {time.monotonic() - t0:.0f} s: order {view.order()}, {view.documents} updates"
-    )
+    print(f"crossing watched for {time.monotonic() - t0:.0f} s: order {view.order()}, {view.documents} updates")
     # Hermes saw every vehicle, active, from its own comm_5g link
     assert set(view.seen) == set(EXPECTED)
     assert all(v["active"] and v["connectionStatus"] == 1 for v in view.seen.values())
@@ -113,9 +123,7 @@ def test_the_fleet_crosses_in_order_and_every_container_is_healthy(fleet: Fleet,
     assert m["crossing_order"] == EXPECTED, m["ca_occupancy"]
     assert m["ca_conflicts"] == 0, m["ca_occupancy"]
     for tr in tracks:  # each LAN carried only its own vehicle's services (plus comm_5g's neighbour replay)
-        assert (
-            tr.by_type.get("cic.ControllerState", 0) > 100 and tr.by_type.get("cic.NeighbourState", 0) > 100
-        )
+        assert tr.by_type.get("cic.ControllerState", 0) > 100 and tr.by_type.get("cic.NeighbourState", 0) > 100
 
     # every container: running, healthy, never restarted
     containers = find_containers(docker_client, project=fleet.project)
@@ -128,15 +136,15 @@ def test_the_fleet_crosses_in_order_and_every_container_is_healthy(fleet: Fleet,
     assert not bad, bad
 
     # the networks: g5 (internal) joins Hermes and the comm_5g containers only; a LAN holds one vehicle
-    nets = {n.name.removeprefix(f"{fleet.project}_"): n for n in docker_client.networks.list(
-        filters={"label": f"com.docker.compose.project={fleet.project}"})}  # fmt: skip
+    nets = {
+        n.name.removeprefix(f"{fleet.project}_"): n
+        for n in docker_client.networks.list(filters={"label": f"com.docker.compose.project={fleet.project}"})
+    }
     g5 = nets["g5"]
     g5.reload()
     assert g5.attrs["Internal"] is True
     on_g5 = {c["Name"] for c in g5.attrs["Containers"].values()}
-    assert on_g5 == {f"{fleet.project}-hermes-1"} | {
-        f"{fleet.project}-{w.lower()}-comm_5g-1" for w in EXPECTED
-    }
+    assert on_g5 == {f"{fleet.project}-hermes-1"} | {f"{fleet.project}-{w.lower()}-comm_5g-1" for w in EXPECTED}
     for w in EXPECTED:
         lan = nets[f"lan_{w.lower()}"]
         lan.reload()
@@ -148,9 +156,7 @@ def test_the_fleet_crosses_in_order_and_every_container_is_healthy(fleet: Fleet,
 
 
 def _xc90(docker_client: Any, project: str) -> dict[str, Any]:
-    return {
-        c.labels["cic.service"]: c for c in find_containers(docker_client, project=project, vehicle="XC90")
-    }
+    return {c.labels["cic.service"]: c for c in find_containers(docker_client, project=project, vehicle="XC90")}
 
 
 def _keeps_working(fleet: Fleet) -> None:
@@ -165,9 +171,7 @@ def _keeps_working(fleet: Fleet) -> None:
     assert b["pathPosition"] > a["pathPosition"] + 5.0  # still driving (its simulator runs on past the end)
 
 
-def test_swapping_a_service_keeps_the_vehicle_working(
-    fleet: Fleet, docker_client: Any, cic_image: str
-) -> None:
+def test_swapping_a_service_keeps_the_vehicle_working(fleet: Fleet, docker_client: Any, cic_image: str) -> None:
     # "another image": a different image id, as an OpenDLV GPS image would be
     alt = f"cic-alt:{cic_image.split(':')[-1]}"
     dockerfile = f'FROM {cic_image}\nLABEL org.opencontainers.image.title="stand-in for another GNSS image"\n'
@@ -177,8 +181,19 @@ def test_swapping_a_service_keeps_the_vehicle_working(
     old_id = before["gnss_proxy"].id
 
     t0 = time.monotonic()
-    swap = [*CIC, "vehicle", "--project", fleet.project, "--vehicle", "XC90", "swap", "gnss_proxy", alt,
-            "--timeout", "90"]  # fmt: skip
+    swap = [
+        *CIC,
+        "vehicle",
+        "--project",
+        fleet.project,
+        "--vehicle",
+        "XC90",
+        "swap",
+        "gnss_proxy",
+        alt,
+        "--timeout",
+        "90",
+    ]
     r = subprocess.run(swap, cwd=REPO, capture_output=True, text=True, timeout=300)
     print(f"cic vehicle swap: {time.monotonic() - t0:.1f} s\n{r.stdout}")
     assert r.returncode == 0, r.stdout + r.stderr
@@ -186,9 +201,7 @@ def test_swapping_a_service_keeps_the_vehicle_working(
     new = after["gnss_proxy"]
     assert new.id != old_id and new.name == before["gnss_proxy"].name
     assert new.attrs["Config"]["Image"] == alt and health_of(new.attrs) == "healthy"
-    assert (
-        new.labels["com.docker.compose.project"] == fleet.project
-    )  # compose still knows it (down removes it)
+    assert new.labels["com.docker.compose.project"] == fleet.project  # compose still knows it (down removes it)
     assert {k: (c.id, c.attrs["State"]["StartedAt"]) for k, c in after.items() if k != "gnss_proxy"} == others
     rec0 = read_health_record(new)
     _keeps_working(fleet)
@@ -204,8 +217,13 @@ def test_swapping_a_service_keeps_the_vehicle_working(
     _keeps_working(fleet)
 
     # cic vehicle status: every XC90 service up, and OD4 traffic from each cic service
-    r = subprocess.run([*CIC, "vehicle", "--project", fleet.project, "--vehicle", "XC90", "status", "--json"],
-                       cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip
+    r = subprocess.run(
+        [*CIC, "vehicle", "--project", fleet.project, "--vehicle", "XC90", "status", "--json"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     rows = {row["service"]: row for row in json.loads(r.stdout)["containers"]}
     assert set(rows) == {

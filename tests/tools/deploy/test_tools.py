@@ -47,7 +47,7 @@ def _container(**host: object) -> dict:
                 "cic.service": "gnss_proxy",
             },
             "Healthcheck": {"Test": ["CMD", "cic", "health"]},
-        },  # fmt: skip
+        },
         "HostConfig": {"NetworkMode": "p_lan_xc90", "RestartPolicy": {"Name": "unless-stopped"}, **host},
         "NetworkSettings": {
             "Networks": {
@@ -64,9 +64,7 @@ def test_a_replacement_keeps_what_compose_gave_and_drops_what_the_old_image_gave
     assert body["Image"] == "opendlv-device-gps-nmea:v0.0.8"
     assert body["Env"] == ["CIC_CID=111", "CIC_MCAST_IF="]  # not the cic image's PATH
     assert body["Cmd"] == ["gnss-proxy", "--id", "0", "--nmea-tcp", "vehicle-sim:5000"]  # compose's command
-    assert (
-        "Entrypoint" not in body and "User" not in body and "Healthcheck" not in body
-    )  # the new image's own
+    assert "Entrypoint" not in body and "User" not in body and "Healthcheck" not in body  # the new image's own
     assert body["Labels"]["com.docker.compose.service"] == "xc90-gnss_proxy"
     assert "org.opencontainers.image.title" not in body["Labels"]
     assert body["Labels"][LABEL_SWAPPED_FROM] == "cic:latest"
@@ -84,9 +82,7 @@ def test_a_replacement_keeps_what_compose_gave_and_drops_what_the_old_image_gave
 def test_a_replacement_with_its_own_command_on_the_host_network() -> None:
     old = _container(NetworkMode="host")
     del old["NetworkSettings"]["Networks"]["p_g5"]
-    rep = replacement_config(
-        old, IMAGE, "gps:1", command=["--cid=111", "--nmea_ip=10.0.0.5"], entrypoint=["/gps"]
-    )
+    rep = replacement_config(old, IMAGE, "gps:1", command=["--cid=111", "--nmea_ip=10.0.0.5"], entrypoint=["/gps"])
     assert rep.config["Cmd"] == ["--cid=111", "--nmea_ip=10.0.0.5"]
     assert rep.config["Entrypoint"] == ["/gps"]
     assert rep.config["HostConfig"]["NetworkMode"] == "host"
@@ -113,9 +109,10 @@ def test_od4_rates_from_two_health_records() -> None:
 def test_the_fleet_plan_of_the_paper_scenario() -> None:
     plan = FleetPlan.from_scenario(REPO / "scenarios" / "astazero.yaml", cid_base=221)
     assert [(v.whoami, v.cid, v.automation, v.path) for v in plan.vehicles] == [
-        ("FH16", 221, "human", "south_north"), ("XC90", 222, "autonomous", "west_east"),
+        ("FH16", 221, "human", "south_north"),
+        ("XC90", 222, "autonomous", "west_east"),
         ("S90", 223, "autonomous", "north_south"),
-    ]  # fmt: skip
+    ]
     doc = fleet_compose(plan, law_flags=["--predict"])
     assert len(doc["services"]) == 1 + 3 * 7
     assert "--predict" in doc["services"]["s90-controller"]["command"]
@@ -129,8 +126,9 @@ def test_without_an_engine_the_tools_say_so(tmp_path: Path) -> None:
     cic = [sys.executable, "-m", "tools.cli"]
     r = subprocess.run([*cic, "vehicle", "status"], env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "no Docker engine" in r.stderr
-    r = subprocess.run([*cic, "fleet", "up", str(tmp_path / "none.yaml")], env=env, capture_output=True,
-                       text=True, timeout=60)  # fmt: skip
+    r = subprocess.run(
+        [*cic, "fleet", "up", str(tmp_path / "none.yaml")], env=env, capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 2 and "none.yaml" in r.stderr
 
 

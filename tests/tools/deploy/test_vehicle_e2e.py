@@ -29,11 +29,7 @@ pytestmark = [pytest.mark.docker, pytest.mark.timeout(600)]
 PROJECT = "cic-vehicle-test"
 
 
-
-
-def test_one_simulated_vehicle_with_docker_compose_up(
-    cic_image: str, docker_client: Any, tmp_path: Path
-) -> None:
+def test_one_simulated_vehicle_with_docker_compose_up(cic_image: str, docker_client: Any, tmp_path: Path) -> None:
     proj = tmp_path / "xc90"
     (proj / "deploy").mkdir(parents=True)
     shutil.copy(REPO / "docker-compose.yml", proj)
@@ -41,9 +37,7 @@ def test_one_simulated_vehicle_with_docker_compose_up(
     shutil.copytree(REPO / "scenarios", proj / "scenarios")
     port = free_port()
     env = (REPO / ".env.example").read_text()
-    env += (
-        f"\nCIC_IMAGE={cic_image}\nCOMPOSE_PROJECT_NAME={PROJECT}\nHERMES_URL=ws://hermes:8080/v1/vehicles\n"
-    )
+    env += f"\nCIC_IMAGE={cic_image}\nCOMPOSE_PROJECT_NAME={PROJECT}\nHERMES_URL=ws://hermes:8080/v1/vehicles\n"
     env += f"HERMES_PORT={port}\nSIM_START_DELAY=2\n"
     (proj / ".env").write_text(env)
     compose = [
@@ -78,13 +72,16 @@ def test_one_simulated_vehicle_with_docker_compose_up(
         time.sleep(2.0)
         b = asyncio.run(watch(url, {}, seconds=1.0, timeout=30)).seen["XC90"]
         assert a["active"] and not b["inputsStale"] and b["pathPosition"] > a["pathPosition"] + 5.0
-        r = subprocess.run([sys.executable, "-m", "tools.cli", "vehicle", "--project", PROJECT, "status"],
-                           cwd=REPO, capture_output=True, text=True, timeout=120)  # fmt: skip
+        r = subprocess.run(
+            [sys.executable, "-m", "tools.cli", "vehicle", "--project", PROJECT, "status"],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
         assert r.returncode == 0 and "XC90" in r.stdout, r.stdout + r.stderr
     finally:
-        subprocess.run(
-            [*compose, "down", "-t", "10", "--remove-orphans"], cwd=proj, capture_output=True, timeout=180
-        )
+        subprocess.run([*compose, "down", "-t", "10", "--remove-orphans"], cwd=proj, capture_output=True, timeout=180)
         label = f"com.docker.compose.project={PROJECT}"
         left = [c.name for c in docker_client.containers.list(all=True, filters={"label": label})]
         assert not left, f"teardown left {left}"

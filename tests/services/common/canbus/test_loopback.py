@@ -51,4 +51,3 @@ def test_garbage_datagram_is_a_can_operation_error_and_the_bus_goes_on(pair) -> 
 def test_bad_channel_is_refused(channel: str) -> None:
     with pytest.raises(can.CanInitializationError):
         can.Bus(interface="udp_loopback", channel=channel)
-

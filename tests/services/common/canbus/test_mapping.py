@@ -34,8 +34,14 @@ def test_shipped_dbc_is_real_dbc_with_the_expected_messages() -> None:
         "PedalPositions": (0x0D0, 4, 100),
         "DriverStatus": (0x0E0, 2, 100),
     }
-    assert set(M.readings) == {"ground_speed", "acceleration", "accelerator_pedal", "brake_pedal",
-                               "driver_override", "automation_enable"}  # fmt: skip
+    assert set(M.readings) == {
+        "ground_speed",
+        "acceleration",
+        "accelerator_pedal",
+        "brake_pedal",
+        "driver_override",
+        "automation_enable",
+    }
 
 
 def test_crc8_check_values() -> None:
@@ -57,12 +63,24 @@ def test_wheel_speed_frame_bytes_and_decoding() -> None:
 
 
 def test_negative_acceleration_and_pedals_and_switches() -> None:
-    frames = dict(M.encode_readings({"acceleration": -3.25, "accelerator_pedal": 0.4, "brake_pedal": 1.0,
-                                     "driver_override": 1.0, "automation_enable": 0.0}, counter=18))  # fmt: skip
+    frames = dict(
+        M.encode_readings(
+            {
+                "acceleration": -3.25,
+                "accelerator_pedal": 0.4,
+                "brake_pedal": 1.0,
+                "driver_override": 1.0,
+                "automation_enable": 0.0,
+            },
+            counter=18,
+        )
+    )
     assert M.decode_readings(0x0C0, frames[0x0C0]) == {"acceleration": pytest.approx(-3.25)}
     assert frames[0x0C0][6] & 0x0F == 18 % 16  # alive counter
-    assert M.decode_readings(0x0D0, frames[0x0D0]) == {"accelerator_pedal": pytest.approx(0.4),
-                                                        "brake_pedal": pytest.approx(1.0)}  # fmt: skip
+    assert M.decode_readings(0x0D0, frames[0x0D0]) == {
+        "accelerator_pedal": pytest.approx(0.4),
+        "brake_pedal": pytest.approx(1.0),
+    }
     assert M.decode_readings(0x0E0, frames[0x0E0]) == {"driver_override": 1.0, "automation_enable": 0.0}
 
 
@@ -236,6 +254,10 @@ def test_bad_files(tmp_path: Path) -> None:
 
 def test_can_options() -> None:
     assert parse_can_options(["port=43114", "fd=false", "name=x", "ratio=0.5"]) == {
-        "port": 43114, "fd": False, "name": "x", "ratio": 0.5}  # fmt: skip
+        "port": 43114,
+        "fd": False,
+        "name": "x",
+        "ratio": 0.5,
+    }
     with pytest.raises(CanConfigError):
         parse_can_options(["novalue"])

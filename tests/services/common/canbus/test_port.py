@@ -64,8 +64,14 @@ async def test_can_proxy_decodes_through_the_dbc_and_publishes(
     proxy = await _proxy(cid, can_bus, sender=3)
     try:
         before = time.time()
-        frames = readings(ground_speed=12.5, acceleration=-1.75, accelerator_pedal=0.2, brake_pedal=0.6,
-                          driver_override=1.0, automation_enable=1.0)  # fmt: skip
+        frames = readings(
+            ground_speed=12.5,
+            acceleration=-1.75,
+            accelerator_pedal=0.2,
+            brake_pedal=0.6,
+            driver_override=1.0,
+            automation_enable=1.0,
+        )
         for fid, data in frames:
             vehicle.send(fid, data)
         assert await wait_for(lambda: len(col.of("opendlv.proxy.SwitchStateReading")) == 2)
@@ -136,9 +142,12 @@ async def test_bus_off_reopens_with_backoff(
 
 
 async def test_closed_device_reopens_with_backoff(
-    can_backend: str, can_bus: CanBusConfig, cid: int, od4_listener: tuple[OD4Session, Collected],
+    can_backend: str,
+    can_bus: CanBusConfig,
+    cid: int,
+    od4_listener: tuple[OD4Session, Collected],
     peer_factory: Any,
-) -> None:  # fmt: skip
+) -> None:
     _, col = od4_listener
     proxy = await _proxy(cid, can_bus)
     try:
