@@ -395,7 +395,10 @@ def _decode_timestamp(data: bytes, pos: int, end: int) -> TimeStamp:
 def _decode_envelope_first_wins(data: bytes) -> Envelope:
     end = len(data)
     pos = 0
-    vals: dict[int, object] = {}
+    seen: set[int] = set()
+    data_type = sender_stamp = 0
+    payload = b""
+    stamps = [_ZERO_TS, _ZERO_TS, _ZERO_TS]  # sent, received, sample (fields 3, 4, 5)
     while pos < end:
         key, pos = read_uvarint(data, pos, end)
         fid, wt = key >> 3, key & 7
@@ -403,22 +406,23 @@ def _decode_envelope_first_wins(data: bytes) -> Envelope:
             raise FrameError("field number 0")
         if wt == 0 and fid in (1, 6):
             v, pos = read_uvarint(data, pos, end)
-            if fid not in vals:
-                vals[fid] = zigzag_decode32(v) if fid == 1 else v & 0xFFFFFFFF
+            if fid not in seen:
+                seen.add(fid)
+                if fid == 1:
+                    data_type = zigzag_decode32(v)
+                else:
+                    sender_stamp = v & 0xFFFFFFFF
         elif wt == 2 and fid in (2, 3, 4, 5):
             n, pos = read_uvarint(data, pos, end)
             if pos + n > end:
                 raise FrameError("truncated Envelope field")
-            if fid not in vals:
-                vals[fid] = data[pos : pos + n] if fid == 2 else _decode_timestamp(data, pos, pos + n)
+            if fid not in seen:
+                seen.add(fid)
+                if fid == 2:
+                    payload = bytes(data[pos : pos + n])
+                else:
+                    stamps[fid - 3] = _decode_timestamp(data, pos, pos + n)
             pos += n
         else:
             pos = skip_field(data, pos, end, wt)
-    return Envelope(
-        int(vals.get(1, 0)),  # type: ignore[call-overload]
-        bytes(vals.get(2, b"")),  # type: ignore[call-overload]
-        vals.get(3, _ZERO_TS),  # type: ignore[arg-type]
-        vals.get(4, _ZERO_TS),  # type: ignore[arg-type]
-        vals.get(5, _ZERO_TS),  # type: ignore[arg-type]
-        int(vals.get(6, 0)),  # type: ignore[call-overload]
-    )
+    return Envelope(data_type, payload, stamps[0], stamps[1], stamps[2], sender_stamp)

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # an annotation only: odvd.codec imports this module
+    from odvd.codec import Envelope
+
 __all__ = ["EncodeError", "FrameError", "OdvdError", "PayloadError", "UnknownMessageError", "WireError"]
 
 
@@ -26,7 +31,7 @@ class FrameError(WireError, ValueError):
 class PayloadError(FrameError):
     """An Envelope decoded fine but its payload did not; ``envelope`` holds the Envelope."""
 
-    def __init__(self, message: str, envelope: object) -> None:
+    def __init__(self, message: str, envelope: Envelope) -> None:
         super().__init__(message)
         self.envelope = envelope
 

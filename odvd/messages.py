@@ -15,7 +15,7 @@ from __future__ import annotations
 import functools
 import keyword
 import struct
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -61,6 +61,10 @@ def _tag(fid: int, wt: int) -> bytes:
     return uvarint((fid << 3) | wt)
 
 
+def _not_compiled(msg: Any) -> bytes:
+    raise EncodeError("the encoder of this message type is not compiled yet")
+
+
 class _Codec:
     """Encoder and decoder of one message type."""
 
@@ -70,7 +74,7 @@ class _Codec:
         self.spec = spec
         self.cls = cls
         self.framed = framed  # an Envelope whose serializedData is declared as this message: one parse for both
-        self.encode: Any = None  # compiled later, once every codec exists (nested types)
+        self.encode: Callable[[Any], bytes] = _not_compiled  # compiled once every codec exists (nested types)
         self.table: dict[int, tuple[str, str, int]] = {f.id: (f.name, f.type, _wire_type(f.type)) for f in spec.fields}
         self.narrow = tuple((f.name, *_NARROW[f.type]) for f in spec.fields if f.type in _NARROW)
         self.names = tuple(f.name for f in spec.fields)
@@ -257,7 +261,7 @@ class MessageSet:
     def encode(self, msg: Message) -> bytes:
         """The message's payload bytes exactly as libcluon encodes them."""
         try:
-            return self._codec(msg).encode(msg)  # type: ignore[no-any-return]
+            return self._codec(msg).encode(msg)
         except EncodeError:
             raise
         except (struct.error, OverflowError, TypeError, ValueError, UnicodeError) as exc:
@@ -399,7 +403,7 @@ class MessageSet:
                 raise EncodeError(f"{codec.spec.name} has no field {key!r}")
             values[key] = value
         try:
-            return codec.encode(SimpleNamespace(**values))  # type: ignore[no-any-return]
+            return codec.encode(SimpleNamespace(**values))
         except EncodeError:
             raise
         except (struct.error, OverflowError, TypeError, ValueError, UnicodeError, AttributeError) as exc:

@@ -231,7 +231,7 @@ class OD4Session:
         try:
             env, msg = self.messages.decode_frame(data)
         except PayloadError as exc:  # a good Envelope whose payload is not what its dataType says
-            env, msg = exc.envelope, None  # type: ignore[assignment]
+            env, msg = exc.envelope, None
             self.counters.dropped_malformed += 1
             self._report(
                 self.counters.dropped_malformed, "dropped a malformed payload of dataType %d: %s", env.data_type, exc

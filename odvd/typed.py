@@ -25,6 +25,7 @@ method it calls; messages are the MessageSet's own objects, never wrapped or cop
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Callable, Mapping
 from typing import Any, ParamSpec, Protocol, TypeVar, cast
 
@@ -53,36 +54,50 @@ P = ParamSpec("P")
 # The Protocol class is taken as ``Callable[P, M]``, not ``type[M]``: mypy refuses a Protocol class where
 # ``type[...]`` is expected ("Only concrete class can be given"), but accepts it as a callable, whose
 # parameters are the generated keyword-only ``__init__`` (so ``new`` checks field names and types).
-# Mypy cannot see ``ODVD_NAME`` on a callable, hence the one ``type: ignore`` per accessor.
+# Mypy cannot see ``ODVD_NAME`` on a callable: :func:`_name` and :func:`_id` read the class variables.
+
+
+_ODVD_NAME = operator.attrgetter("ODVD_NAME")
+_ODVD_ID = operator.attrgetter("ODVD_ID")
+
+
+def _name(kind: Callable[..., object]) -> str:
+    """The full ODVD name a generated Protocol carries (``ODVD_NAME``)."""
+    return str(_ODVD_NAME(kind))
+
+
+def _id(kind: Callable[..., object]) -> int:
+    """The message id a generated Protocol carries (``ODVD_ID``)."""
+    return int(_ODVD_ID(kind))
 
 
 def new(ms: MessageSet, kind: Callable[P, M], /, *args: P.args, **fields: P.kwargs) -> M:
-    """``ms.new(kind.ODVD_NAME, **fields)``: a message; nested messages may be given as dicts."""
+    """``ms.new(_name(kind), **fields)``: a message; nested messages may be given as dicts."""
     if args:
-        raise TypeError(f"{kind.ODVD_NAME} takes keyword arguments only")  # type: ignore[attr-defined]
-    return cast(M, ms.new(kind.ODVD_NAME, **fields))  # type: ignore[attr-defined]
+        raise TypeError(f"{_name(kind)} takes keyword arguments only")
+    return cast(M, ms.new(_name(kind), **fields))
 
 
 def from_dict(ms: MessageSet, kind: Callable[..., M], data: Mapping[str, Any], /) -> M:
-    """``ms.from_dict(kind.ODVD_NAME, data)``: a message from its dict/JSON form (bytes as hex)."""
-    return cast(M, ms.from_dict(kind.ODVD_NAME, data))  # type: ignore[attr-defined]
+    """``ms.from_dict(_name(kind), data)``: a message from its dict/JSON form (bytes as hex)."""
+    return cast(M, ms.from_dict(_name(kind), data))
 
 
 def decode(ms: MessageSet, kind: Callable[..., M], payload: bytes, /) -> M:
-    """``ms.decode(kind.ODVD_NAME, payload)``: libcluon's decoding; raises FrameError for a bad payload."""
-    return cast(M, ms.decode(kind.ODVD_NAME, payload))  # type: ignore[attr-defined]
+    """``ms.decode(_name(kind), payload)``: libcluon's decoding; raises FrameError for a bad payload."""
+    return cast(M, ms.decode(_name(kind), payload))
 
 
 def unpack(ms: MessageSet, kind: Callable[..., M], env: Envelope, /) -> M:
     """The payload of an Envelope that carries ``kind``.
 
-    Raises :class:`~odvd.UnknownMessageError` if the Envelope's dataType is not ``kind.ODVD_ID`` (the id
+    Raises :class:`~odvd.UnknownMessageError` if the Envelope's dataType is not ``_id(kind)`` (the id
     in the .odvd file the stubs were generated from) and FrameError for a bad payload.
     """
-    if env.data_type != kind.ODVD_ID:  # type: ignore[attr-defined]
-        name, want = kind.ODVD_NAME, kind.ODVD_ID  # type: ignore[attr-defined]
+    if env.data_type != _id(kind):
+        name, want = _name(kind), _id(kind)
         raise UnknownMessageError(f"the Envelope carries dataType {env.data_type}, not {name} ({want})")
-    return cast(M, ms.decode(kind.ODVD_NAME, env.payload))  # type: ignore[attr-defined]
+    return cast(M, ms.decode(_name(kind), env.payload))
 
 
 def narrow(ms: MessageSet, kind: Callable[..., M], msg: Message, /) -> M:
@@ -91,14 +106,14 @@ def narrow(ms: MessageSet, kind: Callable[..., M], msg: Message, /) -> M:
     Raises :class:`~odvd.UnknownMessageError` if it is another message (or not of this message set).
     """
     name = ms.name_of(msg)
-    if name != kind.ODVD_NAME:  # type: ignore[attr-defined]
-        raise UnknownMessageError(f"{name} is not {kind.ODVD_NAME}")  # type: ignore[attr-defined]
+    if name != _name(kind):
+        raise UnknownMessageError(f"{name} is not {_name(kind)}")
     return cast(M, msg)
 
 
 def cls_of(ms: MessageSet, kind: Callable[P, M], /) -> Callable[P, M]:
-    """``ms.cls(kind.ODVD_NAME)``: the run-time class, typed as its constructor (keyword arguments checked)."""
-    return cast(Callable[P, M], ms.cls(kind.ODVD_NAME))  # type: ignore[attr-defined]
+    """``ms.cls(_name(kind))``: the run-time class, typed as its constructor (keyword arguments checked)."""
+    return cast(Callable[P, M], ms.cls(_name(kind)))
 
 
 def as_message(msg: OdvdMessage, /) -> Message:

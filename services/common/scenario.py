@@ -172,10 +172,13 @@ class Scenario:
         if len({v.whoami for v in vehicles}) != len(vehicles):
             raise ScenarioError(source, "vehicles", "duplicate whoami")
         mc_d = d.get("monte_carlo", {}) or {}
-        mc = MonteCarloSpec(
-            p0_range=tuple(float(x) for x in mc_d.get("p0_range", (-290.0, -200.0))),  # type: ignore[arg-type]
-            v0_range=tuple(float(x) for x in mc_d.get("v0_range", (8.0, 12.0))),  # type: ignore[arg-type]
-        )
+        ranges: dict[str, tuple[float, float]] = {}
+        for key, default in (("p0_range", (-290.0, -200.0)), ("v0_range", (8.0, 12.0))):
+            value = mc_d.get(key, default)
+            if not isinstance(value, list | tuple) or len(value) != 2:
+                raise ScenarioError(source, f"monte_carlo.{key}", "expected two numbers [lo, hi]")
+            ranges[key] = (num(f"monte_carlo.{key}[0]", value[0]), num(f"monte_carlo.{key}[1]", value[1]))
+        mc = MonteCarloSpec(p0_range=ranges["p0_range"], v0_range=ranges["v0_range"])
         if len(mc.p0_range) != 2 or max(abs(x) for x in mc.p0_range) > r_cz:
             raise ScenarioError(source, "monte_carlo.p0_range", "two positions inside the cooperation zone")
         return cls(

@@ -147,8 +147,9 @@ class GnssProxy:
             task = self._task
             await asyncio.wait({stopper, task}, return_when=asyncio.FIRST_COMPLETED)
             stopper.cancel()
-            if task.done() and not task.cancelled() and task.exception() is not None:
-                raise task.exception()  # type: ignore[misc]
+            exc = task.exception() if task.done() and not task.cancelled() else None
+            if exc is not None:
+                raise exc
         finally:
             await self.close()
 

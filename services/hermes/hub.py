@@ -456,7 +456,7 @@ class Hub:
         try:
             env, msg = self.ms.decode_frame(frame)
         except PayloadError as exc:  # a good Envelope whose payload is not what its dataType says
-            env, msg = exc.envelope, None  # type: ignore[assignment]
+            env, msg = exc.envelope, None
             if client.state == AWAIT_SUBSCRIBE or env.data_type == self.id_status:
                 self._malformed(client, str(exc))
                 return

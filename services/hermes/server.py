@@ -50,6 +50,7 @@ from services.common.runtime import ConfigError
 from services.common.wsframe import (
     OP_BINARY,
     OP_TEXT,
+    ControlFrame,
     DataMessage,
     Event,
     FrameParser,
@@ -257,7 +258,8 @@ class _HermesConnection(ServerConnection):
             if ev.__class__ is DataMessage:
                 self._deliver(ev.payload, ev.text)
             else:
-                super().data_received(ev.raw)  # type: ignore[union-attr]
+                assert isinstance(ev, ControlFrame)
+                super().data_received(ev.raw)
                 if not self.fast:
                     return
             if self.protocol.state is not OPEN:  # the hub or the protocol closed it
