@@ -195,3 +195,44 @@ def test_the_checker_finds_a_planted_cycle(tmp_path: Path) -> None:
     # the same arrow only under TYPE_CHECKING is not a cycle
     _write(tmp_path, {"odvd/b.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from odvd import a\n"})
     assert check(tmp_path)[1] == []
+
+
+# --- the README's table of parts is the layout -------------------------------------------------------
+def _readme_places() -> set[str]:
+    """Every path the README's table of parts names (backquoted, in its 'where' column)."""
+    import re
+
+    text = (REPO / "README.md").read_text(encoding="utf-8")
+    table = text[text.index("| part | where | what |") :]
+    table = table[: table.index("\n\n")]
+    places: set[str] = set()
+    for row in table.splitlines()[2:]:
+        where = row.split("|")[2]
+        places.update(p.rstrip("/") for p in re.findall(r"`([^`]+)`", where))
+    return places
+
+
+def _layout() -> set[str]:
+    """The folders a newcomer sees: top-level ones (not hidden, not build output), and the packages of
+    services/ and the modules and packages of tools/."""
+    skip = {"artifacts", "out", "wheelhouse", "build", "cic.egg-info", "services", "tools"}
+    out = {p.name for p in REPO.iterdir() if p.is_dir() and not p.name.startswith(".") and p.name not in skip}
+    out |= {f"services/{p.name}" for p in (REPO / "services").iterdir() if p.is_dir() and p.name != "__pycache__"}
+    out |= {
+        f"tools/{p.name}"
+        for p in (REPO / "tools").iterdir()
+        if (p.is_dir() and p.name != "__pycache__") or (p.suffix == ".py" and p.name not in ("__init__.py", "net.py"))
+    }
+    return out
+
+
+def test_the_readme_table_of_parts_matches_the_folders_one_for_one() -> None:
+    places = _readme_places()
+    named = {p for p in places if "*" not in p and "." not in p.rsplit("/", 1)[-1]} | {
+        p for p in places if p.startswith("tools/") and p.endswith(".py")
+    }
+    named |= {p.split("/")[0] for p in places if p.startswith("odvd/")}
+    missing = _layout() - named
+    assert not missing, f"folders the README's table of parts does not name: {sorted(missing)}"
+    gone = {p for p in places if "*" not in p and not (REPO / p).exists()}
+    assert not gone, f"the README's table names what does not exist: {sorted(gone)}"

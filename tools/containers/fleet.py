@@ -38,7 +38,7 @@ from typing import TYPE_CHECKING, Any
 import yaml
 
 from odvd.flags import normalise_flags
-from tools.deploy.engine import (
+from tools.containers.engine import (
     LABEL_SERVICE,
     DeployError,
     connect,
@@ -76,7 +76,7 @@ HEADER = """\
 # CIC_FLEET_OUT (cic fleet up: out/fleet), else the volume cic-fleet-data.
 # Each vehicle's services are on its own bridge network (its LAN); Hermes and the comm_5g containers share
 # the internal network g5.  Settings (environment): CIC_IMAGE, CIC_HERMES_PORT, CIC_FLEET_OUT,
-# CIC_SCENARIO_DIR, CIC_FLEET_START_FILE, CIC_SIM_START_DELAY, CIC_TIME_WARP (tools/deploy/fleet.py).
+# CIC_SCENARIO_DIR, CIC_FLEET_START_FILE, CIC_SIM_START_DELAY, CIC_TIME_WARP (tools/containers/fleet.py).
 """
 
 

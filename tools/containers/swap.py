@@ -16,7 +16,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
-from tools.deploy.engine import DeployError, HealthWait, wait_healthy
+from tools.containers.engine import DeployError, HealthWait, wait_healthy
 
 if TYPE_CHECKING:
     from docker import DockerClient

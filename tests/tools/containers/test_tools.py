@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from tools.deploy.engine import DeployError
-from tools.deploy.fleet import FleetPlan, fleet_compose, project_name
-from tools.deploy.swap import LABEL_SWAPPED_FROM, replacement_config
-from tools.deploy.vehicle import od4_rates
+from tools.containers.engine import DeployError
+from tools.containers.fleet import FleetPlan, fleet_compose, project_name
+from tools.containers.swap import LABEL_SWAPPED_FROM, replacement_config
+from tools.containers.vehicle import od4_rates
 
 from .conftest import REPO
 
@@ -138,7 +138,7 @@ def test_status_listen_counts_the_lan_traffic_per_sender() -> None:
 
     from odvd import default_message_set
     from odvd.session import OD4Session
-    from tools.deploy.vehicle import _listen
+    from tools.containers.vehicle import _listen
 
     ms = default_message_set()
 

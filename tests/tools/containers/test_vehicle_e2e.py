@@ -18,7 +18,7 @@ from typing import Any
 
 import pytest
 
-from tools.deploy.engine import find_containers, health_of, read_health_record
+from tools.containers.engine import find_containers, health_of, read_health_record
 from tools.net import free_port
 
 from .conftest import REPO

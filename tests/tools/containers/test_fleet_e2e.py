@@ -25,7 +25,7 @@ import pytest
 
 from services.common.scenario import Scenario
 from tools.analysis.recordings import crossing_metrics, load_track
-from tools.deploy.engine import find_containers, health_of, read_health_record
+from tools.containers.engine import find_containers, health_of, read_health_record
 from tools.net import free_port
 
 from .conftest import REPO

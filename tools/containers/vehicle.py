@@ -7,7 +7,7 @@ counters of its OD4 session) sampled twice, ``--interval`` s apart.  Images that
 interface address ADDR and counts what each sender puts on the LAN.
 
 ``cic vehicle swap SERVICE IMAGE [--command ARG...]`` replaces one service's container (see
-:mod:`tools.deploy.swap`); the vehicle's other containers keep running.  ``--command`` takes every
+:mod:`tools.containers.swap`); the vehicle's other containers keep running.  ``--command`` takes every
 argument after it as the new command (for an OpenDLV image: its flags).
 
 Which containers: ``--project`` (compose project; default ``$COMPOSE_PROJECT_NAME``, else the only project
@@ -27,7 +27,7 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
 from odvd.flags import normalise_flags
-from tools.deploy.engine import (
+from tools.containers.engine import (
     LABEL_PROJECT,
     LABEL_SERVICE,
     LABEL_VEHICLE,
@@ -39,7 +39,7 @@ from tools.deploy.engine import (
     health_of,
     read_health_record,
 )
-from tools.deploy.swap import swap_container
+from tools.containers.swap import swap_container
 
 if TYPE_CHECKING:
     from docker import DockerClient

@@ -21,7 +21,7 @@ IMAGE_INPUTS = ("Dockerfile", ".dockerignore", "pyproject.toml", "odvd", "servic
 
 def docker_or_skip() -> object:
     """A docker SDK client of a running engine; without one: skip, or fail when CI=true."""
-    from tools.deploy.engine import DeployError, connect
+    from tools.containers.engine import DeployError, connect
 
     try:
         return connect(timeout=30)
