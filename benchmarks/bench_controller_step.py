@@ -16,9 +16,7 @@ import pstats
 import sys
 import time
 
-import numpy as np
-
-from benchmarks.support import REPO
+from benchmarks.support import REPO, pct
 from odvd import default_message_set
 from services.common.geometry import Intersection
 from services.controller.core import ControllerConfig, ControllerCore
@@ -90,7 +88,7 @@ def bench_core(n: int, steps: int) -> float:
         res = core.step(t)
         times.append(time.perf_counter() - t0)
     assert res.mode == Mode.COOPERATIVE and res.platoon_size == n
-    med, p99, best = (float(np.percentile(times, q)) * 1e3 for q in (50, 99, 0))
+    med, p99, best = pct(times, 50) * 1e3, pct(times, 99) * 1e3, min(times) * 1e3
     print(
         f"core step, {n:3d} vehicles: median {med * 1e3:7.1f} us, p99 {p99 * 1e3:7.1f} us, "
         f"best {best * 1e3:7.1f} us; median {med / BUDGET_MS * 100:5.2f} % of a 50 Hz period"
@@ -112,7 +110,7 @@ async def bench_tick(steps: int) -> float:
         node.tick()
         times.append(time.perf_counter() - t0)
     await node.close()
-    med, p99 = (float(np.percentile(times, q)) * 1e3 for q in (50, 99))
+    med, p99 = pct(times, 50) * 1e3, pct(times, 99) * 1e3
     print(
         f"tick (step + request + ControllerState sent on OD4), 3 vehicles: median {med * 1e3:7.1f} us, "
         f"p99 {p99 * 1e3:7.1f} us"

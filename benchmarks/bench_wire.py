@@ -26,7 +26,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.support import REPO, rate_of
+from benchmarks.support import REPO, pct, rate_of
 from odvd import TimeStamp, default_message_set, encode_frame
 from odvd.codec import Envelope
 
@@ -119,11 +119,6 @@ def codec_bench(n: int) -> dict[str, float]:
 
 
 # --- loopback latency, run inside the namespace -----------------------------------------------------
-
-
-def _pct(xs: list[float], q: float) -> float:
-    xs = sorted(xs)
-    return xs[min(len(xs) - 1, int(q * len(xs)))]
 
 
 def receiver_ours(cid: int, count: int) -> None:
@@ -228,7 +223,7 @@ def loopback_pair(kind: str, seconds: float, hz: float, cid: int) -> dict[str, f
         "received": len(lat),
         "sent": count,
         "p50_ms": statistics.median(warm),
-        "p99_ms": _pct(warm, 0.99),
+        "p99_ms": pct(warm, 99),
         "max_ms": max(warm),
     }
 

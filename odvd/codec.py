@@ -15,7 +15,7 @@ from typing import Any, NamedTuple
 
 from odvd.errors import EncodeError, FrameError
 from odvd.pool import cluon_classes
-from odvd.varint import read_uvarint, skip_field, uvarint, zigzag_decode32
+from odvd.varint import read_uvarint, skip_field, uvarint, zigzag, zigzag_decode32
 
 __all__ = [
     "HEADER_SIZE",
@@ -191,10 +191,10 @@ def _timestamp_bytes(ts: TimeStamp) -> bytes:
             raise EncodeError(f"timestamp {ts} does not fit int32 seconds/microseconds")
         if len(_SECONDS_CACHE) > 64:
             _SECONDS_CACHE.clear()
-        sec = _SECONDS_CACHE[s] = b"\x08" + uvarint((s << 1) ^ (s >> 63))
+        sec = _SECONDS_CACHE[s] = b"\x08" + uvarint(zigzag(s))
     if not _INT32_MIN <= us <= _INT32_MAX:
         raise EncodeError(f"timestamp {ts} does not fit int32 seconds/microseconds")
-    inner = sec + b"\x10" + uvarint((us << 1) ^ (us >> 63))
+    inner = sec + b"\x10" + uvarint(zigzag(us))
     return _ONE_BYTE[len(inner)] + inner  # at most 12 bytes
 
 
@@ -208,7 +208,7 @@ def _envelope_parts(
     tsb = _timestamp_bytes
     return (
         b"\x08",
-        uvarint((data_type << 1) ^ (data_type >> 63)),
+        uvarint(zigzag(data_type)),
         b"\x12",
         uvarint(len(payload)),
         payload,

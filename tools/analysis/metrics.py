@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from services.common.stats import percentile
 from services.controller import law
 from services.controller.law import LawConfig
 
@@ -195,7 +196,7 @@ def summarise_monte_carlo(metrics: Sequence[Mapping[str, Any]]) -> dict[str, Any
     jerk_rms = [m["steady_jerk_rms"] for m in metrics if m.get("steady_jerk_rms") is not None]
 
     def pct(q: float) -> float | None:
-        return _json_num(np.percentile(st, q)) if st.size else None
+        return _json_num(percentile(sorted(st.tolist()), q)) if st.size else None
 
     return {
         "runs": runs,
