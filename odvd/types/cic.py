@@ -102,6 +102,8 @@ class SubscribeAck(Protocol):
 
 class VehicleStatus(Protocol):
     """The paper's "to5GPoC": one vehicle's state, sent by comm_5g to Hermes at 20 Hz.
+    Every kinematic field (position, heading, speeds, acceleration, proximity, pathPosition) is valid at
+    sampleTimestamp, the sample time of the GNSS fix it was built from.
 
     ODVD message ``cic.VehicleStatus`` [id = 7402] (cic.odvd).
     """
@@ -166,6 +168,15 @@ class VehicleStatus(Protocol):
     sampleTimestamp: int
     """int64 [id = 19]: us since epoch, when the position/speed inputs were measured"""
 
+    clockOffset: int
+    """int64 [id = 20]: us, Hermes' clock minus this vehicle's (0 while clockStatus is 0)"""
+
+    clockUncertainty: float
+    """float [id = 21]: ms, the bound on clockOffset's error (half the round-trip delay)"""
+
+    clockStatus: int
+    """uint8 [id = 22]: see above"""
+
     def __init__(
         self,
         *,
@@ -188,6 +199,9 @@ class VehicleStatus(Protocol):
         inputsStale: bool = ...,
         controlMode: int = ...,
         sampleTimestamp: int = ...,
+        clockOffset: int = ...,
+        clockUncertainty: float = ...,
+        clockStatus: int = ...,
     ) -> None: ...
 
 
@@ -270,6 +284,14 @@ class NeighbourState(Protocol):
     active: bool
     """bool [id = 7]: false once Hermes reports the vehicle stale"""
 
+    sampleTimestamp: int
+    """int64 [id = 8]: us, status.sampleTimestamp on THIS vehicle's clock (corrected by"""
+
+    clockStatus: int
+    """uint8 [id = 9]: both vehicles' clockOffset); 0 if it cannot be corrected
+    1 only if both vehicles' clocks are known (ok) to Hermes'
+    """
+
     def __init__(
         self,
         *,
@@ -280,6 +302,8 @@ class NeighbourState(Protocol):
         serverEpoch: int = ...,
         globalTimestamp: int = ...,
         active: bool = ...,
+        sampleTimestamp: int = ...,
+        clockStatus: int = ...,
     ) -> None: ...
 
 
@@ -319,6 +343,18 @@ class LinkStatus(Protocol):
     droppedOutOfSequence: int
     """uint64 [id = 9]"""
 
+    clockOffset: int
+    """int64 [id = 10]: us, Hermes' clock minus this vehicle's"""
+
+    clockUncertainty: float
+    """float [id = 11]: ms, the bound on clockOffset's error"""
+
+    clockStatus: int
+    """uint8 [id = 12]: see above"""
+
+    clockReason: str
+    """string [id = 13]: why the clock is not ok ("" when it is)"""
+
     def __init__(
         self,
         *,
@@ -331,6 +367,10 @@ class LinkStatus(Protocol):
         globalSequence: int = ...,
         activeLinks: int = ...,
         droppedOutOfSequence: int = ...,
+        clockOffset: int = ...,
+        clockUncertainty: float = ...,
+        clockStatus: int = ...,
+        clockReason: str = ...,
     ) -> None: ...
 
 
@@ -367,6 +407,9 @@ class ControllerState(Protocol):
     reason: str
     """string [id = 7]"""
 
+    path: str
+    """string [id = 8]: the path the controller drives ("" until it has chosen one)"""
+
     def __init__(
         self,
         *,
@@ -377,6 +420,7 @@ class ControllerState(Protocol):
         acceleration: float = ...,
         spacingError: float = ...,
         reason: str = ...,
+        path: str = ...,
     ) -> None: ...
 
 

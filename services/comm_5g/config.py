@@ -58,6 +58,9 @@ class Comm5GConfig:
     max_message_size: int = MAX_MESSAGE_SIZE
     send_queue: int = SEND_QUEUE
     tls_ca: str | None = None  # CA file to verify a wss:// Hermes (default: the system's)
+    clock_max_uncertainty_ms: float = 120.0  # the clock offset's error bound over this: clockStatus uncertain
+    clock_max_jump_ms: float = 20.0  # samples off the estimate by this beyond their bounds: clockStatus jumped
+    clock_hold_s: float = 2.0  # a jumped clock is held as jumped this long after the new offset is steady
 
     def validate(self) -> None:
         if not self.hermes_urls:
@@ -91,6 +94,8 @@ class Comm5GConfig:
             "backoff_max_s",
             "inactive_period_s",
             "rtt_log_period_s",
+            "clock_max_uncertainty_ms",
+            "clock_max_jump_ms",
         ):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):

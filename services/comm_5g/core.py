@@ -43,6 +43,7 @@ from odvd.codec import Envelope, TimeStamp
 from odvd.errors import EncodeError
 from odvd.messages import MessageSet
 from odvd.types.cic import SubscribeAck
+from services.comm_5g.clock import ClockOffsetEstimator
 from services.comm_5g.config import Comm5GConfig, automation, vehicle_type
 from services.comm_5g.replay import Replayer
 from services.comm_5g.rtt import StateRttTracker
@@ -182,6 +183,11 @@ class Comm5GCore:
         self.filter = SequenceFilter(failover_after=config.failover_after_s)
         self.replayer = Replayer(self.ms, config.whoami, config.sender_stamp)
         self.rtt = StateRttTracker(window=config.rtt_log_period_s)
+        self.clock = ClockOffsetEstimator(
+            max_uncertainty_ms=config.clock_max_uncertainty_ms,
+            max_jump_ms=config.clock_max_jump_ms,
+            hold_s=config.clock_hold_s,
+        )
         self.links = [LinkInfo(url, i) for i, url in enumerate(config.hermes_urls)]
         self._backoff = [Backoff(config.backoff_initial_s, config.backoff_max_s, rng=rng_backoff) for _ in self.links]
         self.counters_ = counter_dict(COUNTERS)
@@ -254,6 +260,12 @@ class Comm5GCore:
         out["state_rtt_p50_ms"] = round(p50, 3) if n else None
         out["state_rtt_p99_ms"] = round(p99, 3) if n else None
         out["state_rtt_samples"] = self.rtt.count
+        clock = self.clock.estimate(now)
+        out["clock_offset_ms"] = round(clock.offset_us / 1000.0, 3)
+        out["clock_uncertainty_ms"] = round(clock.uncertainty_ms, 3) if math.isfinite(clock.uncertainty_ms) else None
+        out["clock_status"] = clock.status.name.lower()
+        out["clock_samples"] = self.clock.samples
+        out["clock_jumps"] = self.clock.jumps
         return out
 
     # --- lifecycle --------------------------------------------------------------------------------
@@ -306,10 +318,11 @@ class Comm5GCore:
             except ValueError as exc:
                 self._bad_input("acceleration", exc)
 
-    def on_controller(self, sender: int, path_position: float, mode: int, now: float) -> None:
+    def on_controller(self, sender: int, mode: int, path: str, now: float) -> None:
+        """The controller's ``cic.ControllerState``: its mode and the path it drives (not its path position)."""
         if self._wants(self.config.controller_id, sender):
             try:
-                self.builder.on_controller(path_position, mode, now)
+                self.builder.on_controller(mode, now, path)
             except ValueError as exc:
                 self._bad_input("controller", exc)
 
@@ -331,6 +344,10 @@ class Comm5GCore:
         # subscribes with no other link up), and connectionStatus 1 while any link brings updates
         status.localSequence = self.next_sequence
         status.connectionStatus = max(self.links[i].connection_status(now, self.connection_timeout) for i in links)
+        clock = self.clock.estimate(now)
+        status.clockOffset = clock.offset_us
+        status.clockUncertainty = clock.uncertainty_ms if math.isfinite(clock.uncertainty_ms) else -1.0
+        status.clockStatus = int(clock.status)
         try:
             frame = self.ms.frame(
                 status, sender_stamp=self.config.sender_stamp, sent=TimeStamp.from_micros(now_us), sample=sample
@@ -492,7 +509,12 @@ class Comm5GCore:
             tu = su.update
             for rs in su.statuses:
                 if rs.status.whoami == own:
-                    self.rtt.received(rs.status.localTimestamp, now, tick_us=tu.globalTimestamp)
+                    st = rs.status
+                    if self.rtt.received(st.localTimestamp, now, tick_us=tu.globalTimestamp) is not None:
+                        # the first copy of the own status: one round trip for the clock offset
+                        self.clock.sample(
+                            st.localTimestamp, rs.received.to_micros(), tu.globalTimestamp, now_ts.to_micros(), now
+                        )
             verdict = self.filter.check(tu.serverEpoch, tu.globalSequence, tu.globalTimestamp, now)
             if not verdict.accepted:
                 if verdict is Verdict.DUPLICATE:
@@ -510,7 +532,7 @@ class Comm5GCore:
             if not su.complete:
                 self.counters_["incomplete_updates"] += 1
             try:
-                lan.extend(self.replayer.update(su, now_ts))
+                lan.extend(self.replayer.update(su, now_ts, self.clock.estimate(now)))
             except EncodeError as exc:
                 self.counters_["dropped_unencodable_replay"] += 1
                 self._warn("replay-encode", logging.WARNING, "cannot replay an update: %s", exc)
@@ -519,13 +541,17 @@ class Comm5GCore:
         for rs in parsed.relays:
             info.counters["relays"] += 1
             if rs.status.whoami == own:
-                self.rtt.received(rs.status.localTimestamp, now)
+                st = rs.status
+                if self.rtt.received(st.localTimestamp, now) is not None:
+                    # relayed as soon as Hermes accepted it: t3 = t2 (no tick to wait for)
+                    t2 = rs.received.to_micros()
+                    self.clock.sample(st.localTimestamp, t2, t2, now_ts.to_micros(), now)
                 continue
             if self.filter.epoch is not None and info.server_epoch != self.filter.epoch:
                 self.counters_["dropped_relay_other_epoch"] += 1
                 continue
             try:
-                relayed = self.replayer.relay(rs, now_ts)
+                relayed = self.replayer.relay(rs, now_ts, self.clock.estimate(now))
             except EncodeError as exc:
                 self.counters_["dropped_unencodable_replay"] += 1
                 self._warn("relay-encode", logging.WARNING, "cannot replay a relay: %s", exc)
@@ -548,6 +574,7 @@ class Comm5GCore:
         active = 0 if force_inactive else self.active_links(now)
         n, p50, p99 = self.rtt.stats(now)
         ctx = self.replayer.context
+        clock = self.clock.estimate(now)
         msg = self._ls_cls(
             status=1 if active else 0,
             stateRtt=self.rtt.latest_ms,
@@ -558,6 +585,10 @@ class Comm5GCore:
             globalSequence=ctx.global_sequence,
             activeLinks=active,
             droppedOutOfSequence=self.filter.dropped_out_of_sequence,
+            clockOffset=clock.offset_us,
+            clockUncertainty=clock.uncertainty_ms if math.isfinite(clock.uncertainty_ms) else -1.0,
+            clockStatus=int(clock.status),
+            clockReason=clock.reason,
         )
         self.counters_["link_status_sent"] += 1
         if not active:

@@ -83,7 +83,7 @@ class Comm5G:
         )
         od4.on(
             "cic.ControllerState",
-            lambda m, e: core.on_controller(e.sender_stamp, m.pathPosition, m.mode, time.monotonic()),
+            lambda m, e: core.on_controller(e.sender_stamp, m.mode, m.path, time.monotonic()),
         )
         for link in self._links:
             link.task = asyncio.create_task(link.run(), name=f"comm5g-link-{link.index}")

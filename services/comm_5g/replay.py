@@ -6,10 +6,14 @@ from dataclasses import dataclass
 
 from odvd.codec import Envelope, TimeStamp
 from odvd.messages import MessageSet
+from services.comm_5g.clock import ClockEstimate, ClockStatus
 from services.comm_5g.sequence import NeighbourFilter
 from services.common.hermes_protocol import RemoteStatus, ServerUpdate
 
 __all__ = ["Replayer", "UpdateContext"]
+
+#: a vehicle whose clock offset is not known yet: its neighbours' sample times cannot be corrected
+UNKNOWN_CLOCK = ClockEstimate(0, float("inf"), ClockStatus.UNKNOWN, "no round trip to Hermes yet")
 
 
 @dataclass(slots=True)
@@ -44,8 +48,16 @@ class Replayer:
         self.skipped_repeated_neighbour = 0  # a periodic copy of a status a relay already replayed
         self.dropped_duplicate_relay = 0  # a relayed status already replayed (the other link's copy)
 
-    def _neighbour(self, rs: RemoteStatus, now_ts: TimeStamp) -> Envelope:
+    def _neighbour(self, rs: RemoteStatus, now_ts: TimeStamp, clock: ClockEstimate) -> Envelope:
         ctx = self.context
+        st = rs.status
+        # its sample time on this vehicle's clock: the sender's clock -> Hermes' -> ours
+        if clock.ok and st.clockStatus == ClockStatus.OK and st.sampleTimestamp > 0:
+            local_sample = st.sampleTimestamp + st.clockOffset - clock.offset_us
+            clock_status = ClockStatus.OK
+        else:
+            local_sample = 0
+            clock_status = ClockStatus(st.clockStatus) if st.clockStatus != ClockStatus.OK else clock.status
         payload = self.ms.encode_fields(
             "cic.NeighbourState",
             status=rs.payload,  # the status bytes as Hermes forwarded them
@@ -54,13 +66,23 @@ class Replayer:
             globalSequence=ctx.global_sequence,
             serverEpoch=ctx.server_epoch,
             globalTimestamp=ctx.global_timestamp,
-            active=rs.status.connectionStatus == 1,
+            active=st.connectionStatus == 1,
+            sampleTimestamp=local_sample,
+            clockStatus=int(clock_status),
         )
-        sample = TimeStamp.from_micros(rs.status.sampleTimestamp) if rs.status.sampleTimestamp > 0 else now_ts
+        sample = TimeStamp.from_micros(local_sample) if local_sample > 0 else now_ts
         return Envelope(self._ns_id, payload, now_ts, TimeStamp(0, 0), sample, rs.node_id)
 
-    def update(self, su: ServerUpdate, now_ts: TimeStamp, *, update_payload: bytes | None = None) -> list[Envelope]:
-        """The LAN Envelopes for an update the sequence filter accepted."""
+    def update(
+        self,
+        su: ServerUpdate,
+        now_ts: TimeStamp,
+        clock: ClockEstimate = UNKNOWN_CLOCK,
+        *,
+        update_payload: bytes | None = None,
+    ) -> list[Envelope]:
+        """The LAN Envelopes for an update the sequence filter accepted (``clock``: this vehicle's offset to
+        Hermes, which puts the neighbours' sample times on this vehicle's clock)."""
         tu = su.update
         if tu.serverEpoch != self.context.server_epoch:
             self.neighbours.reset()  # another Hermes instance: node ids start again
@@ -76,7 +98,7 @@ class Replayer:
                 else:
                     self.skipped_repeated_neighbour += 1
                 continue
-            out.append(self._neighbour(rs, now_ts))
+            out.append(self._neighbour(rs, now_ts, clock))
         if su.complete:
             self.neighbours.retain(rs.node_id for rs in su.statuses)
         payload = update_payload if update_payload is not None else (su.payload or self.ms.encode(tu))
@@ -84,7 +106,7 @@ class Replayer:
         out.append(Envelope(self._tu_id, payload, now_ts, TimeStamp(0, 0), sample, self.sender_stamp))
         return out
 
-    def relay(self, rs: RemoteStatus, now_ts: TimeStamp) -> Envelope | None:
+    def relay(self, rs: RemoteStatus, now_ts: TimeStamp, clock: ClockEstimate = UNKNOWN_CLOCK) -> Envelope | None:
         """The LAN Envelope for a relayed status (None: the own one, or not newer than already replayed)."""
         if rs.status.whoami == self.own:
             return None
@@ -95,4 +117,4 @@ class Replayer:
             else:
                 self.dropped_duplicate_relay += 1
             return None
-        return self._neighbour(rs, now_ts)
+        return self._neighbour(rs, now_ts, clock)

@@ -35,10 +35,14 @@ class StatusBuilder:
     """The vehicle's own ``cic.VehicleStatus`` from its latest LAN inputs.
 
     Inputs carry the monotonic time they were received (``now``), which decides their freshness: a status
-    whose position or speed input is older than ``input_max_age`` seconds has ``inputsStale`` set.  The
-    path position comes from the controller's ``ControllerState`` while that is fresh, else from the
-    intersection geometry along ``path_name`` (or, if None, the path nearest to the vehicle, preferring
-    the one whose heading matches and keeping the current choice unless another is clearly nearer).
+    whose position or speed input is older than ``input_max_age`` seconds has ``inputsStale`` set.
+
+    Every kinematic field is valid at the status' sampleTimestamp, the sample time of the latest position
+    (the GNSS fix time): the path position is that fix projected on the path the vehicle drives --
+    ``path_name``, else the path of the controller's ``ControllerState`` while that is fresh, else the path
+    nearest to the vehicle (preferring the one whose heading matches and keeping the current choice unless
+    another is clearly nearer).  The controller's own path position is not used: it is an estimate predicted
+    to the controller's step time, and a receiver predicting from sampleTimestamp would predict it twice.
     """
 
     #: A path is "as near" as the nearest one if its lateral distance is within this (m).
@@ -71,9 +75,10 @@ class StatusBuilder:
         self.speed_at = -math.inf
         self.acceleration = 0.0
         self.acceleration_at = -math.inf
-        self.controller: tuple[float, int] | None = None
+        self.controller_mode = 0
+        self.controller_path: str | None = None  # the path the controller drives (ControllerState.path)
         self.controller_at = -math.inf
-        self._geo: tuple[float, float] = (math.inf, 0.0)  # (proximity, path position) of the last position
+        self._enu: tuple[float, float] = (math.inf, math.inf)  # ENU of the last position
 
     # inputs -------------------------------------------------------------------------------------
     def on_position(self, lat: float, lon: float, sample_us: int, now: float) -> None:
@@ -82,7 +87,7 @@ class StatusBuilder:
         self.position = (lat, lon)
         self.position_sample_us = sample_us
         self.position_at = now
-        self._geo = self._geometry(lat, lon)
+        self._enu = self.intersection.to_enu(lat, lon)
 
     def on_heading(self, north_heading: float, now: float) -> None:
         if not math.isfinite(north_heading):
@@ -102,21 +107,26 @@ class StatusBuilder:
         self.acceleration = acceleration
         self.acceleration_at = now
 
-    def on_controller(self, path_position: float, mode: int, now: float) -> None:
-        if not math.isfinite(path_position):
-            raise ValueError(f"path position not finite: {path_position}")
-        self.controller = (path_position, mode)
+    def on_controller(self, mode: int, now: float, path: str = "") -> None:
+        """The controller's ``cic.ControllerState``: its mode, and the path it drives (empty: not chosen yet)."""
+        if path and path not in self.intersection.paths:
+            raise ValueError(f"the controller's path {path!r} is not in {self.intersection.name}")
+        self.controller_mode = mode
+        self.controller_path = path or None
         self.controller_at = now
 
     # geometry -----------------------------------------------------------------------------------
-    def _geometry(self, lat: float, lon: float) -> tuple[float, float]:
-        inter = self.intersection
-        e, n = inter.to_enu(lat, lon)
-        proximity = math.hypot(e, n)
-        if self.fixed_path is None:
+    def _geometry(self, now: float) -> tuple[float, float]:
+        """(proximity, path position) of the last position, on the path the vehicle drives: the configured
+        one, else the controller's while its state is fresh, else the nearest."""
+        e, n = self._enu
+        if self.fixed_path is not None:
+            self.path_name = self.fixed_path
+        elif self.controller_path is not None and now - self.controller_at <= self.input_max_age:
+            self.path_name = self.controller_path
+        else:
             self.path_name = self._nearest_path(e, n)
-        assert self.path_name is not None
-        return proximity, float(inter.path(self.path_name).project(e, n))
+        return math.hypot(e, n), float(self.intersection.path(self.path_name).project(e, n))
 
     def _nearest_path(self, e: float, n: float) -> str:
         scored: list[tuple[float, float, str]] = []  # (lateral distance, heading error, name)
@@ -154,10 +164,11 @@ class StatusBuilder:
             return None
         ident = self.identity
         lat, lon = self.position
-        proximity, path_position = self._geo
-        mode = 0
-        if self.controller is not None and now - self.controller_at <= self.input_max_age:
-            path_position, mode = self.controller
+        # Every kinematic field is valid at sampleTimestamp, the fix time: the path position is that fix's,
+        # never the controller's estimate (already predicted to its own step time, a receiver that predicts
+        # from sampleTimestamp would predict it twice).
+        proximity, path_position = self._geometry(now)
+        mode = self.controller_mode if now - self.controller_at <= self.input_max_age else 0
         fresh = self.freshness(now)
         return self._cls(
             whoami=ident.whoami,

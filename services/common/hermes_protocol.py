@@ -170,12 +170,14 @@ def ack_frame(ms: MessageSet, *, accepted: bool, node_id: int, server_epoch: int
 # --- what Hermes sends -----------------------------------------------------------------------------
 @dataclass(frozen=True, slots=True)
 class RemoteStatus:
-    """One vehicle's status as Hermes forwarded it: senderStamp = its nodeId, payload as the vehicle sent it."""
+    """One vehicle's status as Hermes forwarded it: senderStamp = its nodeId, payload as Hermes encoded it,
+    ``received`` when Hermes accepted it (Hermes' clock)."""
 
     node_id: int
     status: VehicleStatus
     payload: bytes
     sample: TimeStamp
+    received: TimeStamp = TimeStamp()
 
 
 @dataclass(frozen=True, slots=True)
@@ -245,7 +247,7 @@ def parse_server_message(data: bytes, ms: MessageSet) -> ParsedMessage:
             except FrameError as exc:
                 bad(str(exc))
                 continue
-            rs = RemoteStatus(env.sender_stamp, status, env.payload, env.sample)
+            rs = RemoteStatus(env.sender_stamp, status, env.payload, env.sample, env.received)
             if group is not None:
                 group[1].append(rs)
             else:

@@ -172,6 +172,7 @@ class Neighbour:
     ca_exit: float
     path: str | None
     inputs_stale: bool = False  # the vehicle flagged its own sensor inputs stale (VehicleStatus.inputsStale)
+    clock_ok: bool = True  # its sample time is on this vehicle's clock (both clock offsets to Hermes known)
 
 
 @dataclass(frozen=True)
@@ -268,6 +269,7 @@ class ControllerCore:
         self._p_est = math.nan
         self._v_dr = math.nan  # dead-reckoned speed while the speed input is stale
         self._link_status: int | None = None
+        self._clock_fault: str | None = "no LinkStatus yet"  # this vehicle's clock offset to Hermes not ok
         self._link_t: float | None = None
         self._u_prev: float | None = None
         self._t_prev: float | None = None
@@ -431,13 +433,10 @@ class ControllerCore:
                 old.active = False  # keeps its last data (and its membership) until forgotten
                 old.node_id = node_id
             return True
-        t_sample = None
-        for us in (int(st.sampleTimestamp), int(st.localTimestamp)):
-            if us > 0:
-                t_sample = us * 1e-6
-                break
-        if t_sample is None:
-            t_sample = t_sample_env
+        # when its state was true, on this vehicle's clock: comm_5g corrected it with both clocks' offsets
+        # to Hermes (NeighbourState.sampleTimestamp); without that correction the state cannot be used
+        clock_ok = int(msg.clockStatus) == 1 and int(msg.sampleTimestamp) > 0
+        t_sample: float | None = int(msg.sampleTimestamp) * 1e-6 if clock_ok else t_sample_env
         lat, lon, heading = float(st.latitude), float(st.longitude), float(st.heading)
         prox = float(st.proximity)
         have_pos = _finite(lat, lon) and -90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0 and (lat, lon) != (0.0, 0.0)
@@ -466,6 +465,7 @@ class ControllerCore:
             human=int(st.automation) == AUTOMATION_HUMAN,
             active=True,
             inputs_stale=bool(st.inputsStale),
+            clock_ok=clock_ok,
             proximity=proximity,
             ca_exit=ca_exit,
             path=path_name,
@@ -493,9 +493,11 @@ class ControllerCore:
             self.control = ctl
         return True
 
-    def on_link_status(self, status: int, t_recv: float) -> None:
+    def on_link_status(self, status: int, t_recv: float, clock_status: int = 1, clock_reason: str = "") -> None:
+        """comm_5g's ``cic.LinkStatus``: the link, and this vehicle's clock offset to Hermes (1: ok)."""
         self._link_status = int(status)
         self._link_t = t_recv
+        self._clock_fault = None if clock_status == 1 else (clock_reason or f"clock status {clock_status}")
         self.counters["link_status"] += 1
 
     # -- the step -------------------------------------------------------------------------------------
@@ -578,6 +580,8 @@ class ControllerCore:
                 ages[f"{w} (reported inactive)"] = math.inf
             elif nb.inputs_stale:
                 ages[f"{w} (its own inputs stale)"] = math.inf
+            elif not nb.clock_ok:
+                ages[f"{w} (its time not on this vehicle's clock)"] = math.inf
             else:
                 ages[w] = self._age_ms(nb.t_valid, now)
         ages["own GNSS position"] = gnss_age
@@ -595,6 +599,7 @@ class ControllerCore:
                 crossed=crossed,
                 human=cfg.human,
                 link_active=link_active,
+                clock_fault=self._clock_fault,
                 member_ages_ms=ages,
             )
         )

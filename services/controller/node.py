@@ -171,7 +171,7 @@ class ControllerNode(Component):
             core.on_traffic_update(msg, time.time())
 
         def on_link(msg: Any, env: Envelope) -> None:
-            core.on_link_status(int(msg.status), time.time())
+            core.on_link_status(int(msg.status), time.time(), int(msg.clockStatus), str(msg.clockReason))
 
         od4.on("opendlv.proxy.GeodeticWgs84Reading", on_wgs84)
         od4.on("opendlv.proxy.GeodeticHeadingReading", on_heading)
@@ -215,6 +215,7 @@ class ControllerNode(Component):
             acceleration=res.u,
             spacingError=res.spacing_error,
             reason=res.reason[:240],
+            path=self.core.path_name or "",
         )
         ev = res.event
         if ev is not None:

@@ -77,6 +77,7 @@ class SafetyInputs:
     crossed: bool = False  # rear has passed ca_exit
     human: bool = False
     link_active: bool = True
+    clock_fault: str | None = None  # why this vehicle's clock offset to Hermes is not ok (None: it is)
     member_ages_ms: Mapping[str, float] = field(default_factory=dict)  # age of the latest data per member
 
 
@@ -114,6 +115,8 @@ def required_decel(v: float, distance: float) -> float:
 def _trigger(inp: SafetyInputs, cfg: SafetyConfig) -> str | None:
     if not inp.link_active:
         return "link inactive"
+    if inp.clock_fault is not None:
+        return inp.clock_fault
     stale = {w: a for w, a in inp.member_ages_ms.items() if a > cfg.stale_ms}
     if stale:
         w, a = max(stale.items(), key=lambda kv: kv[1])

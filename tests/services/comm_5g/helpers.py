@@ -86,11 +86,13 @@ class Lan:
     od4: OD4Session | None = None
     _task: asyncio.Task[None] | None = None
     _t0: float = 0.0
+    _t0_wall: float = 0.0
 
     async def start(self) -> Lan:
         self.od4 = await OD4Session(self.cid, mcast_if="127.0.0.1").start()
         self.od4.on_envelope(self._on_envelope)
         self._t0 = time.monotonic()
+        self._t0_wall = time.time()
         self._task = asyncio.create_task(self._feed())
         return self
 
@@ -104,6 +106,10 @@ class Lan:
 
     def position(self) -> float:
         return self.p0 + self.speed * (time.monotonic() - self._t0)
+
+    def position_at_wall(self, t: float) -> float:
+        """Where this LAN's vehicle was at wall-clock time ``t`` (what a status stamped ``t`` must say)."""
+        return self.p0 + self.speed * (t - self._t0_wall)
 
     async def _feed(self) -> None:
         assert self.od4 is not None

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import pytest
+
 from odvd import TimeStamp, default_message_set, iter_frames
 from services.comm_5g.config import Comm5GConfig
 from services.comm_5g.core import Comm5GCore, Output
@@ -58,6 +60,10 @@ class Rig:
         self.tr = RecordingTransport()
         self.hub = Hub(self.tr, mono=lambda: self.clock.t, wall_us=self.clock.us, server_epoch=7)
         self.clients: dict[tuple[int, int], Client] = {}
+        self.offset_us: dict[int, int] = {}  # a vehicle's clock minus Hermes' (µs)
+
+    def ts_of(self, core: Comm5GCore) -> TimeStamp:
+        return TimeStamp.from_micros(self.clock.us() + self.offset_us.get(id(core), 0))
 
     def add(self, core: Comm5GCore) -> None:
         core.start(self.clock.t, self.clock.ts())
@@ -78,12 +84,12 @@ class Rig:
         for client, msg in list(self.tr.sent):
             if client is c:
                 assert isinstance(msg, bytes)
-                out.extend(core.on_message(i, msg, self.clock.t, self.clock.ts()))
+                out.extend(core.on_message(i, msg, self.clock.t, self.ts_of(core)))
         self.tr.sent[:] = [(cl, m) for cl, m in self.tr.sent if cl is not c]
         return out
 
     def send_status(self, core: Comm5GCore) -> int:
-        got = core.tick(self.clock.t, self.clock.us())
+        got = core.tick(self.clock.t, self.ts_of(core).to_micros())
         assert got is not None
         frame, links = got
         for i in links:
@@ -226,3 +232,49 @@ def test_a_hostile_message_is_dropped_and_counted() -> None:
     out = core.on_message(0, "text", rig.clock.t, rig.clock.ts())
     assert core.counters(rig.clock.t)["dropped_malformed"] == 2 and core.links[0].state == "subscribed"
     assert list(iter_frames(b"")) == []
+
+
+def test_clock_offsets_are_estimated_and_neighbour_times_put_on_the_own_clock() -> None:
+    """Two vehicles whose clocks are 40 ms ahead of and 30 ms behind Hermes': each estimates its offset from
+    its round trips (here the network is instant, so exactly), and the other's fix time reaches its LAN on its
+    own clock."""
+    rig = Rig()
+    a = Comm5GCore(config("XC90"), message_set=MS)
+    b = Comm5GCore(config("S90", path_name="west_east"), message_set=MS)
+    rig.offset_us = {id(a): 40_000, id(b): -30_000}
+    for core in (a, b):
+        rig.add(core)
+        rig.connect(core)
+    for _ in range(5):
+        for core in (a, b):
+            lat, lon = INTERSECTION.wgs84_at(core.builder.fixed_path or "", -150.0)
+            core.on_position(0, lat, lon, rig.ts_of(core).to_micros(), rig.clock.t)  # a fix stamped now
+            core.on_speed(1, 10.0, rig.clock.t)
+            rig.send_status(core)
+        rig.clock.t += 0.05
+        rig.hub.tick()
+        out_a = rig.deliver(a)
+        rig.deliver(b)
+    ea, eb = a.clock.estimate(rig.clock.t), b.clock.estimate(rig.clock.t)
+    assert ea.ok and eb.ok
+    assert ea.offset_us == pytest.approx(-40_000, abs=2) and eb.offset_us == pytest.approx(30_000, abs=2)
+    ls = link_status(out_a)[-1]
+    assert ls.clockStatus == 1 and ls.clockOffset == ea.offset_us and ls.clockReason == ""
+    ns = [MS.unpack(e) for e in out_a.lan if e.data_type == ID_NEIGHBOUR][-1]
+    t_fix_hermes = ns.status.sampleTimestamp - (-30_000)  # S90's fix time on Hermes' clock
+    assert ns.clockStatus == 1
+    assert ns.sampleTimestamp == pytest.approx(t_fix_hermes + 40_000, abs=5)  # ... and on XC90's clock
+
+
+def test_a_vehicle_whose_clock_is_unknown_is_replayed_as_uncorrectable() -> None:
+    rig = Rig()
+    a = Comm5GCore(config("XC90"), message_set=MS)
+    b = Comm5GCore(config("S90", path_name="west_east"), message_set=MS)
+    for core in (a, b):
+        rig.add(core)
+        rig.connect(core)
+        with_position(core, rig.clock)
+    rig.send_status(b)  # S90's first status: no round trip yet, its clock offset unknown
+    rig.hub.tick()
+    ns = [MS.unpack(e) for e in rig.deliver(a).lan if e.data_type == ID_NEIGHBOUR]
+    assert ns and ns[0].status.clockStatus == 0 and ns[0].clockStatus == 0 and ns[0].sampleTimestamp == 0

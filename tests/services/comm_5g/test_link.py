@@ -90,17 +90,22 @@ def test_lan_replay_content(run, cids, relay) -> None:
                 assert n.msg.nodeId == n.env.sender_stamp == node[st.whoami]
                 assert n.msg.serverEpoch == h.server_epoch and n.msg.connectedNodes == 3 and n.msg.active
                 assert gseqs[0] - 1 <= n.msg.globalSequence <= gseqs[-1] + 1  # (a relay: the last update before)
-                assert n.env.sample.to_micros() == st.sampleTimestamp > 0, (
-                    f"{st.whoami} seq {st.localSequence} at t={n.t:.3f}: envelope sample {n.env.sample}, status "
-                    f"sampleTimestamp {st.sampleTimestamp}, localTimestamp {st.localTimestamp}, gseq "
+                # its sample time on this vehicle's clock (corrected with both clock offsets to Hermes: on one
+                # host the clocks are one, so the correction is only the offsets' estimation error, < 2 ms)
+                assert n.msg.clockStatus == 1 and st.clockStatus == 1
+                assert n.env.sample.to_micros() == n.msg.sampleTimestamp > 0, (
+                    f"{st.whoami} seq {st.localSequence} at t={n.t:.3f}: envelope sample {n.env.sample}, "
+                    f"corrected {n.msg.sampleTimestamp}, status sampleTimestamp {st.sampleTimestamp}, gseq "
                     f"{n.msg.globalSequence}, epoch {n.msg.serverEpoch}"
                 )
+                assert abs(n.msg.sampleTimestamp - st.sampleTimestamp) < 2000
             # the content is what the other vehicle's inputs say
             last = by_stamp[node["FH16"]][-1].msg.status
             assert last.vehicleType == 1 and last.automation == 1 and last.length == pytest.approx(4.6)
             assert last.speedLongitudinal == pytest.approx(10.0) and not last.inputsStale
-            p_now = fh.lan.position()
-            assert -0.5 - 10.0 * 0.3 < last.pathPosition - p_now < 0.5  # within the ages of the inputs
+            # valid at its sampleTimestamp: where the vehicle was then (the LAN stamps each fix when it sends it)
+            p_then = fh.lan.position_at_wall(last.sampleTimestamp * 1e-6)
+            assert last.pathPosition == pytest.approx(p_then, abs=0.1)
             lat, lon = INTERSECTION.wgs84_at("west_east", last.pathPosition)
             assert last.latitude == pytest.approx(lat, abs=1e-6) and last.longitude == pytest.approx(lon, abs=1e-6)
             assert last.proximity == pytest.approx(abs(last.pathPosition), abs=0.05)
@@ -126,13 +131,14 @@ def test_stale_inputs_and_controller_state_reach_the_others(run, cids) -> None:
             fh, xc = vs
             await wait_until(lambda: len(xc.lan.neighbours()) > 3, 5)
             assert not xc.lan.neighbours()[-1].msg.status.inputsStale
-            # the controller publishes its path position: comm_5g uses it (and its mode)
+            # the controller publishes its state: comm_5g takes its mode, and never its (predicted) path position
             assert fh.lan.od4 is not None
             for _ in range(5):
                 fh.lan.od4.send(ms.new("cic.ControllerState", pathPosition=-123.5, mode=1, platoonRank=0))
                 await asyncio.sleep(0.05)
             seen = await xc.lan.wait_for(lambda s: s.env.data_type == ID_NEIGHBOUR and s.msg.status.controlMode == 1, 2)
-            assert seen.msg.status.pathPosition == pytest.approx(-123.5)
+            st = seen.msg.status
+            assert st.pathPosition == pytest.approx(fh.lan.position_at_wall(st.sampleTimestamp * 1e-6), abs=0.1)
             # the GNSS stops: after the freshness bound, the status is flagged, still sent
             fh.lan.feeding = False
             t_stop = time.monotonic()
@@ -615,3 +621,41 @@ def test_wss_with_a_private_ca(run, cids, tmp_path) -> None:
                 assert "certificate" in comm.links[0].last_error.lower() and comm.active_links() == 0
 
     run(main(), TIMEOUT)
+
+
+# --- one time base ----------------------------------------------------------------------------------
+def test_the_status_hermes_gets_is_one_snapshot_at_the_fix_time(run, cid) -> None:
+    """The controller publishes its own path position, predicted to its step time; if comm_5g sent that with
+    the fix's sampleTimestamp, every receiver that predicts from sampleTimestamp would see the vehicle v * dt
+    ahead (the bias the paper's crossing showed: +0.85 m at 10 m/s).  The status must hold the fix's own
+    path position, valid at the fix time."""
+    from odvd import TimeStamp
+    from odvd.session import OD4Session
+
+    async def main() -> None:
+        async with hermes() as h, OD4Session(cid, mcast_if="127.0.0.1") as lan:
+            cfg = comm_config(cid, "XC90", (vehicles_url(h.url),), path_name="south_north", controller_id=3)
+            async with Comm5G(cfg):
+                fix_p, v = -100.0, 10.0
+                for _ in range(40):
+                    fix_ts = TimeStamp.now()
+                    lat, lon = INTERSECTION.wgs84_at("south_north", fix_p)
+                    geo = ms.new("opendlv.proxy.GeodeticWgs84Reading", latitude=lat, longitude=lon)
+                    lan.send(geo, sender_stamp=0, sample=fix_ts)
+                    lan.send(ms.new("opendlv.proxy.GroundSpeedReading", groundSpeed=v), sender_stamp=1)
+                    # the controller's estimate, 40 ms after the fix
+                    lan.send(
+                        ms.new("cic.ControllerState", pathPosition=fix_p + v * 0.04, mode=1, path="south_north"),
+                        sender_stamp=3,
+                    )
+                    await asyncio.sleep(0.05)
+                    got = h.hub.vehicles.get("XC90")
+                    if got is not None and got.msg is not None and got.msg.controlMode == 1:
+                        break
+                st = h.hub.vehicles["XC90"].msg
+                assert st is not None and st.controlMode == 1
+                assert st.pathPosition == pytest.approx(fix_p, abs=0.02)  # the fix's, not the estimate
+                lat, lon = st.latitude, st.longitude
+                assert INTERSECTION.path_position("south_north", lat, lon) == pytest.approx(st.pathPosition, abs=0.02)
+
+    run(main(), timeout=TIMEOUT)

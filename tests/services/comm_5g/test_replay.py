@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from odvd import TimeStamp, default_message_set
+from services.comm_5g.clock import ClockEstimate, ClockStatus
 from services.comm_5g.replay import Replayer
 from services.common.hermes_protocol import RemoteStatus, ServerUpdate
 from tests.support.hermes import vehicle_status as status
@@ -35,9 +36,10 @@ def test_replay_of_an_update() -> None:
         intersection="astazero",
     )
     own = status("XC90", 1, 10)
-    fh = status("FH16", 4, 20, sampleTimestamp=1_700_000_000_400_000)
-    s90 = status("S90", 2, 30, connectionStatus=0)
-    envs = r.update(ServerUpdate(tu, (remote(1, own), remote(2, fh), remote(3, s90))), TimeStamp(1, 0))
+    fh = status("FH16", 4, 20, sampleTimestamp=1_700_000_000_400_000, clockOffset=3000, clockStatus=1)
+    s90 = status("S90", 2, 30, connectionStatus=0)  # its clock offset unknown
+    clock = ClockEstimate(1000, 0.4, ClockStatus.OK, "")  # ours: Hermes' clock is 1 ms ahead of this vehicle's
+    envs = r.update(ServerUpdate(tu, (remote(1, own), remote(2, fh), remote(3, s90))), TimeStamp(1, 0), clock)
     assert [e.data_type for e in envs] == [7404, 7404, 7403]
     n1, n2 = (ms.unpack(e) for e in envs[:2])
     assert (envs[0].sender_stamp, envs[1].sender_stamp) == (2, 3)
@@ -45,8 +47,15 @@ def test_replay_of_an_update() -> None:
         ms.encode(n1.status) == ms.encode(fh) and n1.nodeId == 2 and n1.connectedNodes == 3 and n1.globalSequence == 12
     )
     assert n1.serverEpoch == 900 and n1.globalTimestamp == tu.globalTimestamp and n1.active
-    assert envs[0].sample == TimeStamp.from_micros(1_700_000_000_400_000)
+    # its sample time on this vehicle's clock: its clock -> Hermes' (+3 ms) -> ours (-1 ms)
+    assert n1.sampleTimestamp == 1_700_000_000_402_000 and n1.clockStatus == 1
+    assert envs[0].sample == TimeStamp.from_micros(1_700_000_000_402_000)
     assert n2.status.whoami == "S90" and not n2.active  # Hermes reported it stale
+    assert n2.sampleTimestamp == 0 and n2.clockStatus == 0  # cannot be put on our clock
+    # our own clock unknown: nobody's time can be corrected
+    r2 = Replayer(ms, "XC90", sender_stamp=7)
+    (e, _) = r2.update(ServerUpdate(tu, (remote(2, fh),)), TimeStamp(1, 0))
+    assert ms.unpack(e).sampleTimestamp == 0 and ms.unpack(e).clockStatus == 0
     summary = ms.unpack(envs[2])
     assert ms.encode(summary) == ms.encode(tu) and envs[2].sender_stamp == 7
     # the next update with the same statuses: replayed again (new globalSequence); relays of them are not

@@ -68,26 +68,64 @@ def test_nearest_path_follows_the_heading(inter: Intersection) -> None:
     lat, lon = inter.wgs84_at("north_south", -150.0)  # on the north approach, heading south
     b.on_heading(math.pi, now=0.0)
     b.on_position(lat, lon, 1, now=0.0)
-    assert b.path_name == "north_south"
     b.on_speed(1, now=0)
     assert b.build(0.0, 1, latency_ms=0, connection_status=1).pathPosition == pytest.approx(-150.0, abs=0.05)
+    assert b.path_name == "north_south"
     fixed = builder(inter, path_name="south_north")
     fixed.on_position(lat, lon, 1, now=0.0)
-    assert fixed._geo[1] == pytest.approx(150.0, abs=0.05)  # on south_north that point is past the centre
+    fixed.on_speed(1, now=0)
+    s = fixed.build(0.0, 1, latency_ms=0, connection_status=1)
+    assert s.pathPosition == pytest.approx(150.0, abs=0.05)  # on south_north that point is past the centre
     with pytest.raises(IntersectionError):
         builder(inter, path_name="nowhere")
 
 
-def test_controller_path_position_wins_while_fresh(inter: Intersection) -> None:
+def test_the_path_position_is_the_fixs_at_its_sample_time(inter: Intersection) -> None:
+    """The status is one snapshot at the fix time: its pathPosition is the fix's projection, whatever the
+    controller estimated (its ControllerState path position is predicted to its own step time)."""
     b = builder(inter, input_max_age=0.5)
+    fix_us = 1_800_000_000_000_000
     lat, lon = inter.wgs84_at("south_north", -100.0)
+    b.on_position(lat, lon, fix_us, now=0.0)
+    b.on_speed(10.0, now=0.0)
+    b.on_controller(1, now=0.04, path="south_north")
+    s = b.build(0.05, fix_us + 50_000, latency_ms=0, connection_status=1)
+    assert s.sampleTimestamp == fix_us
+    assert s.pathPosition == pytest.approx(-100.0, abs=0.01)
+    assert s.controlMode == 1
+    s = b.build(0.8, fix_us + 800_000, latency_ms=0, connection_status=1)
+    assert s.controlMode == 0  # the controller went quiet: its mode is no longer claimed
+
+
+def test_a_receiver_predicting_from_the_sample_time_lands_on_the_truth(inter: Intersection) -> None:
+    """What the other vehicles' controllers do with a status (law.predict from sampleTimestamp) must give
+    where the vehicle really is: no v * delta ahead, as when an already predicted position was stamped
+    with the older fix time."""
+    from services.controller import law
+
+    b = builder(inter, input_max_age=0.5)
+    v, t_fix = 10.0, 100.0
+    lat, lon = inter.wgs84_at("south_north", -100.0)
+    b.on_position(lat, lon, int(t_fix * 1e6), now=t_fix)
+    b.on_speed(v, now=t_fix)
+    b.on_controller(1, now=t_fix + 0.045, path="south_north")  # the controller stepped 45 ms after the fix
+    s = b.build(t_fix + 0.05, int((t_fix + 0.05) * 1e6), latency_ms=0, connection_status=1)
+    t = t_fix + 0.12  # when the receiver's controller uses it
+    p, _ = law.predict(s.pathPosition, s.speedLongitudinal, 0.0, s.sampleTimestamp * 1e-6, t)
+    assert float(p) == pytest.approx(-100.0 + v * (t - t_fix), abs=0.02)
+
+
+def test_the_controllers_path_is_used_while_fresh(inter: Intersection) -> None:
+    b = builder(inter, input_max_age=0.5)
+    lat, lon = inter.wgs84_at("west_east", -100.0)  # nearest to west_east
     b.on_position(lat, lon, 1, now=0.0)
     b.on_speed(1.0, now=0.0)
-    b.on_controller(-99.0, 1, now=0.0)
-    s = b.build(0.2, 1, latency_ms=0, connection_status=1)
-    assert s.pathPosition == pytest.approx(-99.0) and s.controlMode == 1
-    s = b.build(0.8, 2, latency_ms=0, connection_status=1)
-    assert s.pathPosition == pytest.approx(-100.0, abs=0.05) and s.controlMode == 0
+    assert b.build(0.1, 1, latency_ms=0, connection_status=1).pathPosition == pytest.approx(-100.0, abs=0.05)
+    b.on_controller(1, now=0.1, path="south_north")  # the controller drives the other road
+    s = b.build(0.2, 2, latency_ms=0, connection_status=1)
+    assert b.path_name == "south_north" and s.pathPosition == pytest.approx(0.0, abs=0.05)
+    s = b.build(0.7, 3, latency_ms=0, connection_status=1)  # its state is stale: the nearest path again
+    assert b.path_name == "west_east"
 
 
 def test_bad_inputs_are_refused(inter: Intersection) -> None:
@@ -98,7 +136,7 @@ def test_bad_inputs_are_refused(inter: Intersection) -> None:
         lambda: b.on_speed(math.inf, 0),
         lambda: b.on_heading(math.nan, 0),
         lambda: b.on_acceleration(math.nan, 0),
-        lambda: b.on_controller(math.nan, 1, 0),
+        lambda: b.on_controller(1, 0, path="no such path"),
     ):
         with pytest.raises(ValueError):
             call()

@@ -154,6 +154,8 @@ class LanStandIn:
             serverEpoch=self.server_epoch,
             globalTimestamp=us,
             active=active,
+            sampleTimestamp=int(st["sampleTimestamp"]),  # as comm_5g puts it on this vehicle's clock
+            clockStatus=1,
         )
 
     def send_neighbour(self, veh: Vehicle, now: float, **kw: Any) -> None:
@@ -172,6 +174,7 @@ class LanStandIn:
                 connectedNodes=3,
                 serverEpoch=self.server_epoch,
                 globalSequence=self.global_sequence,
+                clockStatus=1,
             )
         )
 

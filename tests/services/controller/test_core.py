@@ -57,6 +57,8 @@ def neighbour_msg(
         globalSequence=seq,
         serverEpoch=1,
         active=active,
+        sampleTimestamp=us,  # on this vehicle's clock, as comm_5g corrects it
+        clockStatus=1,
     )
 
 
@@ -235,3 +237,29 @@ def test_position_is_dead_reckoned_between_and_after_fixes() -> None:
     lat, lon = INTER.wgs84_at("west_east", -230.0)
     core.on_wgs84(lat, lon, t - 0.01, t)  # a fix sampled 10 ms ago, predicted to now
     assert core.step(t).p == pytest.approx(-229.9, abs=1e-4)
+
+
+def test_a_clock_not_known_to_hermes_sends_the_controller_to_fallback_and_says_why() -> None:
+    core = ControllerCore(ControllerConfig(whoami="XC90", path="south_north"), INTER)
+    others = {"FH16": ("west_east", -120.0, 10.0)}
+    feed(core, T0, ("south_north", -130.0, 10.0), others, 1)
+    assert core.step(T0).mode == Mode.COOPERATIVE
+    # comm_5g says the own clock's offset to Hermes jumped: the neighbours' times on our clock are in doubt
+    core.on_link_status(1, T0 + 0.02, clock_status=3, clock_reason="clock offset to Hermes jumped by +150 ms")
+    res = core.step(T0 + 0.02)
+    assert res.mode == Mode.FALLBACK and "jumped by +150 ms" in res.reason
+    core.on_link_status(1, T0 + 0.04, clock_status=1)
+    feed(core, T0 + 0.04, ("south_north", -129.6, 10.0), {"FH16": ("west_east", -119.6, 10.0)}, 2)
+    assert core.step(T0 + 0.04).mode == Mode.COOPERATIVE
+
+
+def test_a_neighbour_whose_time_cannot_be_put_on_the_own_clock_counts_as_stale() -> None:
+    core = ControllerCore(ControllerConfig(whoami="XC90", path="south_north"), INTER)
+    feed(core, T0, ("south_north", -130.0, 10.0), {"FH16": ("west_east", -120.0, 10.0)}, 1)
+    assert core.step(T0).mode == Mode.COOPERATIVE
+    msg = neighbour_msg("FH16", "west_east", -119.8, 10.0, T0 + 0.02, node=10, seq=2)
+    msg.clockStatus = 0  # FH16's clock offset to Hermes unknown: comm_5g could not correct its time
+    msg.sampleTimestamp = 0
+    assert core.on_neighbour(msg, 10, T0 + 0.02, T0 + 0.02)
+    res = core.step(T0 + 0.02)
+    assert res.mode == Mode.FALLBACK and "FH16 (its time not on this vehicle's clock)" in res.reason
