@@ -174,13 +174,14 @@ def test_fragments_pings_and_big_frames(fast: bool) -> None:
                 assert MS.unpack(next(iter_frames(await ws.recv()))).accepted
                 latency = await asyncio.wait_for(await ws.ping(), 2)  # pings are answered
                 assert latency < 1.0
-                big = b"".join(status_frame("XC90", i) for i in range(60))  # > 126 bytes: 16-bit length
+                n = 8000 // len(status_frame("XC90", 0))  # as many statuses as fit one message under the limit
+                big = b"".join(status_frame("XC90", i) for i in range(n))  # > 126 bytes: 16-bit length
                 assert 126 < len(big) < 8192
                 await ws.send(big)
-                await ws.send(pieces(b"".join(status_frame("XC90", i) for i in range(60, 80)), 100))
+                await ws.send(pieces(b"".join(status_frame("XC90", i) for i in range(n, n + 20)), 100))
                 too_big = b"".join(status_frame("XC90", i) for i in range(200))
                 await asyncio.sleep(0.05)
-                assert h.counters["statuses_accepted"] == 80 and h.counters["dropped_malformed"] == 0
+                assert h.counters["statuses_accepted"] == n + 20 and h.counters["dropped_malformed"] == 0
                 try:
                     await ws.send(pieces(too_big, 1000))  # a fragmented message over the limit
                 except ConnectionClosed:
