@@ -194,38 +194,46 @@ def _timestamp_bytes(ts: TimeStamp) -> bytes:
         sec = _SECONDS_CACHE[s] = b"\x08" + uvarint(zigzag(s))
     if not _INT32_MIN <= us <= _INT32_MAX:
         raise EncodeError(f"timestamp {ts} does not fit int32 seconds/microseconds")
-    inner = sec + b"\x10" + uvarint(zigzag(us))
+    inner = sec + b"\x10" + uvarint((us << 1) ^ (us >> 63))  # zigzag, inlined: this runs for every frame
     return _ONE_BYTE[len(inner)] + inner  # at most 12 bytes
 
 
-def _envelope_parts(
+_HEAD_CACHE: dict[int, bytes] = {}  # field 1 (dataType, zigzag) and the tag of field 2, per dataType
+
+
+def _envelope_bytes(
     data_type: int, payload: bytes, sent: TimeStamp, received: TimeStamp, sample: TimeStamp, sender_stamp: int
-) -> tuple[bytes, ...]:
-    if not _INT32_MIN <= data_type <= _INT32_MAX:
-        raise EncodeError(f"dataType {data_type} does not fit int32")
+) -> bytes:
+    head = _HEAD_CACHE.get(data_type)
+    if head is None:
+        if not _INT32_MIN <= data_type <= _INT32_MAX:
+            raise EncodeError(f"dataType {data_type} does not fit int32")
+        if len(_HEAD_CACHE) > 1024:
+            _HEAD_CACHE.clear()
+        head = _HEAD_CACHE[data_type] = b"\x08" + uvarint(zigzag(data_type)) + b"\x12"
     if not 0 <= sender_stamp <= 0xFFFFFFFF:
         raise EncodeError(f"senderStamp {sender_stamp} does not fit uint32")
     tsb = _timestamp_bytes
-    return (
-        b"\x08",
-        uvarint(zigzag(data_type)),
-        b"\x12",
-        uvarint(len(payload)),
-        payload,
-        b"\x1a",
-        tsb(sent),
-        b'"',
-        tsb(received),
-        b"*",
-        tsb(sample),
-        b"0",
-        uvarint(sender_stamp),
+    return b"".join(
+        (
+            head,
+            uvarint(len(payload)),
+            payload,
+            b"\x1a",
+            tsb(sent),
+            b'"',
+            tsb(received),
+            b"*",
+            tsb(sample),
+            b"0",
+            uvarint(sender_stamp),
+        )
     )
 
 
 def encode_envelope(env: Envelope) -> bytes:
     """The Envelope's bytes as libcluon writes them (no frame header)."""
-    return b"".join(_envelope_parts(env.data_type, env.payload, env.sent, env.received, env.sample, env.sender_stamp))
+    return _envelope_bytes(env.data_type, env.payload, env.sent, env.received, env.sample, env.sender_stamp)
 
 
 def frame_payload(
@@ -239,11 +247,7 @@ def frame_payload(
 ) -> bytes:
     """One OD4 frame carrying an already encoded payload, as libcluon writes it (the fast path: no Envelope
     object).  Raises EncodeError for values that do not fit, or a frame over 65507 bytes."""
-    parts = _envelope_parts(data_type, payload, sent, received, sample, sender_stamp)
-    n = sum(map(len, parts))
-    if n + HEADER_SIZE > MAX_FRAME_SIZE:
-        raise EncodeError(f"frame of {n + HEADER_SIZE} bytes is over the OD4 limit of {MAX_FRAME_SIZE}")
-    return b"".join((b"\x0d", _HEADER_TAIL.pack((n << 8) | 0xA4), *parts))
+    return frame_bytes(_envelope_bytes(data_type, payload, sent, received, sample, sender_stamp))
 
 
 def frame_bytes(envelope_bytes: bytes) -> bytes:
@@ -256,14 +260,7 @@ def frame_bytes(envelope_bytes: bytes) -> bytes:
 
 def encode_frame(env: Envelope) -> bytes:
     """One OD4 frame (header + Envelope), exactly as libcluon puts it in a datagram or a .rec file."""
-    return frame_payload(
-        env.data_type,
-        env.payload,
-        sender_stamp=env.sender_stamp,
-        sent=env.sent,
-        received=env.received,
-        sample=env.sample,
-    )
+    return frame_bytes(encode_envelope(env))
 
 
 def _frame_length(data: bytes | memoryview, pos: int) -> int:
