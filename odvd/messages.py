@@ -22,7 +22,16 @@ from typing import Any
 
 from google.protobuf.message import Message
 
-from odvd.codec import HEADER_SIZE, Envelope, TimeStamp, _lazy_envelope, canonical_payload, decode_frame, frame_payload
+from odvd.codec import (
+    HEADER_SIZE,
+    Envelope,
+    TimeStamp,
+    _lazy_envelope,
+    canonical_payload,
+    decode_frame,
+    frame_bytes,
+    frame_payload,
+)
 from odvd.errors import EncodeError, FrameError, OdvdError, PayloadError, UnknownMessageError
 from odvd.pool import CLUON_ODVD, build_classes
 from odvd.schema import MessageSpec, Specification, load_odvd, parse_odvd
@@ -68,7 +77,20 @@ def _not_compiled(msg: Any) -> bytes:
 class _Codec:
     """Encoder and decoder of one message type."""
 
-    __slots__ = ("spec", "cls", "framed", "encode", "table", "narrow", "nested", "names", "defaults")
+    __slots__ = (
+        "spec",
+        "cls",
+        "framed",
+        "encode",
+        "table",
+        "narrow",
+        "nested",
+        "names",
+        "defaults",
+        "native",
+        "checked",
+        "in_range",
+    )
 
     def __init__(self, spec: MessageSpec, cls: type[Message], framed: type[Message]) -> None:
         self.spec = spec
@@ -78,17 +100,38 @@ class _Codec:
         self.table: dict[int, tuple[str, str, int]] = {f.id: (f.name, f.type, _wire_type(f.type)) for f in spec.fields}
         self.narrow = tuple((f.name, *_NARROW[f.type]) for f in spec.fields if f.type in _NARROW)
         self.names = tuple(f.name for f in spec.fields)
+        # protobuf serializes in field-number order and zigzags char (libcluon: plain varint): its bytes are
+        # libcluon's only for messages declared in id order without char (nested types checked when built)
+        ids = [f.id for f in spec.fields]
+        self.native = ids == sorted(ids) and all(f.type != "char" for f in spec.fields)
         proto = cls()
         self.defaults: dict[str, Any] = {f.name: getattr(proto, f.name) for f in spec.fields}
         self.nested: tuple[tuple[str, _Codec], ...] = ()  # nested fields whose type has narrow integers
+        self.checked = False  # has narrow integers, here or nested: decoding and encoding check their range
+        self.in_range: Callable[[Any], bool] = _always  # compiled once every codec exists
 
 
-def _narrow_ok(codec: _Codec, msg: Message) -> bool:
-    """True if every narrow integer (int8/16, uint8/16, char) holds a value of its ODVD type."""
+def _always(msg: Any) -> bool:
+    return True
+
+
+def _compile_range_check(codec: _Codec) -> Callable[[Any], bool]:
+    """``in_range(msg)`` as straight-line code: every narrow integer, here and in nested messages, in range."""
+    ns: dict[str, Any] = {}
+    terms = []
     for name, lo, hi in codec.narrow:
-        if not lo <= getattr(msg, name) <= hi:
-            return False
-    return all(_narrow_ok(sub, getattr(msg, name)) for name, sub in codec.nested)
+        attr = f"getattr(m, {name!r})" if keyword.iskeyword(name) else f"m.{name}"
+        terms.append(f"{lo} <= {attr} <= {hi}")
+    for i, (name, sub) in enumerate(codec.nested):
+        ns[f"_c{i}"] = sub.in_range
+        attr = f"getattr(m, {name!r})" if keyword.iskeyword(name) else f"m.{name}"
+        terms.append(f"_c{i}({attr})")
+    if not terms:
+        return _always
+    src = "def in_range(m):\n    return " + " and ".join(terms) + "\n"
+    exec(compile(src, f"<odvd range check {codec.spec.name}>", "exec"), ns)
+    fn: Callable[[Any], bool] = ns["in_range"]
+    return fn
 
 
 def _range_checker(ftype: str) -> Any:
@@ -201,6 +244,34 @@ class MessageSet:
             c.nested = tuple(
                 (f.name, self._codecs[f.type]) for f in c.spec.fields if f.is_message and self._has_narrow(f.type)
             )
+            c.checked = bool(c.narrow or c.nested)
+        for c in self._in_dependency_order():
+            c.in_range = _compile_range_check(c)
+        changed = True
+        while changed:  # a message is native only if every nested type is
+            changed = False
+            for c in self._codecs.values():
+                if c.native and any(f.is_message and not self._codecs[f.type].native for f in c.spec.fields):
+                    c.native = False
+                    changed = True
+
+    def _in_dependency_order(self) -> list[_Codec]:
+        """Every codec after the codecs of its nested types (the message graph has no cycles)."""
+        out: list[_Codec] = []
+        done: set[str] = set()
+
+        def visit(name: str) -> None:
+            if name in done:
+                return
+            done.add(name)
+            for f in self._codecs[name].spec.fields:
+                if f.is_message:
+                    visit(f.type)
+            out.append(self._codecs[name])
+
+        for name in self._codecs:
+            visit(name)
+        return out
 
     def _has_narrow(self, name: str, seen: frozenset[str] = frozenset()) -> bool:
         codec = self._codecs[name]
@@ -259,9 +330,18 @@ class MessageSet:
 
     # --- payload codec ----------------------------------------------------------------------------
     def encode(self, msg: Message) -> bytes:
-        """The message's payload bytes exactly as libcluon encodes them."""
+        """The message's payload bytes exactly as libcluon encodes them.
+
+        With every field present (a message decoded from libcluon's bytes, or built with every field),
+        protobuf's serializer writes those very bytes for most message types, 10x faster than the compiled
+        encoder (see :mod:`odvd.pool`); a test checks that the two agree for every message type.
+        """
+        codec = self._codec(msg)
+        if codec.native and msg.IsInitialized() and (not codec.checked or codec.in_range(msg)):
+            msg.DiscardUnknownFields()  # libcluon skips unknown ids when it decodes: they never come back
+            return msg.SerializeToString()  # type: ignore[no-any-return]
         try:
-            return self._codec(msg).encode(msg)
+            return codec.encode(msg)
         except EncodeError:
             raise
         except (struct.error, OverflowError, TypeError, ValueError, UnicodeError) as exc:
@@ -276,7 +356,7 @@ class MessageSet:
             msg = codec.cls.FromString(payload)
         except Exception as exc:
             raise FrameError(f"malformed {codec.spec.name} payload: {exc}") from exc
-        if msg.ByteSize() == len(payload) and (not (codec.narrow or codec.nested) or _narrow_ok(codec, msg)):
+        if msg.ByteSize() == len(payload) and (not codec.checked or codec.in_range(msg)):
             return msg
         return self._decode_first_wins(codec, payload, 0, len(payload))
 
@@ -349,7 +429,7 @@ class MessageSet:
                     e = None
                 if e is not None and e.ByteSize() == end - HEADER_SIZE:
                     msg = e.serializedData
-                    if not (codec.narrow or codec.nested) or _narrow_ok(codec, msg):
+                    if not codec.checked or codec.in_range(msg):
                         return _lazy_envelope(e, e.dataType, data[start:stop], e.senderStamp), msg
         env = decode_frame(data)
         codec = self._codec_by_id.get(env.data_type)
@@ -359,6 +439,45 @@ class MessageSet:
             return env, self._decode(codec, env.payload)
         except FrameError as exc:
             raise PayloadError(str(exc), env) from exc
+
+    def reframe(
+        self,
+        env: Envelope,
+        msg: Message,
+        *,
+        sender_stamp: int | None = None,
+        received: TimeStamp | None = None,
+    ) -> bytes:
+        """The OD4 frame of a message decoded by :meth:`decode_frame`, re-encoded as libcluon writes it (every
+        field, in order, unknown ones gone), with the Envelope's senderStamp and received time replaced if
+        given.  What a relay forwards: never the bytes it was sent, always its own encoding of what it read.
+
+        When the frame was decoded in one parse and every field is present, protobuf re-serializes the whole
+        Envelope in C (see :mod:`odvd.pool`); otherwise the compiled encoder writes the payload.
+        """
+        stamp = env.sender_stamp if sender_stamp is None else sender_stamp
+        recv = env.received if received is None else received
+        pb = env._pb
+        codec = self._codec(msg)
+        if (
+            pb is not None
+            and codec.native
+            and type(pb) is codec.framed
+            and pb.serializedData is msg
+            and pb.IsInitialized()
+            and (not codec.checked or codec.in_range(msg))
+            and 0 <= stamp <= 0xFFFFFFFF
+        ):
+            pb.DiscardUnknownFields()  # libcluon skips unknown ids when it decodes: they never come back
+            pb.senderStamp = stamp
+            r = pb.received
+            r.seconds, r.microseconds = recv
+            env.sender_stamp = stamp
+            env._received = recv
+            return frame_bytes(pb.SerializeToString())
+        return frame_payload(
+            env.data_type, self.encode(msg), sender_stamp=stamp, sent=env.sent, received=recv, sample=env.sample
+        )
 
     # --- envelopes --------------------------------------------------------------------------------
     def envelope(

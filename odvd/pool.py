@@ -6,8 +6,11 @@ reads as its ODVD default.  Each message also gets a *framed* twin: a cluon.data
 ``serializedData`` is declared as that message, so one C parse reads an Envelope and its payload together.
 No generated code is checked in.
 
-These classes are the wire layer's parsers only: encoding is libcluon's (``odvd.messages``), never
-``SerializeToString``.
+These classes are the wire layer's parsers.  Every field is declared ``required``, so that ``IsInitialized()``
+tells whether a message has every field present: then, and only for a message type whose fields are
+declared in ascending id order with no ``char``, protobuf's serializer writes exactly what libcluon writes,
+and :meth:`odvd.messages.MessageSet.encode` takes that fast path; otherwise it runs the compiled libcluon
+encoder.
 """
 
 from __future__ import annotations
@@ -102,7 +105,9 @@ def build_classes(specs: Mapping[str, MessageSpec]) -> dict[str, ProtoClasses]:
     for m in specs.values():
         d = fdp.message_type.add(name=m.proto_name)
         for f in m.fields:
-            fd = d.field.add(name=f.name, number=f.id, label=_FDP.LABEL_OPTIONAL)
+            # required (proto2): IsInitialized() then says that every field is present -- the condition under
+            # which protobuf's own serializer writes exactly libcluon's bytes (odvd.messages uses it so)
+            fd = d.field.add(name=f.name, number=f.id, label=_FDP.LABEL_REQUIRED)
             if f.is_message:
                 if f.type not in specs:
                     raise OdvdError(m.source, f.line, f"field {f.name} has unknown message type {f.type}")

@@ -156,8 +156,7 @@ class Vehicle:
         "last_seq",
         "msg",
         "frame",
-        "sent",
-        "sample",
+        "env",
         "stale_frame",
         "rx",
         "json_base",
@@ -178,7 +177,7 @@ class Vehicle:
         self.last_seq = -1  # the first status of a subscription is accepted whatever its localSequence
         self.msg: VehicleStatus | None = None  # latest accepted status (decoded as libcluon decodes it)
         self.frame: bytes | None = None  # its OD4 frame as Hermes forwards it (re-encoded, senderStamp = nodeId)
-        self.sent = self.sample = TimeStamp()  # its Envelope's sent and sample times
+        self.env: Envelope | None = None  # the Envelope of that status (its sent and sample times)
         self.stale_frame: bytes | None = None  # the same with connectionStatus = 0, built when first needed
         self.rx = -math.inf  # monotonic time it was accepted
         self.json_base: dict[str, Any] | None = None
@@ -615,14 +614,7 @@ class Hub:
             return
         # Forwarded as Hermes encodes it, not as received: senderStamp = its nodeId, received = now.
         try:
-            frame = frame_payload(
-                self.id_status,
-                self.ms.encode(msg),
-                sender_stamp=v.node_id,
-                sent=env.sent,
-                received=TimeStamp.from_micros(self.wall_us()),
-                sample=env.sample,
-            )
+            frame = self.ms.reframe(env, msg, sender_stamp=v.node_id, received=TimeStamp.from_micros(self.wall_us()))
         except EncodeError as exc:
             self._malformed(client, f"status cannot be forwarded: {exc}")
             return
@@ -634,8 +626,7 @@ class Hub:
         v.msg = msg
         v.rx = self.mono()
         v.frame = frame
-        v.sent = env.sent
-        v.sample = env.sample
+        v.env = env
         v.stale_frame = None
         v.json_base = None
         self.counters["statuses_accepted"] += 1
@@ -648,16 +639,18 @@ class Hub:
         """The vehicle's last status with connectionStatus = 0 (it went silent), built once per silence."""
         f = v.stale_frame
         if f is None:
+            env = v.env
+            assert env is not None and v.msg is not None  # a vehicle with a frame has its status
             m = self._cls_status()
-            m.CopyFrom(v.msg)  # a vehicle with a frame has its message
+            m.CopyFrom(v.msg)
             m.connectionStatus = 0
             f = v.stale_frame = frame_payload(
                 self.id_status,
                 self.ms.encode(m),
                 sender_stamp=v.node_id,
-                sent=v.sent,
+                sent=env.sent,
                 received=TimeStamp.from_micros(self.wall_us()),
-                sample=v.sample,
+                sample=env.sample,
             )
         return f
 

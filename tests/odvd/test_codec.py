@@ -23,7 +23,8 @@ from odvd import (
 )
 from odvd.codec import MAX_FRAME_SIZE, decode_envelope
 from odvd.errors import PayloadError, UnknownMessageError
-from odvd.schema import MessageSpec
+from odvd.messages import MessageSet
+from odvd.schema import MessageSpec, parse_odvd
 
 ms = default_message_set()
 
@@ -430,3 +431,38 @@ def test_frame_extent_reads_a_stream_of_frames() -> None:
         frame_extent(b"\x0e")
     with pytest.raises(FrameError, match="over the OD4 limit"):
         frame_extent(b"\x0d\xa4\xff\xff\x00")
+
+
+# --- protobuf's serializer as a fast path of the libcluon encoder --------------------------------------
+
+
+@pytest.mark.parametrize("name", ms.names)
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_the_native_fast_path_writes_the_compiled_encoders_bytes(name: str, data: st.DataObject) -> None:
+    """MessageSet.encode lets protobuf serialize a message that has every field present (odvd.pool); for
+    every message type, that must be byte for byte what the compiled libcluon encoder writes."""
+    codec = ms._codec(name)
+    msg = ms.from_dict(name, data.draw(_message_strategy(ms.spec(name))))
+    compiled = codec.encode(msg)
+    assert ms.encode(msg) == compiled
+    if codec.native:
+        assert msg.IsInitialized() and msg.SerializeToString() == compiled  # the fast path was taken
+    # decoded from libcluon's bytes with an unknown field added: the unknown field never comes back
+    decoded = ms.decode(name, compiled + b"\xf8\x7f\x05")  # field 4095, varint 5
+    assert ms.encode(decoded) == compiled
+
+
+def test_the_fast_path_is_not_taken_for_partial_messages_or_out_of_range_values() -> None:
+    partial = ms.new("cic.VehicleStatus", whoami="XC90")  # the others absent: libcluon writes them anyway
+    assert not partial.IsInitialized()
+    assert ms.encode(partial) == ms._codec("cic.VehicleStatus").encode(partial)
+    full = ms.decode("cic.VehicleStatus", ms.encode(partial))
+    assert full.IsInitialized()
+    full.vehicleType = 300  # uint8: out of range, the compiled encoder refuses it
+    with pytest.raises(EncodeError, match="out of range"):
+        ms.encode(full)
+    # a message type declared out of id order keeps the compiled encoder
+    odd = MessageSet([parse_odvd("message T [id = 7] { uint32 b [id = 2]; uint32 a [id = 1]; }", "t.odvd")])
+    t = odd.new("T", a=1, b=2)
+    assert not odd._codec("T").native and odd.encode(t) == bytes.fromhex("10020801")
