@@ -112,6 +112,70 @@ def _as_out(x: FloatArray, scalar: bool) -> Any:
     return float(x) if scalar else x
 
 
+_SCALAR = (float, int)
+
+# WGS84
+_A = 6378137.0
+_F = 1.0 / 298.257223563
+_B = _A * (1.0 - _F)
+_E2 = _F * (2.0 - _F)
+_EP2 = _E2 / (1.0 - _E2)
+
+
+class _LocalFrame:
+    """The ENU frame of one centre, for scalar conversions (the hot path of every fix; pymap3d stays the
+    reference and the path for arrays, and the tests hold the two to a micrometre)."""
+
+    def __init__(self, lat0: float, lon0: float, alt0: float) -> None:
+        self.x0, self.y0, self.z0 = _ecef(lat0, lon0, alt0)
+        phi, lam = math.radians(lat0), math.radians(lon0)
+        self.sp, self.cp, self.sl, self.cl = math.sin(phi), math.cos(phi), math.sin(lam), math.cos(lam)
+        self.alt0 = alt0
+
+    def enu(self, lat: float, lon: float, alt: float) -> tuple[float, float]:
+        x, y, z = _ecef(lat, lon, alt)
+        dx, dy, dz = x - self.x0, y - self.y0, z - self.z0
+        east = -self.sl * dx + self.cl * dy
+        north = -self.sp * self.cl * dx - self.sp * self.sl * dy + self.cp * dz
+        return east, north
+
+    def geodetic(self, e: float, n: float, u: float) -> tuple[float, float]:
+        sp, cp, sl, cl = self.sp, self.cp, self.sl, self.cl
+        x = self.x0 - sl * e - sp * cl * n + cp * cl * u
+        y = self.y0 + cl * e - sp * sl * n + cp * sl * u
+        z = self.z0 + cp * n + sp * u
+        return _geodetic(x, y, z)
+
+
+def _ecef(lat: float, lon: float, alt: float) -> tuple[float, float, float]:
+    phi, lam = math.radians(lat), math.radians(lon)
+    sp = math.sin(phi)
+    nu = _A / math.sqrt(1.0 - _E2 * sp * sp)
+    cp = math.cos(phi)
+    return (nu + alt) * cp * math.cos(lam), (nu + alt) * cp * math.sin(lam), (nu * (1.0 - _E2) + alt) * sp
+
+
+def _geodetic(x: float, y: float, z: float) -> tuple[float, float]:
+    """ECEF -> (lat, lon) degrees: Heikkinen's closed form (exact to well below a micrometre)."""
+    p = math.hypot(x, y)
+    if p < 1e-9:
+        return (90.0 if z >= 0 else -90.0), 0.0
+    zz = z * z
+    f = 54.0 * _B * _B * zz
+    g = p * p + (1.0 - _E2) * zz - _E2 * (_A * _A - _B * _B)
+    c = _E2 * _E2 * f * p * p / (g * g * g)
+    s_ = (1.0 + c + math.sqrt(c * c + 2.0 * c)) ** (1.0 / 3.0)
+    k = s_ + 1.0 + 1.0 / s_
+    pp = f / (3.0 * k * k * g * g)
+    q = math.sqrt(1.0 + 2.0 * _E2 * _E2 * pp)
+    r0 = -pp * _E2 * p / (1.0 + q) + math.sqrt(
+        max(0.0, 0.5 * _A * _A * (1.0 + 1.0 / q) - pp * (1.0 - _E2) * zz / (q * (1.0 + q)) - 0.5 * pp * p * p)
+    )
+    v = math.sqrt((p - _E2 * r0) ** 2 + (1.0 - _E2) * zz)
+    z0 = _B * _B * z / (_A * v)
+    return math.degrees(math.atan((z + _EP2 * z0) / p)), math.degrees(math.atan2(y, x))
+
+
 class Path:
     """An approach path: a polyline in local ENU metres, parametrised by the path position ``p``.
 
@@ -136,6 +200,12 @@ class Path:
         self._s: FloatArray = np.concatenate([[0.0], np.cumsum(self._seg_len)])
         self.length: float = float(self._s[-1])
         self._heading: FloatArray = np.arctan2(seg[:, 0], seg[:, 1])  # clockwise from north
+        # the same as Python floats, for the scalar paths (one fix at a time: numpy costs more than the math)
+        self._py_pts = [(float(a), float(b)) for a, b in pts]
+        self._py_seg = [(float(a), float(b)) for a, b in seg]
+        self._py_len = [float(x) for x in self._seg_len]
+        self._py_s = [float(x) for x in self._s]
+        self._py_heading = [float(x) for x in self._heading]
         # origin of the path position: closest point to the centre (origin of ENU)
         self._s0: float = 0.0
         self._s0 = float(self._project_s(np.zeros(1), np.zeros(1))[0])
@@ -200,12 +270,17 @@ class Path:
     def position_at(self, p: npt.ArrayLike) -> tuple[Any, Any]: ...
     def position_at(self, p: Any) -> tuple[Any, Any]:
         """ENU ``(e, n)`` of path position(s) ``p`` (extrapolated linearly beyond the ends)."""
+        if type(p) in _SCALAR:
+            k = self._py_segment(p + self._s0)
+            frac = (p + self._s0 - self._py_s[k]) / self._py_len[k]
+            (e0, n0), (de, dn) = self._py_pts[k], self._py_seg[k]
+            return e0 + frac * de, n0 + frac * dn
         scalar = np.ndim(p) == 0
         s = np.asarray(p, dtype=np.float64) + self._s0
-        k = np.clip(np.searchsorted(self._s, s, side="right") - 1, 0, len(self._seg) - 1)
-        frac = (s - self._s[k]) / self._seg_len[k]
-        e = self.points[k, 0] + frac * self._seg[k, 0]
-        n = self.points[k, 1] + frac * self._seg[k, 1]
+        ks = np.clip(np.searchsorted(self._s, s, side="right") - 1, 0, len(self._seg) - 1)
+        frac = (s - self._s[ks]) / self._seg_len[ks]
+        e = self.points[ks, 0] + frac * self._seg[ks, 0]
+        n = self.points[ks, 1] + frac * self._seg[ks, 1]
         return _as_out(e, scalar), _as_out(n, scalar)
 
     @overload
@@ -214,6 +289,8 @@ class Path:
     def heading_at(self, p: npt.ArrayLike) -> Any: ...
     def heading_at(self, p: Any) -> Any:
         """Heading (rad, clockwise from north, in (-pi, pi]) of the path at path position(s) ``p``."""
+        if type(p) in _SCALAR:
+            return self._py_heading[self._py_segment(p + self._s0)]
         scalar = np.ndim(p) == 0
         s = np.asarray(p, dtype=np.float64) + self._s0
         k = np.clip(np.searchsorted(self._s, s, side="right") - 1, 0, len(self._seg) - 1)
@@ -225,9 +302,42 @@ class Path:
     def project(self, e: npt.ArrayLike, n: npt.ArrayLike) -> Any: ...
     def project(self, e: Any, n: Any) -> Any:
         """Path position of the polyline point closest to ``(e, n)`` (vectorised)."""
+        if type(e) in _SCALAR and type(n) in _SCALAR:
+            return self._py_project(float(e), float(n)) - self._s0
         scalar = np.ndim(e) == 0 and np.ndim(n) == 0
         ee, nn = np.broadcast_arrays(np.asarray(e, dtype=np.float64), np.asarray(n, dtype=np.float64))
         return _as_out(self._project_s(ee, nn) - self._s0, scalar)
+
+    def _py_segment(self, s: float) -> int:
+        """Index of the segment holding arc length ``s`` (the first / last one beyond the ends)."""
+        ss = self._py_s
+        last = len(self._py_seg) - 1
+        for k in range(1, last + 1):
+            if s < ss[k]:
+                return k - 1
+        return last
+
+    def _py_project(self, e: float, n: float) -> float:
+        """:meth:`_project_s` of one point, in plain floats (the same rule, the same result)."""
+        best_d2, best_s = math.inf, 0.0
+        pts, seg, lens, ss = self._py_pts, self._py_seg, self._py_len, self._py_s
+        last = len(seg) - 1
+        for k in range(last + 1):
+            (ae, an), (de, dn), ln = pts[k], seg[k], lens[k]
+            pe, pn = e - ae, n - an
+            t_raw = (pe * de + pn * dn) / (ln * ln)
+            t = 0.0 if t_raw < 0.0 else (1.0 if t_raw > 1.0 else t_raw)
+            qe, qn = pe - t * de, pn - t * dn
+            d2 = qe * qe + qn * qn
+            if d2 < best_d2:
+                best_d2 = d2
+                if k == 0 and t_raw < 0.0:
+                    best_s = t_raw * ln
+                elif k == last and t_raw > 1.0:
+                    best_s = ss[-2] + t_raw * ln
+                else:
+                    best_s = ss[k] + t * ln
+        return best_s
 
     @property
     def start(self) -> float:
@@ -289,6 +399,7 @@ class Intersection:
     ) -> None:
         self.name = name
         self.centre = Geodetic(*centre)
+        self._frame = _LocalFrame(self.centre.lat, self.centre.lon, self.centre.alt)
         self.r_cz = float(r_cz)
         self.source = source
         self.conflict_area: FloatArray = np.asarray(conflict_area, dtype=np.float64)
@@ -371,6 +482,8 @@ class Intersection:
     def to_enu(self, lat: npt.ArrayLike, lon: npt.ArrayLike, alt: Any = None) -> tuple[Any, Any]: ...
     def to_enu(self, lat: Any, lon: Any, alt: Any = None) -> tuple[Any, Any]:
         """WGS84 -> local ENU ``(east, north)`` metres (altitude defaults to the centre's)."""
+        if type(lat) in _SCALAR and type(lon) in _SCALAR and (alt is None or type(alt) in _SCALAR):
+            return self._frame.enu(float(lat), float(lon), self.centre.alt if alt is None else float(alt))
         scalar = np.ndim(lat) == 0 and np.ndim(lon) == 0
         h = self.centre.alt if alt is None else alt
         e, n, _u = pymap3d.geodetic2enu(
@@ -389,6 +502,8 @@ class Intersection:
     def to_wgs84(self, e: npt.ArrayLike, n: npt.ArrayLike, u: Any = 0.0) -> tuple[Any, Any]: ...
     def to_wgs84(self, e: Any, n: Any, u: Any = 0.0) -> tuple[Any, Any]:
         """Local ENU ``(east, north[, up])`` metres -> WGS84 ``(lat, lon)`` degrees."""
+        if type(e) in _SCALAR and type(n) in _SCALAR and type(u) in _SCALAR:
+            return self._frame.geodetic(float(e), float(n), float(u))
         scalar = np.ndim(e) == 0 and np.ndim(n) == 0
         lat, lon, _h = pymap3d.enu2geodetic(
             np.asarray(e, dtype=np.float64),

@@ -179,3 +179,37 @@ def test_bad_files(tmp_path: Path) -> None:
     assert exc.value.key == "paths" and "nopaths.yaml" in str(exc.value)
     with pytest.raises(IntersectionError, match="no such path"):
         Intersection.from_dict(base_dict()).path("nowhere")
+
+
+# --- the scalar fast paths agree with pymap3d and with the vectorised paths -----------------------------
+def test_scalar_conversions_agree_with_pymap3d_to_a_micrometre() -> None:
+    import pymap3d
+
+    inter = Intersection.load(REPO / "scenarios" / "astazero-intersection.yaml")
+    c = inter.centre
+    rng = np.random.default_rng(3)
+    for e, n, u in rng.uniform(-2000, 2000, size=(200, 3)) * [1, 1, 0.05]:
+        lat, lon, _ = pymap3d.enu2geodetic(e, n, u, c.lat, c.lon, c.alt)
+        got = inter.to_wgs84(float(e), float(n), float(u))
+        assert abs(got[0] - float(lat)) < 1e-11 and abs(got[1] - float(lon)) < 1e-11  # ~1 um
+        ee, nn, _ = pymap3d.geodetic2enu(float(lat), float(lon), c.alt, c.lat, c.lon, c.alt)
+        got_e, got_n = inter.to_enu(float(lat), float(lon))
+        assert abs(got_e - float(ee)) < 1e-6 and abs(got_n - float(nn)) < 1e-6
+
+
+def test_scalar_path_functions_agree_with_the_vectorised_ones() -> None:
+    inter = Intersection.load(REPO / "scenarios" / "astazero-intersection.yaml")
+    rng = np.random.default_rng(4)
+    bent = GPath("bent", [[0.0, -300.0], [0.0, -20.0], [20.0, 0.0], [300.0, 0.0]])
+    for path in [*inter.paths.values(), bent]:
+        pts = rng.uniform(-500, 500, size=(300, 2))
+        vec = path.project(pts[:, 0], pts[:, 1])
+        for (e, n), want in zip(pts, vec, strict=True):
+            assert path.project(float(e), float(n)) == pytest.approx(float(want), abs=1e-9)
+        ps = rng.uniform(-450, 450, size=200)
+        ve, vn = path.position_at(ps)
+        vh = path.heading_at(ps)
+        for p, e, n, h in zip(ps, ve, vn, vh, strict=True):
+            se, sn = path.position_at(float(p))
+            assert (se, sn) == (pytest.approx(float(e), abs=1e-9), pytest.approx(float(n), abs=1e-9))
+            assert path.heading_at(float(p)) == pytest.approx(float(h), abs=1e-12)
