@@ -27,7 +27,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
-from services.common.canbus.mapping import CommandFrame
+from services.common.canbus.mapping import CanMapping, CommandFrame
 from services.common.counters import Counters
 from services.common.nmea import Fix, receiver_sentences
 
@@ -36,6 +36,7 @@ __all__ = [
     "DRIVER_GAIN",
     "FAULTS",
     "MAX_SUBSTEP",
+    "SLOW_FRAME_DIVIDER",
     "FaultWindow",
     "Faults",
     "LongitudinalPlant",
@@ -47,6 +48,7 @@ __all__ = [
 ]
 
 MAX_SUBSTEP = 0.01  # s of simulated time
+SLOW_FRAME_DIVIDER = 5  # pedals and driver switches go out every 5th CAN tick
 COMMAND_TIMEOUT = 0.25  # s of wall time
 DRIVER_GAIN = 1.0  # 1/s, the human driver's speed tracking (as in the controller's simulator)
 FAULTS = ("gnss-dropout", "can-silence", "stuck-actuator", "nmea-corrupt", "override", "enable-off")
@@ -395,6 +397,20 @@ class VehicleModel:
         if position_intact and quality != 0:
             c.nmea_epochs_position_intact += 1
         return out
+
+    def can_frames(self, mapping: CanMapping, tick: int) -> list[tuple[int, bytes]]:
+        """The CAN frames of CAN tick number ``tick`` (50 Hz): speed and acceleration every tick, pedals and
+        driver switches every :data:`SLOW_FRAME_DIVIDER`-th; [] while the CAN bus is silent (a fault)."""
+        c = self.counters
+        c.can_ticks += 1
+        if self.faults.can_silence:
+            c.can_ticks_silent += 1
+            return []
+        values = self.can_readings()
+        if tick % SLOW_FRAME_DIVIDER != 0:
+            fast = {mapping.message_of("ground_speed"), mapping.message_of("acceleration")}
+            values = {k: v for k, v in values.items() if mapping.message_of(k) in fast}
+        return mapping.encode_readings(values, counter=tick)
 
     def can_readings(self) -> dict[str, float]:
         """Sensor values for the CAN frames (mapping reading kinds, cic units)."""

@@ -43,7 +43,6 @@ __all__ = ["NmeaTcpServer", "VehicleSim", "build_parser", "load_vehicle", "main"
 log = logging.getLogger(__name__)
 
 MAX_CLIENT_BUFFER = 64 * 1024  # bytes queued to a slow NMEA client before it is dropped
-SLOW_FRAME_DIVIDER = 5  # pedals and driver switches go out every 5th CAN tick
 
 
 def load_vehicle(
@@ -261,19 +260,10 @@ class VehicleSim:
 
     def _can_tick(self) -> None:
         self._advance()
-        m = self.model
-        m.counters.can_ticks += 1
         if self.port is None or self.mapping is None:
+            self.model.counters.can_ticks += 1
             return
-        if m.faults.can_silence:
-            m.counters.can_ticks_silent += 1
-            return
-        values = m.can_readings()
-        slow = self._tick % SLOW_FRAME_DIVIDER == 0
-        if not slow:
-            fast_msgs = {self.mapping.message_of("ground_speed"), self.mapping.message_of("acceleration")}
-            values = {k: v for k, v in values.items() if self.mapping.message_of(k) in fast_msgs}
-        for frame_id, data in self.mapping.encode_readings(values, counter=self._tick):
+        for frame_id, data in self.model.can_frames(self.mapping, self._tick):
             self.port.send(frame_id, data)
         self._tick += 1
 

@@ -176,6 +176,8 @@ class CanMapping:
         self.source = source
         self.dbc_path = dbc_path
         self._by_id: dict[tuple[int, bool], Any] = {}
+        self._range_cache: dict[str, tuple[tuple[str, float, float], ...]] = {}
+        self._signal_cache: dict[tuple[str, str, str], int] = {}
         self._readings_by_msg: dict[str, list[ReadingSpec]] = {}
         for spec in self.readings.values():
             self._readings_by_msg.setdefault(spec.message, []).append(spec)
@@ -399,8 +401,7 @@ class CanMapping:
         sig = self._decode(m, data)
         ok = True
         if c.checksum is not None:
-            s = m.get_signal_by_name(c.checksum)
-            i = s.start // 8
+            i = self._byte_of(m, c.checksum)
             raw = bytes(data[: m.length])
             ok = checksum8(raw[:i] + raw[i + 1 :], c.checksum_algorithm) == raw[i]
         a = c.scale * float(sig[c.acceleration]) + c.offset
@@ -413,6 +414,20 @@ class CanMapping:
             counter=int(sig[c.counter]) if c.counter else None,
             checksum_ok=ok,
         )
+
+    def _byte_of(self, m: Any, signal: str) -> int:
+        key = (m.name, signal, "byte")
+        v = self._signal_cache.get(key)
+        if v is None:
+            v = self._signal_cache[key] = int(m.get_signal_by_name(signal).start // 8)
+        return v
+
+    def _bits_of(self, m: Any, signal: str) -> int:
+        key = (m.name, signal, "bits")
+        v = self._signal_cache.get(key)
+        if v is None:
+            v = self._signal_cache[key] = int(m.get_signal_by_name(signal).length)
+        return v
 
     # -- encoding (actuation, vehicle_sim) -------------------------------------------------------------
     @staticmethod
@@ -427,12 +442,25 @@ class CanMapping:
             hi = max(lo_p, hi_p) if hi is None else hi
         return float(min(max(value, lo), hi))
 
+    def _ranges(self, m: Any) -> tuple[tuple[str, float, float], ...]:
+        """(signal, lowest, highest) of every signal of a message, computed once."""
+        r = self._range_cache.get(m.name)
+        if r is None:
+            r = tuple((sg.name, self._clamp(sg, -math.inf), self._clamp(sg, math.inf)) for sg in m.signals)
+            self._range_cache[m.name] = r
+        return r
+
     def _encode(self, m: Any, values: Mapping[str, float]) -> bytes:
         full: dict[str, float] = {}
-        for s in m.signals:
-            v = float(values.get(s.name, 0.0))
-            full[s.name] = self._clamp(s, v if math.isfinite(v) else 0.0)
-        return bytes(m.encode(full, scaling=True, strict=True))
+        get = values.get
+        for name, lo, hi in self._ranges(m):
+            v = float(get(name, 0.0))
+            if v - v != 0.0:  # NaN or infinite: 0, as if absent
+                v = 0.0
+            full[name] = lo if v < lo else (hi if v > hi else v)
+        # every value is clamped to its signal's range above: cantools' own range check (strict) would only
+        # repeat it, at a third of the encoding's cost
+        return bytes(m.encode(full, scaling=True, strict=False))
 
     def encode_command(
         self, acceleration: float, *, enable: bool, mode: int = 1, counter: int = 0
@@ -449,13 +477,12 @@ class CanMapping:
         if c.mode:
             values[c.mode] = float(mode)
         if c.counter:
-            bits = m.get_signal_by_name(c.counter).length
-            values[c.counter] = float(counter % (1 << bits))
+            values[c.counter] = float(counter % (1 << self._bits_of(m, c.counter)))
         if c.checksum:
             values[c.checksum] = 0.0
         data = bytearray(self._encode(m, values))
         if c.checksum:
-            i = m.get_signal_by_name(c.checksum).start // 8
+            i = self._byte_of(m, c.checksum)
             data[i] = checksum8(bytes(data[:i] + data[i + 1 :]), c.checksum_algorithm)
         return int(m.frame_id), bytes(data)
 
