@@ -53,6 +53,8 @@ def make_core(n: int) -> tuple[ControllerCore, list[str]]:
                 sampleTimestamp=1,
             ),
             nodeId=k + 1,
+            sampleTimestamp=1,
+            clockStatus=1,
             globalSequence=1,
             serverEpoch=1,
             active=True,
@@ -67,8 +69,7 @@ def refresh(core: ControllerCore, t: float) -> None:
     core._fix_new = True
     core._speed["can"].t_valid = t
     core._speed["can"].value = 10.0
-    core._link_t = t
-    core._link_status = 1
+    core.on_link_status(1, t)
     for nb in core.neighbours.values():
         nb.t_valid = t
 

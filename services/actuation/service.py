@@ -111,22 +111,14 @@ class Actuation(Component):
 
     def _on_frame(self, msg: can.Message) -> None:
         try:
-            r = self.mapping.decode_readings(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
+            got = self.mapping.decode_driver(msg.arbitration_id, bytes(msg.data), msg.is_extended_id)
         except DecodeFailure as exc:
             self.can_decode_errors += 1
             log.debug("CAN frame 0x%X does not decode: %s", msg.arbitration_id, exc)
             return
-        if not r:
+        if got is None or got == (None, None):
             return
-        ov = r.get("driver_override")
-        en = r.get("automation_enable")
-        if ov is None and en is None:
-            return
-        self.core.driver(
-            override=None if ov is None else ov >= 0.5,
-            enable=None if en is None else en >= 0.5,
-            t=time.monotonic(),
-        )
+        self.core.driver(override=got[0], enable=got[1], t=time.monotonic())
 
     # -- the fixed-rate loop ------------------------------------------------------------------------------
     def tick(self) -> ActuationOutput:

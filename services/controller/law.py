@@ -42,6 +42,7 @@ Robustness add-ons (all off by default, giving the exact law):
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -79,6 +80,7 @@ Exponents = Literal["paper", "homogeneous"]
 
 
 _MATMUL_MAX_M = 16  # above this many members the gaps are cumulated with cumsum, not a matrix product
+_SCALAR_MAX_M = 24  # step_one in plain Python up to this many members (numpy's per-call cost dominates)
 
 
 class LawError(ValueError):
@@ -466,6 +468,8 @@ def step_one(
     m = members.p.shape[0]
     if not 0 <= rank < m:
         raise LawError(f"rank {rank} outside the platoon of {m}")
+    if m <= _SCALAR_MAX_M:
+        return _step_one_scalar(rank, own_p, own_v, own_a, members, now, cfg, a_max, b_max, u_prev, dt)
     p = members.p.copy()
     v = members.v.copy()
     a = members.a.copy()
@@ -487,3 +491,71 @@ def step_one(
         graph=graph,
     )
     return float(u[0])
+
+
+def _sig1(x: float, b: float, eps: float) -> float:
+    ax = abs(x)
+    if ax < eps:
+        return float(x * eps ** (b - 1.0))
+    return math.copysign(ax**b, x)
+
+
+def _step_one_scalar(
+    rank: int,
+    own_p: float,
+    own_v: float,
+    own_a: float,
+    members: NeighbourStates,
+    now: float,
+    cfg: LawConfig,
+    a_max: float,
+    b_max: float,
+    u_prev: float | None,
+    dt: float,
+) -> float:
+    """:func:`step_one` for a small platoon, the same arithmetic as :func:`step` one float at a time
+    (tests hold the two to 1e-12)."""
+    p = members.p.tolist()
+    v = members.v.tolist()
+    lengths = members.length.tolist()
+    p[rank], v[rank] = float(own_p), float(own_v)
+    if cfg.predict:
+        a = members.a.tolist()
+        t = members.t.tolist()
+        a[rank], t[rank] = float(own_a), now
+        horizon = cfg.max_prediction_s
+        for k in range(len(p)):
+            ak, vk = a[k], v[k]
+            d = min(max(now - t[k], 0.0), horizon)
+            vp = vk + ak * d
+            if vp < 0.0:  # braking to a stop within d: travel up to the stop only
+                d = vk / max(-ak, 1e-12)
+                vp = max(vk + ak * d, 0.0)
+            p[k] += (vk + 0.5 * ak * d) * d
+            v[k] = vp
+    # virtual positions q_k = p_k + the gaps cumulated up to k (q = p - c)
+    r, h = cfg.r, cfg.h
+    q = [p[0]]
+    acc = 0.0
+    for k in range(1, len(p)):
+        acc += r + h * v[k] + (lengths[k - 1] if cfg.include_length else 0.0)
+        q.append(p[k] + acc)
+    qi, vi = q[rank], v[rank]
+    bp, bv, ep, ev = cfg.beta_p, cfg.beta_v, cfg.eps_p, cfg.eps_v
+    if cfg.topology == "complete":
+        neighbours: range | tuple[int, ...] = range(len(p))
+    else:
+        neighbours = tuple(j for j in (rank - 1, rank + 1) if 0 <= j < len(p))
+    term_p = term_v = 0.0
+    for j in neighbours:
+        if j != rank:
+            term_p += _sig1(qi - q[j], bp, ep)
+            term_v += _sig1(vi - v[j], bv, ev)
+    u = -cfg.k_p * term_p - cfg.k_v * term_v
+    if u != u:  # NaN in, NaN out (the caller rejects it)
+        return u
+    u = min(max(u, -b_max), a_max)
+    if u_prev is not None and cfg.j_max is not None and u_prev == u_prev:
+        du = cfg.j_max * dt
+        u = min(max(u, u_prev - du), u_prev + du)
+    return float(u)

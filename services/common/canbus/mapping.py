@@ -47,6 +47,7 @@ READING_KINDS = (
     "driver_override",
     "automation_enable",
 )
+DRIVER_KINDS = ("driver_override", "automation_enable")  # the switches actuation reads from CAN
 
 
 class MappingError(ValueError):
@@ -184,6 +185,12 @@ class CanMapping:
         for name in list(self._readings_by_msg) + ([command.message] if command else []):
             m = self._message(name, "message")
             self._by_id[(m.frame_id, bool(m.is_extended_frame))] = m
+        self._driver_ids = frozenset(
+            (int(m.frame_id), bool(m.is_extended_frame))
+            for kind in DRIVER_KINDS
+            if kind in self.readings
+            for m in [self._message(self.readings[kind].message, "message")]
+        )
         self._validate()
 
     # -- loading ---------------------------------------------------------------------------------------
@@ -381,6 +388,20 @@ class CanMapping:
                 raise DecodeFailure(f"{m.name}: {spec.kind} is not finite")
             out[spec.kind] = v
         return out
+
+    def decode_driver(
+        self, frame_id: int, data: bytes, is_extended: bool = False
+    ) -> tuple[bool | None, bool | None] | None:
+        """The driver switches in a frame, ``(override, automation_enable)`` (None: not in this frame), or
+        None if the frame carries neither; a cheap id check first, so actuation can see every frame.
+
+        Raises :class:`DecodeFailure` as :meth:`decode_readings`.
+        """
+        if (frame_id, is_extended) not in self._driver_ids:
+            return None
+        r = self.decode_readings(frame_id, data, is_extended) or {}
+        ov, en = r.get("driver_override"), r.get("automation_enable")
+        return None if ov is None else ov >= 0.5, None if en is None else en >= 0.5
 
     def _decode(self, m: Any, data: bytes) -> dict[str, Any]:
         if len(data) < m.length:

@@ -155,6 +155,49 @@ def test_step_one_and_step_all_share_the_core() -> None:
     assert np.isnan(u_h[0]) and np.allclose(u_h[1:], u_all[1:])
 
 
+@settings(max_examples=300, deadline=None)
+@given(
+    m=st.integers(1, 30),
+    seed=st.integers(0, 2**31 - 1),
+    exponents=st.sampled_from(["paper", "homogeneous"]),
+    topology=st.sampled_from(["complete", "chain"]),
+    predict=st.booleans(),
+    include_length=st.booleans(),
+    eps=st.booleans(),
+    jerk=st.booleans(),
+)
+def test_step_one_fast_path_is_the_vectorised_law(
+    m: int, seed: int, exponents: str, topology: str, predict: bool, include_length: bool, eps: bool, jerk: bool
+) -> None:
+    """step_one's plain-Python path (small platoons) gives what law.step gives for the same view, in every
+    configuration: prediction (with vehicles braking to a stop), both exponent forms, both topologies."""
+    cfg = LawConfig(
+        alpha=0.5,
+        exponents=exponents,  # type: ignore[arg-type]
+        topology=topology,  # type: ignore[arg-type]
+        predict=predict,
+        include_length=include_length,
+        eps_p=0.5 if eps else 0.0,
+        eps_v=0.1 if eps else 0.0,
+        j_max=5.0 if jerk else None,
+    )
+    rng = np.random.default_rng(seed)
+    p = -np.sort(rng.uniform(0, 300, m))
+    v = rng.uniform(0, 12, m)
+    a = rng.uniform(-4, 2, m)
+    t = 10.0 - rng.uniform(0, 1.5, m)
+    ln = rng.uniform(4, 12, m)
+    now, rank = 10.0, int(rng.integers(0, m))
+    own_p, own_v, own_a = p[rank] + 0.2, v[rank] + 0.1, a[rank]
+    u_prev = float(rng.uniform(-2, 2))
+    members = NeighbourStates.from_lists(p, v, a, t, ln)
+    got = law.step_one(rank, own_p, own_v, members, now, cfg, 2.0, 4.0, own_a=own_a, u_prev=u_prev, dt=0.02)
+    vp, vv, va, vt = (x.copy()[None, :] for x in (p, v, a, t))
+    vp[0, rank], vv[0, rank], va[0, rank], vt[0, rank] = own_p, own_v, own_a, now
+    want = law.step([rank], vp, vv, va, vt, now, ln, cfg, 2.0, 4.0, u_prev=[u_prev], dt=0.02)[0]
+    assert got == pytest.approx(want, abs=1e-9, rel=1e-12)
+
+
 def test_step_saturates_and_limits_jerk() -> None:
     cfg = LawConfig(alpha=0.5, h=1.0, r=10.0, j_max=5.0)
     p = np.array([[0.0, -5.0]])  # follower 19 m too close: a hard brake

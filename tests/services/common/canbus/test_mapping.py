@@ -84,6 +84,18 @@ def test_negative_acceleration_and_pedals_and_switches() -> None:
     assert M.decode_readings(0x0E0, frames[0x0E0]) == {"driver_override": 1.0, "automation_enable": 0.0}
 
 
+def test_driver_switches_come_only_from_the_frame_that_carries_them() -> None:
+    frames = dict(M.encode_readings({"ground_speed": 10.0, "driver_override": 1.0, "automation_enable": 0.0}))
+    assert M.decode_driver(0x0E0, frames[0x0E0]) == (True, False)
+    assert M.decode_driver(0x0B0, frames[0x0B0]) is None  # speed: not looked into
+    assert M.decode_driver(0x0E0, frames[0x0E0], is_extended=True) is None
+    with pytest.raises(DecodeFailure):
+        M.decode_driver(0x0E0, b"\x00")  # short
+    # a lab's mapping with only the override switch: enable stays unknown
+    only = CanMapping(M.db, {k: v for k, v in M.readings.items() if k != "automation_enable"}, M.command)
+    assert only.decode_driver(0x0E0, frames[0x0E0]) == (True, None)
+
+
 def test_values_outside_the_signal_range_are_clamped_not_wrapped() -> None:
     frames = dict(M.encode_readings({"ground_speed": -5.0, "acceleration": 1e6}))
     assert M.decode_readings(0x0B0, frames[0x0B0]) == {"ground_speed": 0.0}
