@@ -20,7 +20,9 @@ One step
    from the latest ``cic.TrafficUpdate`` overrides it.  A member whose data stops stays a member (and keeps
    the others in fallback) until it has been silent for ``forget_s``.
 3. Safety (:class:`~services.controller.safety.SafetySupervisor`): stale member data (older than
-   ``stale_ms``), own GNSS or speed stale, ``cic.LinkStatus`` inactive or missing for ``stale_ms`` ->
+   ``stale_ms`` on top of the link's median state RTT from ``cic.LinkStatus``, which must stay below
+   ``max_link_delay_ms``), own GNSS or speed stale, ``cic.LinkStatus`` inactive or missing for ``stale_ms``,
+   this vehicle's clock offset to Hermes not ok ->
    fallback: brake comfortably to stop before the conflict-area entry line, or, if that needs more than
    ``b_max``, continue across (fallback-continue).  Back to cooperative when everything is fresh again.
    A member reported inactive (``NeighbourState.active`` false) or flagging its own inputs stale
@@ -48,7 +50,7 @@ from typing import Literal, NamedTuple
 
 import numpy as np
 
-from odvd.types.cic import NeighbourState, TrafficUpdate
+from odvd.types.cic import LinkStatus, NeighbourState, TrafficUpdate
 from services.common.geometry import Intersection, Path
 from services.controller import law
 from services.controller.law import LawConfig, LawError
@@ -105,6 +107,7 @@ class ControllerConfig:
     a_max: float = 2.0  # m/s^2
     b_max: float = 4.0  # m/s^2 (positive)
     stale_ms: float = 300.0
+    max_link_delay_ms: float = 400.0  # median state RTT above which the link is too slow to cooperate
     comfort_decel: float = 2.5  # m/s^2
     stop_margin_m: float = 1.0
     recover_after_ms: float = 0.0
@@ -125,7 +128,7 @@ class ControllerConfig:
             raise ValueError(f"speed_source must be auto, can or gnss, got {self.speed_source!r}")
         if self.age_from not in ("sample", "receipt"):
             raise ValueError(f"age_from must be sample or receipt, got {self.age_from!r}")
-        for name in ("freq", "a_max", "b_max", "stale_ms", "comfort_decel", "cruise_gain"):
+        for name in ("freq", "a_max", "b_max", "stale_ms", "max_link_delay_ms", "comfort_decel", "cruise_gain"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v}")
@@ -152,6 +155,7 @@ class ControllerConfig:
             b_max=self.b_max,
             stop_margin_m=self.stop_margin_m,
             recover_after_ms=self.recover_after_ms,
+            max_link_delay_ms=self.max_link_delay_ms,
         )
 
 
@@ -271,6 +275,7 @@ class ControllerCore:
         self._link_status: int | None = None
         self._clock_fault: str | None = "no LinkStatus yet"  # this vehicle's clock offset to Hermes not ok
         self._link_t: float | None = None
+        self._link_delay_ms = 0.0  # the link's median state RTT (LinkStatus.stateRttP50), 0 until measured
         self._u_prev: float | None = None
         self._t_prev: float | None = None
         self._graph_key: tuple[int, bytes] | None = None
@@ -493,10 +498,18 @@ class ControllerCore:
             self.control = ctl
         return True
 
-    def on_link_status(self, status: int, t_recv: float, clock_status: int = 1, clock_reason: str = "") -> None:
-        """comm_5g's ``cic.LinkStatus``: the link, and this vehicle's clock offset to Hermes (1: ok)."""
+    def on_link_message(self, msg: LinkStatus, t_recv: float) -> None:
+        """A ``cic.LinkStatus`` as it came off the LAN."""
+        self.on_link_status(int(msg.status), t_recv, int(msg.clockStatus), str(msg.clockReason), float(msg.stateRttP50))
+
+    def on_link_status(
+        self, status: int, t_recv: float, clock_status: int = 1, clock_reason: str = "", state_rtt_ms: float = 0.0
+    ) -> None:
+        """comm_5g's ``cic.LinkStatus``: the link, its median state RTT (``stateRttP50``, 0 until measured) and
+        this vehicle's clock offset to Hermes (1: ok)."""
         self._link_status = int(status)
         self._link_t = t_recv
+        self._link_delay_ms = float(state_rtt_ms)
         self._clock_fault = None if clock_status == 1 else (clock_reason or f"clock status {clock_status}")
         self.counters["link_status"] += 1
 
@@ -564,14 +577,14 @@ class ControllerCore:
         members_before = set(self.platoon.order)
         for nb in self.neighbours.values():
             # a silent or inactive member stays connected (and stale) until forgotten;
-            # a vehicle not yet in the platoon must be active to join
-            connected = nb.active or nb.whoami in members_before
+            # a vehicle not yet in the platoon must be active, its time on this vehicle's clock, to join
+            connected = (nb.active and nb.clock_ok) or nb.whoami in members_before
             infos.append(MemberInfo(nb.whoami, nb.p, nb.length, nb.ca_exit, nb.proximity, connected, nb.human))
         order = self.platoon.update(infos, self.control)
         rank_opt = self.platoon.rank(cfg.whoami)
         in_zone = own_info.distance <= self.r_cz
         crossed = cfg.whoami in self.platoon.crossed or has_crossed(p, cfg.length, path.ca_exit)
-        ages: dict[str, float] = {}
+        ages: dict[str, float] = {}  # the neighbours'
         for w in order:
             if w == cfg.whoami:
                 continue
@@ -584,10 +597,11 @@ class ControllerCore:
                 ages[f"{w} (its time not on this vehicle's clock)"] = math.inf
             else:
                 ages[w] = self._age_ms(nb.t_valid, now)
-        ages["own GNSS position"] = gnss_age
-        ages["own speed"] = speed_age
-        link_age = self._age_ms(self._link_t, now)
-        ages["link status"] = link_age
+        own_ages = {
+            "own GNSS position": gnss_age,
+            "own speed": speed_age,
+            "link status": self._age_ms(self._link_t, now),
+        }
         link_active = self._link_status == 1
         decision = self.supervisor.step(
             SafetyInputs(
@@ -600,7 +614,9 @@ class ControllerCore:
                 human=cfg.human,
                 link_active=link_active,
                 clock_fault=self._clock_fault,
-                member_ages_ms=ages,
+                member_ages_ms=own_ages,
+                neighbour_ages_ms=ages,
+                link_delay_ms=self._link_delay_ms,
             )
         )
         mode = decision.mode

@@ -171,7 +171,7 @@ class ControllerNode(Component):
             core.on_traffic_update(msg, time.time())
 
         def on_link(msg: Any, env: Envelope) -> None:
-            core.on_link_status(int(msg.status), time.time(), int(msg.clockStatus), str(msg.clockReason))
+            core.on_link_message(msg, time.time())
 
         od4.on("opendlv.proxy.GeodeticWgs84Reading", on_wgs84)
         od4.on("opendlv.proxy.GeodeticHeadingReading", on_heading)

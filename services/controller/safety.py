@@ -11,7 +11,12 @@ Modes (integers, used on the wire):
 5     crossed               has left the conflict area
 ====  ====================  =====================================================================
 
-Trigger: any member's data older than ``stale_ms`` or the link status inactive.  Response: brake with
+Trigger: the link status inactive, this vehicle's clock not ok, an own input (GNSS, speed, the link status)
+older than ``stale_ms``, or a neighbour's state older than ``stale_ms`` on top of the link's measured delay.
+A neighbour's state is already one state round trip old when it arrives (uplink, Hermes' tick, downlink),
+so its bound is ``stale_ms + link_delay_ms`` with ``link_delay_ms`` the median state RTT comm_5g measures
+(``cic.LinkStatus.stateRttP50``; 0 until measured); a link slower than ``max_link_delay_ms`` is itself a
+trigger ("too slow to cooperate"), so the allowance never grows without bound.  Response: brake with
 ``max(comfort_decel, v^2 / (2 d))`` where ``d`` is the distance from the front to the entry line (less a
 margin); if that exceeds ``b_max`` (or the front is already past the line) the vehicle holds its speed and
 continues across (mode 3).  Recovery to cooperative once all data is fresh again (optionally for
@@ -57,10 +62,11 @@ class SafetyConfig:
     b_max: float = 4.0  # m/s^2, the most the vehicle may brake
     stop_margin_m: float = 1.0  # stop this far before the entry line
     recover_after_ms: float = 0.0  # data must be fresh this long before going back to cooperative
+    max_link_delay_ms: float = 400.0  # a slower link (median state RTT) is a trigger of its own
 
     def __post_init__(self) -> None:
-        if self.stale_ms <= 0 or self.comfort_decel <= 0 or self.b_max <= 0:
-            raise ValueError("stale_ms, comfort_decel and b_max must be > 0")
+        if self.stale_ms <= 0 or self.comfort_decel <= 0 or self.b_max <= 0 or not self.max_link_delay_ms > 0:
+            raise ValueError("stale_ms, comfort_decel, b_max and max_link_delay_ms must be > 0")
         if self.stop_margin_m < 0 or self.recover_after_ms < 0:
             raise ValueError("stop_margin_m and recover_after_ms must be >= 0")
 
@@ -78,7 +84,9 @@ class SafetyInputs:
     human: bool = False
     link_active: bool = True
     clock_fault: str | None = None  # why this vehicle's clock offset to Hermes is not ok (None: it is)
-    member_ages_ms: Mapping[str, float] = field(default_factory=dict)  # age of the latest data per member
+    member_ages_ms: Mapping[str, float] = field(default_factory=dict)  # age of each own input (bound: stale_ms)
+    neighbour_ages_ms: Mapping[str, float] = field(default_factory=dict)  # of each neighbour's latest state
+    link_delay_ms: float = 0.0  # the link's median state RTT: a neighbour's bound is stale_ms + this
 
 
 @dataclass(frozen=True)
@@ -117,10 +125,20 @@ def _trigger(inp: SafetyInputs, cfg: SafetyConfig) -> str | None:
         return "link inactive"
     if inp.clock_fault is not None:
         return inp.clock_fault
-    stale = {w: a for w, a in inp.member_ages_ms.items() if a > cfg.stale_ms}
-    if stale:
-        w, a = max(stale.items(), key=lambda kv: kv[1])
-        return f"stale data from {w}: {a:.0f} ms > {cfg.stale_ms:.0f} ms"
+    delay = inp.link_delay_ms if inp.link_delay_ms > 0.0 else 0.0  # NaN or <= 0: not measured, no allowance
+    if delay > cfg.max_link_delay_ms:
+        return f"link too slow to cooperate: state RTT {delay:.0f} ms > {cfg.max_link_delay_ms:.0f} ms"
+    worst: tuple[float, str, float, float] | None = None  # (excess, who, age, bound)
+    for ages, bound in (
+        (inp.member_ages_ms, cfg.stale_ms),
+        (inp.neighbour_ages_ms, cfg.stale_ms + delay),
+    ):
+        for w, a in ages.items():
+            if a > bound and (worst is None or a - bound > worst[0]):
+                worst = (a - bound, w, a, bound)
+    if worst is not None:
+        _, w, a, bound = worst
+        return f"stale data from {w}: {a:.0f} ms > {bound:.0f} ms"
     return None
 
 

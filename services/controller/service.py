@@ -145,6 +145,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="data older than this triggers the fallback (default 300)",
     )
     s.add_argument(
+        "--max-link-delay-ms",
+        type=_finite,
+        default=_DEFAULTS.max_link_delay_ms,
+        help="a neighbour's state may be --stale-ms older than the link's median state RTT (cic.LinkStatus); "
+        f"a link slower than this is itself a fallback trigger (default {_DEFAULTS.max_link_delay_ms:.0f})",
+    )
+    s.add_argument(
         "--comfort-decel",
         type=_finite,
         default=_DEFAULTS.comfort_decel,
@@ -258,6 +265,7 @@ def resolve_config(args: argparse.Namespace) -> tuple[ControllerConfig, Intersec
             freq=args.freq,
             law=law_cfg,
             stale_ms=args.stale_ms,
+            max_link_delay_ms=args.max_link_delay_ms,
             comfort_decel=args.comfort_decel,
             stop_margin_m=args.stop_margin,
             recover_after_ms=args.recover_after_ms,

@@ -455,7 +455,7 @@ class _Vehicle:
                 c.on_traffic_update(msg, now)
                 self.trace.updates += 1
             elif dt == ID_LINK:
-                c.on_link_status(int(msg.status), now, int(msg.clockStatus), str(msg.clockReason))
+                c.on_link_message(msg, now)
 
 
 class _Sim:

@@ -263,3 +263,38 @@ def test_a_neighbour_whose_time_cannot_be_put_on_the_own_clock_counts_as_stale()
     assert core.on_neighbour(msg, 10, T0 + 0.02, T0 + 0.02)
     res = core.step(T0 + 0.02)
     assert res.mode == Mode.FALLBACK and "FH16 (its time not on this vehicle's clock)" in res.reason
+
+
+def test_the_link_status_median_rtt_widens_only_the_neighbours_staleness_bound() -> None:
+    """A 200 ms link: FH16's state arrives ~0.4 s old. With the RTT from cic.LinkStatus that is fresh
+    enough (bound 300 + 200 ms); without it (the RTT not measured yet) it is stale."""
+    for rtt, want in ((200.0, Mode.COOPERATIVE), (0.0, Mode.FALLBACK)):
+        core = ControllerCore(ControllerConfig(whoami="XC90", path="south_north"), INTER)
+        feed(core, T0, ("south_north", -130.0, 10.0), {"FH16": ("west_east", -120.0, 10.0)}, 1)
+        t = T0 + 0.42
+        lat, lon = INTER.wgs84_at("south_north", -125.8)
+        core.on_wgs84(lat, lon, t, t)
+        core.on_speed("can", 10.0, t, t)
+        core.on_link_message(MS.new("cic.LinkStatus", status=1, clockStatus=1, stateRttP50=rtt), t)
+        res = core.step(t)
+        assert res.mode == want, (rtt, res.reason)
+        if want == Mode.FALLBACK:
+            assert "stale data from FH16: 420 ms > 300 ms" in res.reason
+
+
+def test_a_newcomer_whose_time_is_not_on_this_vehicles_clock_does_not_join_until_it_is() -> None:
+    core = ControllerCore(ControllerConfig(whoami="XC90", path="south_north"), INTER)
+    feed(core, T0, ("south_north", -130.0, 10.0), {"FH16": ("west_east", -120.0, 10.0)}, 1)
+    assert core.step(T0).platoon_size == 2
+    t = T0 + 0.02
+    msg = neighbour_msg("S90", "north_south", -140.0, 10.0, t, node=20, seq=1)
+    msg.clockStatus, msg.sampleTimestamp = 0, 0  # its clock offset to Hermes not known yet
+    assert core.on_neighbour(msg, 20, t, t)
+    feed(core, t, ("south_north", -129.8, 10.0), {"FH16": ("west_east", -119.8, 10.0)}, 2)
+    res = core.step(t)
+    assert (res.mode, res.platoon_size) == (Mode.COOPERATIVE, 2)  # not a member, so not a stale one
+    t += 0.02
+    assert core.on_neighbour(neighbour_msg("S90", "north_south", -139.8, 10.0, t, node=20, seq=2), 20, t, t)
+    feed(core, t, ("south_north", -129.6, 10.0), {"FH16": ("west_east", -119.6, 10.0)}, 3)
+    res = core.step(t)
+    assert (res.mode, res.platoon_size) == (Mode.COOPERATIVE, 3)

@@ -149,3 +149,28 @@ def test_supervisor_wrapper() -> None:
     ]
     with pytest.raises(ValueError):
         SafetyConfig(stale_ms=0)
+
+
+def test_a_neighbours_state_may_be_one_link_delay_older_than_an_own_input() -> None:
+    # 200 ms median state RTT: a neighbour's state arrives ~200 ms old, so its bound is 300 + 200 ms
+    _, d = go(Mode.COOPERATIVE, member_ages_ms={}, neighbour_ages_ms={"B": 480.0}, link_delay_ms=200.0)
+    assert d.mode == Mode.COOPERATIVE
+    _, d = go(Mode.COOPERATIVE, member_ages_ms={}, neighbour_ages_ms={"B": 501.0}, link_delay_ms=200.0)
+    assert d.mode == Mode.FALLBACK and d.event is not None and "B: 501 ms > 500 ms" in d.event.reason
+    # the own inputs keep stale_ms: the link's delay says nothing about the own GNSS
+    _, d = go(Mode.COOPERATIVE, member_ages_ms={"own GNSS position": 350.0}, link_delay_ms=200.0)
+    assert d.mode == Mode.FALLBACK and d.event is not None and "own GNSS position: 350 ms > 300 ms" in d.event.reason
+    # not measured yet (0) or garbage (NaN, negative): no allowance
+    for unknown in (0.0, math.nan, -50.0):
+        _, d = go(Mode.COOPERATIVE, member_ages_ms={}, neighbour_ages_ms={"B": 350.0}, link_delay_ms=unknown)
+        assert d.mode == Mode.FALLBACK, unknown
+
+
+def test_a_link_slower_than_the_bound_is_a_trigger_of_its_own() -> None:
+    _, d = go(Mode.COOPERATIVE, neighbour_ages_ms={"B": 100.0}, link_delay_ms=401.0)
+    assert d.mode == Mode.FALLBACK and d.event is not None
+    assert "link too slow to cooperate: state RTT 401 ms > 400 ms" in d.event.reason
+    _, d = go(Mode.COOPERATIVE, neighbour_ages_ms={"B": 100.0}, link_delay_ms=math.inf)
+    assert d.mode == Mode.FALLBACK
+    with pytest.raises(ValueError):
+        SafetyConfig(max_link_delay_ms=0.0)
