@@ -75,6 +75,12 @@ class Scenario:
     monte_carlo: MonteCarloSpec = field(default_factory=MonteCarloSpec)
     source: str = "<scenario>"
 
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        """Picklable (for the Monte Carlo's processes): the read-only law section goes as a dict."""
+        state = {f: getattr(self, f) for f in self.__dataclass_fields__}
+        state["law"] = dict(self.law)
+        return _rebuild_scenario, (state,)
+
     @property
     def names(self) -> list[str]:
         return [v.whoami for v in self.vehicles]
@@ -193,3 +199,7 @@ class Scenario:
             monte_carlo=mc,
             source=source,
         )
+
+
+def _rebuild_scenario(state: dict[str, Any]) -> Scenario:
+    return Scenario(**{**state, "law": MappingProxyType(dict(state["law"]))})

@@ -51,6 +51,7 @@ import numpy as np
 import numpy.typing as npt
 
 __all__ = [
+    "ROBUST_LAW",
     "LawConfig",
     "LawError",
     "NeighbourStates",
@@ -79,6 +80,11 @@ Topology = Literal["complete", "chain"]
 Exponents = Literal["paper", "homogeneous"]
 
 
+# The settings for sampled, delayed 5G data that the demo, the containers and the deployed-code simulation
+# run with (law section overrides): predict neighbour states to the present, with boundary layers against
+# chatter; commands jerk-limited (10 m/s^3: with the boundary layers this costs neither conflicts nor
+# settling, see the controller notes in the README).
+ROBUST_LAW: Mapping[str, Any] = {"predict": True, "eps_p": 1.0, "eps_v": 0.5, "j_max": 10.0}
 _MATMUL_MAX_M = 16  # above this many members the gaps are cumulated with cumsum, not a matrix product
 _SCALAR_MAX_M = 24  # step_one in plain Python up to this many members (numpy's per-call cost dominates)
 

@@ -8,6 +8,7 @@ it into the keys of ``metrics.json`` (the same for ``cic sim``, ``cic demo`` and
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -23,6 +24,7 @@ __all__ = [
     "SETTLE_SPACING_M",
     "SETTLE_SPEED_MPS",
     "SimResult",
+    "binomial_upper_bound",
     "compute_metrics",
     "spacing_error_series",
     "summarise_monte_carlo",
@@ -184,8 +186,35 @@ def _json_num(x: Any) -> float | None:
     return round(x, 4) if math.isfinite(x) else None
 
 
+def binomial_upper_bound(k: int, n: int, confidence: float = 0.95) -> float:
+    """One-sided exact (Clopper-Pearson) upper bound on a probability seen ``k`` times in ``n`` trials:
+    the largest ``p`` with ``P(X <= k | n, p) >= 1 - confidence`` (0 of 1000 at 95 %: 0.30 %)."""
+    if n <= 0:
+        return 1.0
+    if k >= n:
+        return 1.0
+    alpha = 1.0 - confidence
+
+    def cdf(p: float) -> float:  # P(X <= k), summed in logs so that n in the thousands is fine
+        lp, lq = math.log(p), math.log1p(-p)
+        c = math.lgamma(n + 1)
+        terms = [c - math.lgamma(i + 1) - math.lgamma(n - i + 1) + i * lp + (n - i) * lq for i in range(k + 1)]
+        top = max(terms)
+        return math.exp(top) * sum(math.exp(x - top) for x in terms)
+
+    lo, hi = 0.0, 1.0
+    for _ in range(100):  # the cdf falls monotonically in p
+        mid = 0.5 * (lo + hi)
+        if mid <= 0.0 or cdf(mid) >= alpha:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
 def summarise_monte_carlo(metrics: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Aggregate per-run metrics: conflict counts, settling rate and settling-time percentiles."""
+    """Aggregate per-run metrics: conflict counts with their 95 % upper bound, settling rate and
+    settling-time percentiles, and (deployed-code runs) the fallback's outcomes and the outages."""
     runs = len(metrics)
     st = np.array([m["settling_time_s"] for m in metrics if m["settling_time_s"] is not None], dtype=float)
     settled = sum(bool(m["settled_before_ca"]) for m in metrics)
@@ -198,10 +227,22 @@ def summarise_monte_carlo(metrics: Sequence[Mapping[str, Any]]) -> dict[str, Any
     def pct(q: float) -> float | None:
         return _json_num(percentile(sorted(st.tolist()), q)) if st.size else None
 
+    with_conflict = sum(m["ca_conflicts"] > 0 for m in metrics)
+    extra: dict[str, Any] = {}
+    if metrics and "fallback" in metrics[0]:
+        outcomes = Counter(str(m["fallback"]) for m in metrics)
+        extra["fallback_outcomes"] = {k: outcomes.get(k, 0) for k in ("none", "recovered", "stopped", "continued")}
+        extra["outage_runs"] = sum(bool(m.get("outage")) for m in metrics)
+        extra["fallback_outcomes_in_outage_runs"] = dict(
+            Counter(str(m["fallback"]) for m in metrics if m.get("outage"))
+        )
+        rtt = sorted(m["state_rtt_p50_ms"] for m in metrics if m.get("state_rtt_p50_ms") is not None)
+        extra["state_rtt_p50_ms_median"] = rtt[len(rtt) // 2] if rtt else None
     return {
         "runs": runs,
-        "runs_with_conflict": sum(m["ca_conflicts"] > 0 for m in metrics),
-        "conflict_rate": runs and sum(m["ca_conflicts"] > 0 for m in metrics) / runs,
+        "runs_with_conflict": with_conflict,
+        "conflict_rate": runs and with_conflict / runs,
+        "conflict_probability_upper_95": binomial_upper_bound(with_conflict, runs),
         "settled_before_ca_rate": runs and settled / runs,
         "settling_time_s": {
             "p50": pct(50),
@@ -213,4 +254,5 @@ def summarise_monte_carlo(metrics: Sequence[Mapping[str, Any]]) -> dict[str, Any
         "min_gap_at_ca_entry_m": _json_num(min(gaps_entry)) if gaps_entry else None,
         "steady_accel_rms_mean": _json_num(np.mean(acc_rms)) if acc_rms else None,
         "steady_jerk_rms_mean": _json_num(np.mean(jerk_rms)) if jerk_rms else None,
+        **extra,
     }

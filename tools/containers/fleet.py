@@ -349,7 +349,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _law_flags(which: str) -> list[str]:
-    from tools.demo.main import ROBUST_LAW, law_flags
+    from services.controller.law import ROBUST_LAW
+    from tools.demo.main import law_flags
 
     return list(law_flags(ROBUST_LAW)) if which == "robust" else []
 

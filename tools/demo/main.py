@@ -34,13 +34,14 @@ import re
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from odvd.flags import normalise_flags
 from services.common import lan
+from services.controller.law import ROBUST_LAW
 from tools.demo.procs import ProcessGroup
 from tools.demo.timewarp import ENV as WARP_ENV
 from tools.demo.timewarp import PREIMPORT_ENV, START_ENV, START_FILE_ENV, WarpSpec
@@ -52,10 +53,6 @@ __all__ = ["DemoPlan", "VehiclePlan", "build_parser", "main", "plan_demo"]
 log = logging.getLogger(__name__)
 
 REPO_SCENARIO = Path("scenarios") / "astazero.yaml"
-# The controller engineer's settings for sampled, delayed 5G data (scenarios/astazero.yaml, law notes):
-# predict neighbour states to the present, with boundary layers against chatter; commands jerk-limited
-# (10 m/s^3: with the boundary layers this costs neither conflicts nor settling, see the controller notes).
-ROBUST_LAW: dict[str, Any] = {"predict": True, "eps_p": 1.0, "eps_v": 0.5, "j_max": 10.0}
 CAN_GROUP = "239.74.163.2"
 CAN_PORT_BASE = 43100  # + CID: each vehicle its own CAN bus
 STARTUP_TIMEOUT_S = 60.0  # real seconds for every child to come up
@@ -141,7 +138,7 @@ def _intersection_file(scenario_file: Path) -> Path:
 _FLAG_OF_LAW_KEY = {"j_max": "jerk-max"}  # LawConfig fields whose cic controller flag has another name
 
 
-def law_flags(overrides: dict[str, Any]) -> tuple[str, ...]:
+def law_flags(overrides: Mapping[str, Any]) -> tuple[str, ...]:
     """``cic controller`` flags of law overrides (``{"eps_p": 1.0}`` -> ``--eps-p 1``)."""
     out: list[str] = []
     for key, value in overrides.items():

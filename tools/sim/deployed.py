@@ -184,7 +184,8 @@ class _Pipe:
             d += self.rto  # lost: sent again one retransmission timeout later
         arrive = t + max(0.0, d)
         if self.outage is not None:
-            o0, o1 = self.outage
+            o0, length = self.outage
+            o1 = o0 + length
             if o0 <= arrive and t < o1:  # in flight during the outage: held until the link is back
                 arrive = max(arrive, o1 + max(0.0, self.delay))
         arrive = max(arrive, self.last)  # TCP delivers in order

@@ -121,7 +121,21 @@ def test_comm_hold_model() -> None:
 
 def test_cli_writes_metrics_and_plots(tmp_path: Path) -> None:
     out = tmp_path / "out"
-    rc = sim_cli.main([str(SCENARIO), "--out", str(out), "--delay-ms", "70", "--monte-carlo", "4", "--workers", "1"])
+    rc = sim_cli.main(
+        [
+            str(SCENARIO),
+            "--out",
+            str(out),
+            "--model",
+            "ideal",
+            "--delay-ms",
+            "70",
+            "--monte-carlo",
+            "4",
+            "--workers",
+            "1",
+        ]
+    )
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
     for key in ("settling_time_s", "first_ca_entry_s", "settled_before_ca", "ca_occupancy", "ca_conflicts"):
@@ -142,13 +156,13 @@ def test_cli_bad_scenario(tmp_path: Path) -> None:
     d["vehicles"][0]["p0"] = -400.0  # outside the cooperation zone
     d["intersection"] = str(REPO / "scenarios" / "astazero-intersection.yaml")
     bad.write_text(yaml.safe_dump(d))
-    assert sim_cli.main([str(bad), "--out", str(tmp_path / "o"), "--no-plots"]) == 2
+    assert sim_cli.main([str(bad), "--out", str(tmp_path / "o"), "--model", "ideal", "--no-plots"]) == 2
     with pytest.raises(ScenarioError, match=r"vehicles\[0\]\.p0"):
         Scenario.load(bad)
     d["vehicles"][0]["p0"] = -220.0
     d["law"]["gain"] = 3
     bad.write_text(yaml.safe_dump(d))
-    assert sim_cli.main([str(bad), "--out", str(tmp_path / "o"), "--no-plots"]) == 2
+    assert sim_cli.main([str(bad), "--out", str(tmp_path / "o"), "--model", "ideal", "--no-plots"]) == 2
     with pytest.raises(LawError, match=r"law\.gain"):
         LawConfig.from_mapping(Scenario.load(bad).law, source=str(bad))
 
