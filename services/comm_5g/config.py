@@ -46,7 +46,9 @@ class Comm5GConfig:
     controller_id: int | None = None
     stale_input_ms: float = 500.0  # position/speed older than this: inputsStale
     path_name: str | None = None  # None: the path nearest to the vehicle
-    link_timeout_ms: float = 150.0  # no update for this long: the link is inactive (3 ticks at 20 Hz)
+    # no update for this long: the link is inactive (3 ticks at 20 Hz, and one TCP retransmission: on 5G a
+    # lost segment is an everyday event, not a dead link)
+    link_timeout_ms: float = 400.0
     connection_timeout_ms: float = 500.0  # no update for this long: our statuses say connectionStatus 0
     silence_timeout_s: float = 2.0  # nothing at all for this long: drop the connection and reconnect
     failover_after_s: float = 1.0  # current serverEpoch silent this long: take another server's updates

@@ -82,8 +82,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--link-timeout-ms",
         type=positive_float,
-        default=150.0,
-        help="no traffic update for this long: the link is inactive (default 150)",
+        default=Comm5GConfig.link_timeout_ms,
+        help=f"no traffic update for this long: the link is inactive (default {Comm5GConfig.link_timeout_ms:g})",
     )
     p.add_argument(
         "--silence-timeout",

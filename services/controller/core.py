@@ -20,8 +20,8 @@ One step
    from the latest ``cic.TrafficUpdate`` overrides it.  A member whose data stops stays a member (and keeps
    the others in fallback) until it has been silent for ``forget_s``.
 3. Safety (:class:`~services.controller.safety.SafetySupervisor`): stale member data (older than
-   ``stale_ms`` on top of the link's median state RTT from ``cic.LinkStatus``, which must stay below
-   ``max_link_delay_ms``), own GNSS or speed stale, ``cic.LinkStatus`` inactive or missing for ``stale_ms``,
+   ``stale_ms`` on top of the link's 99th-percentile state RTT from ``cic.LinkStatus``, whose median must
+   stay below ``max_link_delay_ms``), own GNSS or speed stale, ``cic.LinkStatus`` inactive or missing for ``stale_ms``,
    this vehicle's clock offset to Hermes not ok ->
    fallback: brake comfortably to stop before the conflict-area entry line, or, if that needs more than
    ``b_max``, continue across (fallback-continue).  Back to cooperative when everything is fresh again.
@@ -109,6 +109,8 @@ class ControllerConfig:
     stale_ms: float = 300.0
     max_link_delay_ms: float = 400.0  # median state RTT above which the link is too slow to cooperate
     comfort_decel: float = 2.5  # m/s^2
+    fallback_min_decel: float = 0.5  # m/s^2, the fallback's braking: at least this ...
+    fallback_stop_factor: float = 1.5  # ... and this many times what stops the vehicle at the line
     stop_margin_m: float = 1.0
     recover_after_ms: float = 0.0
     forget_s: float = 60.0  # a silent member is forgotten after this long (0: never)
@@ -142,6 +144,7 @@ class ControllerConfig:
             raise ValueError(f"cruise_speed must be >= 0, got {self.cruise_speed}")
         if self.r_cz is not None and not (math.isfinite(self.r_cz) and self.r_cz > 0):
             raise ValueError(f"r_cz must be > 0, got {self.r_cz}")
+        self.safety  # noqa: B018 - the supervisor's own checks (fallback braking, link delay)
 
     @property
     def human(self) -> bool:
@@ -156,6 +159,8 @@ class ControllerConfig:
             stop_margin_m=self.stop_margin_m,
             recover_after_ms=self.recover_after_ms,
             max_link_delay_ms=self.max_link_delay_ms,
+            min_decel=self.fallback_min_decel,
+            stop_factor=self.fallback_stop_factor,
         )
 
 
@@ -276,6 +281,7 @@ class ControllerCore:
         self._clock_fault: str | None = "no LinkStatus yet"  # this vehicle's clock offset to Hermes not ok
         self._link_t: float | None = None
         self._link_delay_ms = 0.0  # the link's median state RTT (LinkStatus.stateRttP50), 0 until measured
+        self._link_delay_p99_ms = 0.0  # and its 99th percentile (stateRttP99)
         self._u_prev: float | None = None
         self._t_prev: float | None = None
         self._graph_key: tuple[int, bytes] | None = None
@@ -500,16 +506,30 @@ class ControllerCore:
 
     def on_link_message(self, msg: LinkStatus, t_recv: float) -> None:
         """A ``cic.LinkStatus`` as it came off the LAN."""
-        self.on_link_status(int(msg.status), t_recv, int(msg.clockStatus), str(msg.clockReason), float(msg.stateRttP50))
+        self.on_link_status(
+            int(msg.status),
+            t_recv,
+            int(msg.clockStatus),
+            str(msg.clockReason),
+            float(msg.stateRttP50),
+            float(msg.stateRttP99),
+        )
 
     def on_link_status(
-        self, status: int, t_recv: float, clock_status: int = 1, clock_reason: str = "", state_rtt_ms: float = 0.0
+        self,
+        status: int,
+        t_recv: float,
+        clock_status: int = 1,
+        clock_reason: str = "",
+        state_rtt_ms: float = 0.0,
+        state_rtt_p99_ms: float = 0.0,
     ) -> None:
-        """comm_5g's ``cic.LinkStatus``: the link, its median state RTT (``stateRttP50``, 0 until measured) and
-        this vehicle's clock offset to Hermes (1: ok)."""
+        """comm_5g's ``cic.LinkStatus``: the link, its median and 99th-percentile state RTT (``stateRttP50``,
+        ``stateRttP99``, 0 until measured) and this vehicle's clock offset to Hermes (1: ok)."""
         self._link_status = int(status)
         self._link_t = t_recv
         self._link_delay_ms = float(state_rtt_ms)
+        self._link_delay_p99_ms = float(state_rtt_p99_ms)
         self._clock_fault = None if clock_status == 1 else (clock_reason or f"clock status {clock_status}")
         self.counters["link_status"] += 1
 
@@ -584,7 +604,7 @@ class ControllerCore:
         rank_opt = self.platoon.rank(cfg.whoami)
         in_zone = own_info.distance <= self.r_cz
         crossed = cfg.whoami in self.platoon.crossed or has_crossed(p, cfg.length, path.ca_exit)
-        ages: dict[str, float] = {}  # the neighbours'
+        ages: dict[str, float] = {}  # of what came over the link
         for w in order:
             if w == cfg.whoami:
                 continue
@@ -597,11 +617,8 @@ class ControllerCore:
                 ages[f"{w} (its time not on this vehicle's clock)"] = math.inf
             else:
                 ages[w] = self._age_ms(nb.t_valid, now)
-        own_ages = {
-            "own GNSS position": gnss_age,
-            "own speed": speed_age,
-            "link status": self._age_ms(self._link_t, now),
-        }
+        own_ages = {"own GNSS position": gnss_age, "own speed": speed_age}
+        ages["link status"] = self._age_ms(self._link_t, now)  # it comes with each traffic update
         link_active = self._link_status == 1
         decision = self.supervisor.step(
             SafetyInputs(
@@ -615,8 +632,9 @@ class ControllerCore:
                 link_active=link_active,
                 clock_fault=self._clock_fault,
                 member_ages_ms=own_ages,
-                neighbour_ages_ms=ages,
+                link_ages_ms=ages,
                 link_delay_ms=self._link_delay_ms,
+                link_delay_p99_ms=self._link_delay_p99_ms,
             )
         )
         mode = decision.mode

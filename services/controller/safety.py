@@ -11,16 +11,22 @@ Modes (integers, used on the wire):
 5     crossed               has left the conflict area
 ====  ====================  =====================================================================
 
-Trigger: the link status inactive, this vehicle's clock not ok, an own input (GNSS, speed, the link status)
-older than ``stale_ms``, or a neighbour's state older than ``stale_ms`` on top of the link's measured delay.
+Trigger: the link status inactive, this vehicle's clock not ok, an own input (GNSS, speed) older than
+``stale_ms``, or a neighbour's state (or the link status, which comes with every traffic update) older than
+``stale_ms`` on top of the link's measured delay.
 A neighbour's state is already one state round trip old when it arrives (uplink, Hermes' tick, downlink),
-so its bound is ``stale_ms + link_delay_ms`` with ``link_delay_ms`` the median state RTT comm_5g measures
-(``cic.LinkStatus.stateRttP50``; 0 until measured); a link slower than ``max_link_delay_ms`` is itself a
-trigger ("too slow to cooperate"), so the allowance never grows without bound.  Response: brake with
-``max(comfort_decel, v^2 / (2 d))`` where ``d`` is the distance from the front to the entry line (less a
-margin); if that exceeds ``b_max`` (or the front is already past the line) the vehicle holds its speed and
-continues across (mode 3).  Recovery to cooperative once all data is fresh again (optionally for
-``recover_after_ms``).  Every mode change yields a :class:`SafetyEvent` with a reason.
+and over TCP a lost segment comes again one retransmission timeout later, so its bound is ``stale_ms`` on
+top of what the link normally delivers: the 99th percentile of the state RTTs comm_5g measures
+(``cic.LinkStatus.stateRttP99``; 0 until measured), at most ``2 max_link_delay_ms``.  A link whose
+median state RTT (``stateRttP50``) exceeds ``max_link_delay_ms`` is itself a trigger ("too slow to
+cooperate").  Response: brake so as to
+stop before the conflict area, ``min(b_max, max(min_decel, stop_factor v^2 / (2 d)))`` where ``d`` is the
+distance from the front to the entry line (less a margin): the conflict area is the only place the
+vehicles share, so stopping before it is what keeps them apart while nothing is known, and braking no
+harder than that keeps the platoon's formation for when the data comes back (a 1 s outage 150 m before the
+line costs 0.5 m/s, not 2.5).  If ``v^2 / (2 d)`` exceeds ``b_max`` (or the front is already past the line)
+the vehicle holds its speed and continues across (mode 3).  Recovery to cooperative once all data is fresh
+again (optionally for ``recover_after_ms``).  Every mode change yields a :class:`SafetyEvent` with a reason.
 """
 
 from __future__ import annotations
@@ -63,10 +69,14 @@ class SafetyConfig:
     stop_margin_m: float = 1.0  # stop this far before the entry line
     recover_after_ms: float = 0.0  # data must be fresh this long before going back to cooperative
     max_link_delay_ms: float = 400.0  # a slower link (median state RTT) is a trigger of its own
+    stop_factor: float = 1.5  # fallback: brake this many times harder than the stop at the line needs
+    min_decel: float = 0.5  # m/s^2, and at least this hard
 
     def __post_init__(self) -> None:
         if self.stale_ms <= 0 or self.comfort_decel <= 0 or self.b_max <= 0 or not self.max_link_delay_ms > 0:
             raise ValueError("stale_ms, comfort_decel, b_max and max_link_delay_ms must be > 0")
+        if not self.stop_factor >= 1.0 or not 0.0 < self.min_decel <= self.b_max:
+            raise ValueError("stop_factor must be >= 1 and min_decel in (0, b_max]")
         if self.stop_margin_m < 0 or self.recover_after_ms < 0:
             raise ValueError("stop_margin_m and recover_after_ms must be >= 0")
 
@@ -85,8 +95,11 @@ class SafetyInputs:
     link_active: bool = True
     clock_fault: str | None = None  # why this vehicle's clock offset to Hermes is not ok (None: it is)
     member_ages_ms: Mapping[str, float] = field(default_factory=dict)  # age of each own input (bound: stale_ms)
-    neighbour_ages_ms: Mapping[str, float] = field(default_factory=dict)  # of each neighbour's latest state
-    link_delay_ms: float = 0.0  # the link's median state RTT: a neighbour's bound is stale_ms + this
+    # of what comes over the 5G link: each neighbour's latest state, and comm_5g's LinkStatus (which goes out
+    # with every traffic update)
+    link_ages_ms: Mapping[str, float] = field(default_factory=dict)
+    link_delay_ms: float = 0.0  # the link's median state RTT (0: not measured)
+    link_delay_p99_ms: float = 0.0  # its 99th percentile: a neighbour's bound is stale_ms + this
 
 
 @dataclass(frozen=True)
@@ -128,10 +141,12 @@ def _trigger(inp: SafetyInputs, cfg: SafetyConfig) -> str | None:
     delay = inp.link_delay_ms if inp.link_delay_ms > 0.0 else 0.0  # NaN or <= 0: not measured, no allowance
     if delay > cfg.max_link_delay_ms:
         return f"link too slow to cooperate: state RTT {delay:.0f} ms > {cfg.max_link_delay_ms:.0f} ms"
+    p99 = inp.link_delay_p99_ms
+    allowance = min(max(p99 if p99 > 0.0 else 0.0, delay), 2.0 * cfg.max_link_delay_ms)
     worst: tuple[float, str, float, float] | None = None  # (excess, who, age, bound)
     for ages, bound in (
         (inp.member_ages_ms, cfg.stale_ms),
-        (inp.neighbour_ages_ms, cfg.stale_ms + delay),
+        (inp.link_ages_ms, cfg.stale_ms + allowance),
     ):
         for w, a in ages.items():
             if a > bound and (worst is None or a - bound > worst[0]):
@@ -184,7 +199,7 @@ def safety_step(state: SafetyState, inp: SafetyInputs, cfg: SafetyConfig) -> tup
             new, reason = Mode.COOPERATIVE, "member of the virtual platoon with fresh data"
             fresh_since = None
     if new == Mode.FALLBACK:
-        u = -max(cfg.comfort_decel, b_req)
+        u = -min(cfg.b_max, max(cfg.min_decel, cfg.stop_factor * b_req))
     elif new == Mode.FALLBACK_CONTINUE:
         u = 0.0  # hold speed and clear the conflict area
     event = SafetyEvent(inp.now, old, new, reason) if new != old else None

@@ -148,14 +148,29 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-link-delay-ms",
         type=_finite,
         default=_DEFAULTS.max_link_delay_ms,
-        help="a neighbour's state may be --stale-ms older than the link's median state RTT (cic.LinkStatus); "
-        f"a link slower than this is itself a fallback trigger (default {_DEFAULTS.max_link_delay_ms:.0f})",
+        help="a neighbour's state may be --stale-ms older than the link's 99th-percentile state RTT "
+        "(cic.LinkStatus, at most twice this); a link whose median state RTT exceeds this is itself a fallback "
+        f"trigger (default {_DEFAULTS.max_link_delay_ms:.0f})",
+    )
+    s.add_argument(
+        "--fallback-min-decel",
+        type=_finite,
+        default=_DEFAULTS.fallback_min_decel,
+        help="the fallback brakes to stop before the conflict area: at least this hard, m/s^2 "
+        f"(default {_DEFAULTS.fallback_min_decel:g})",
+    )
+    s.add_argument(
+        "--fallback-stop-factor",
+        type=_finite,
+        default=_DEFAULTS.fallback_stop_factor,
+        help="... and this many times harder than a stop at the entry line needs "
+        f"(default {_DEFAULTS.fallback_stop_factor:g})",
     )
     s.add_argument(
         "--comfort-decel",
         type=_finite,
         default=_DEFAULTS.comfort_decel,
-        help="fallback braking at least this, m/s^2 (default 2.5)",
+        help="the comfortable stop requested before the first own position and when the law fails, m/s^2 (default 2.5)",
     )
     s.add_argument(
         "--stop-margin",
@@ -266,6 +281,8 @@ def resolve_config(args: argparse.Namespace) -> tuple[ControllerConfig, Intersec
             law=law_cfg,
             stale_ms=args.stale_ms,
             max_link_delay_ms=args.max_link_delay_ms,
+            fallback_min_decel=args.fallback_min_decel,
+            fallback_stop_factor=args.fallback_stop_factor,
             comfort_decel=args.comfort_decel,
             stop_margin_m=args.stop_margin,
             recover_after_ms=args.recover_after_ms,

@@ -69,7 +69,7 @@ def monte_carlo(
     return [m for part in parts for m in part]
 
 
-HUMAN_PROFILE_STEP_S = 5.0  # a human driver's reference speed changes direction this often
+HUMAN_PROFILE_STEP_S = 10.0  # a human driver's reference speed changes direction this often
 OUTAGE_WINDOW = (0.35, 0.65)  # an outage starts in this fraction of the time to the first entry
 
 

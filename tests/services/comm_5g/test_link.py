@@ -18,6 +18,7 @@ import time
 import pytest
 
 from odvd import default_message_set
+from services.comm_5g.config import Comm5GConfig
 from services.comm_5g.node import Comm5G
 from services.hermes.server import HermesServer
 from tools.linkemu import LinkEmulator
@@ -249,7 +250,11 @@ def test_hermes_restart_inactive_meanwhile_and_back_within_2s(run, cids) -> None
     run(main(), TIMEOUT)
 
 
-def test_stall_and_cut_give_inactive_within_200ms_then_recover(run, cids) -> None:
+def test_a_stall_gives_inactive_after_the_link_timeout_a_cut_within_200ms_then_recover(run, cids) -> None:
+    """A cut (the connection closed) is reported at once; a stall (TCP open, nothing comes) only after the
+    link timeout, 400 ms, since on 5G a lost segment holds the stream for one retransmission timeout (200 ms)
+    and that is not a dead link."""
+
     async def main() -> None:
         async with hermes() as h, LinkEmulator(target_port=h.port) as emu:
             url = f"ws://127.0.0.1:{emu.port}/v1/vehicles"
@@ -258,11 +263,12 @@ def test_stall_and_cut_give_inactive_within_200ms_then_recover(run, cids) -> Non
                 await wait_until(lambda: len(lan.updates()) > 5, 5)
                 # a stall: the TCP stays open, the updates stop
                 t0 = time.monotonic()
-                emu.stall(0.6)
-                s = await lan.wait_for(link_inactive, 1.0, since=t0)
-                assert s.t - t0 <= 0.200, s.t - t0
-                ls = await lan.wait_for(link_active, 2.0, since=t0 + 0.6)
-                assert ls.t - t0 < 0.6 + 0.3
+                emu.stall(0.8)
+                s = await lan.wait_for(link_inactive, 1.5, since=t0)
+                timeout = Comm5GConfig.link_timeout_ms / 1e3
+                assert timeout - 0.05 <= s.t - t0 <= timeout + 0.150, s.t - t0  # the last update came <= 50 ms before
+                ls = await lan.wait_for(link_active, 2.0, since=t0 + 0.8)
+                assert ls.t - t0 < 0.8 + 0.3
                 assert vs[0].comm.counters()["reconnects"] == 0  # a short stall: the same connection
                 # a cut: connections reset, refused for a while
                 await asyncio.sleep(0.3)

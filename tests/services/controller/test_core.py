@@ -180,8 +180,9 @@ def test_stale_speed_is_dead_reckoned_with_the_braking_command() -> None:
         core.on_neighbour(neighbour_msg("S90", "north_south", -250.0, 9.8, t, node=10, seq=seq), 10, t, t)
         res = core.step(t)
     assert res.mode == Mode.FALLBACK and "own speed" in res.reason
-    # ~0.7 s of braking at 2.5 m/s^2 since the speed went stale at 0.3 s
-    assert res.v == pytest.approx(10.0 - 2.5 * 0.7, abs=0.15)
+    # ~0.7 s of braking since the speed went stale at 0.3 s, at the fallback's floor of 0.5 m/s^2 (226 m
+    # before the line a stop needs 0.22 m/s^2)
+    assert res.v == pytest.approx(10.0 - 0.5 * 0.7, abs=0.04)
 
 
 def test_silent_member_is_forgotten_after_forget_s() -> None:

@@ -175,7 +175,8 @@ def test_jerk_limit_and_unlimited_fallback_braking(cid: int, run: Any) -> None:
             await lan.wait_state(lambda m: m.mode == Mode.COOPERATIVE and m.acceleration == 2.0)
             lan.link_status = 0
             fb = await lan.wait_state(lambda m: m.mode == Mode.FALLBACK)
-            assert fb.msg.acceleration == pytest.approx(-2.5)  # comfort deceleration, no ramp
+            u_fb = fb.msg.acceleration
+            assert u_fb == pytest.approx(-0.5)  # 230 m before the line: the fallback's floor, at once (no ramp)
             lan.link_status = 1
             t_rec = (await lan.wait_state(lambda m: m.mode == Mode.COOPERATIVE, since=fb.t)).t
             await lan.wait_state(lambda m: m.acceleration == 2.0, since=t_rec, timeout=3.0)
@@ -187,10 +188,10 @@ def test_jerk_limit_and_unlimited_fallback_braking(cid: int, run: Any) -> None:
             pairs = zip(after, after[1:], strict=False)
             steps = [(a.msg, b.msg) for a, b in pairs if a.msg.mode == b.msg.mode == Mode.COOPERATIVE]
             assert steps and all(abs(b.acceleration - a.acceleration) <= j * 0.1 + 1e-4 for a, b in steps)
-            assert us[0] <= -2.5 + j * 0.1 + 1e-4  # the first cooperative command did not jump to +2
-            # ... and on average at most j: the ramp from -2.5 to +2 took (2 + 2.5) / j seconds at least
+            assert us[0] <= u_fb + j * 0.1 + 1e-4  # the first cooperative command did not jump to +2
+            # ... and on average at most j: the ramp from -0.5 to +2 took (2 + 0.5) / j seconds at least
             top = next(k for k, u in enumerate(us) if u == 2.0)
-            assert sent(coop[top]) - sent(fb) >= (2.0 + 2.5) / j * 0.95
+            assert sent(coop[top]) - sent(fb) >= (2.0 - u_fb) / j * 0.95
 
     run(body())
 
@@ -233,7 +234,8 @@ def test_neighbour_silence_fallback_and_recovery(cid: int, run: Any) -> None:
             await asyncio.sleep(0.1)
             decels = lan.received["opendlv.proxy.GroundDecelerationRequest"]
             after = [r.msg.groundDeceleration for r in decels if r.t > fb.t]
-            assert after and all(d == pytest.approx(2.5) for d in after)  # comfortable: far from the line
+            # far from the line: the fallback's floor (min_decel), enough to stop long before it
+            assert after and all(d == pytest.approx(0.5) for d in after)
             assert not [r for r in lan.received["opendlv.proxy.GroundAccelerationRequest"] if r.t > fb.t + 0.03]
             t_back = time.time()
             lan.neighbours["S90"].publish = True

@@ -62,11 +62,14 @@ def test_idle_to_cooperative_and_back() -> None:
 
 
 def test_stale_data_triggers_fallback_braking() -> None:
-    # 100 m to the line less 1 m margin: needs 100 / (2 * 91.335) = 0.55 m/s^2 -> brakes comfortably (2.5)
+    # 100 m to the line less 1 m margin: needs 100 / (2 * 91.335) = 0.55 m/s^2 -> brakes 1.5 times that
     _, d = go(Mode.COOPERATIVE, member_ages_ms={"B": 50.0, "C": 301.0})
     assert d.mode == Mode.FALLBACK
     assert d.required_decel == pytest.approx(100.0 / (2 * (ENTRY + 100.0 - 1.0)))
-    assert d.u_override == pytest.approx(-2.5)
+    assert d.u_override == pytest.approx(-1.5 * d.required_decel)
+    # far from the line: at least min_decel
+    _, d = go(Mode.COOPERATIVE, p=-250.0, member_ages_ms={"C": 301.0})
+    assert d.required_decel < 0.3 and d.u_override == pytest.approx(-0.5)
     assert d.event is not None and "C" in d.event.reason and "301" in d.event.reason
     # exactly stale_ms is still fresh
     _, d = go(Mode.COOPERATIVE, member_ages_ms={"B": 300.0})
@@ -78,9 +81,12 @@ def test_link_inactive_triggers_fallback_and_brakes_harder_when_needed() -> None
     _, d = go(Mode.COOPERATIVE, p=-20.0, link_active=False)
     assert d.mode == Mode.FALLBACK_CONTINUE and d.u_override == 0.0
     assert d.event is not None and "link inactive" in d.event.reason and "continuing" in d.event.reason
-    # 25 m before: needs 100 / (2 * 16.335) = 3.06: more than comfort, within b_max -> brakes with 3.06
+    # 25 m before: needs 100 / (2 * 16.335) = 3.06, within b_max -> brakes with b_max (1.5 x 3.06 = 4.6 > 4)
     _, d = go(Mode.COOPERATIVE, p=-25.0, link_active=False)
-    assert d.mode == Mode.FALLBACK and d.u_override == pytest.approx(-100.0 / (2 * 16.335))
+    assert d.mode == Mode.FALLBACK and d.u_override == pytest.approx(-4.0)
+    # 40 m before: needs 1.55 -> 2.33, the stop comes a third of the distance before the line
+    _, d = go(Mode.COOPERATIVE, p=-40.0, link_active=False)
+    assert d.u_override == pytest.approx(-1.5 * 100.0 / (2 * (40.0 + ENTRY - 1.0)))
 
 
 def test_front_past_the_line_continues() -> None:
@@ -153,24 +159,57 @@ def test_supervisor_wrapper() -> None:
 
 def test_a_neighbours_state_may_be_one_link_delay_older_than_an_own_input() -> None:
     # 200 ms median state RTT: a neighbour's state arrives ~200 ms old, so its bound is 300 + 200 ms
-    _, d = go(Mode.COOPERATIVE, member_ages_ms={}, neighbour_ages_ms={"B": 480.0}, link_delay_ms=200.0)
+    _, d = go(Mode.COOPERATIVE, member_ages_ms={}, link_ages_ms={"B": 480.0}, link_delay_ms=200.0)
     assert d.mode == Mode.COOPERATIVE
-    _, d = go(Mode.COOPERATIVE, member_ages_ms={}, neighbour_ages_ms={"B": 501.0}, link_delay_ms=200.0)
+    _, d = go(Mode.COOPERATIVE, member_ages_ms={}, link_ages_ms={"B": 501.0}, link_delay_ms=200.0)
     assert d.mode == Mode.FALLBACK and d.event is not None and "B: 501 ms > 500 ms" in d.event.reason
     # the own inputs keep stale_ms: the link's delay says nothing about the own GNSS
     _, d = go(Mode.COOPERATIVE, member_ages_ms={"own GNSS position": 350.0}, link_delay_ms=200.0)
     assert d.mode == Mode.FALLBACK and d.event is not None and "own GNSS position: 350 ms > 300 ms" in d.event.reason
     # not measured yet (0) or garbage (NaN, negative): no allowance
     for unknown in (0.0, math.nan, -50.0):
-        _, d = go(Mode.COOPERATIVE, member_ages_ms={}, neighbour_ages_ms={"B": 350.0}, link_delay_ms=unknown)
+        _, d = go(Mode.COOPERATIVE, member_ages_ms={}, link_ages_ms={"B": 350.0}, link_delay_ms=unknown)
         assert d.mode == Mode.FALLBACK, unknown
 
 
 def test_a_link_slower_than_the_bound_is_a_trigger_of_its_own() -> None:
-    _, d = go(Mode.COOPERATIVE, neighbour_ages_ms={"B": 100.0}, link_delay_ms=401.0)
+    _, d = go(Mode.COOPERATIVE, link_ages_ms={"B": 100.0}, link_delay_ms=401.0)
     assert d.mode == Mode.FALLBACK and d.event is not None
     assert "link too slow to cooperate: state RTT 401 ms > 400 ms" in d.event.reason
-    _, d = go(Mode.COOPERATIVE, neighbour_ages_ms={"B": 100.0}, link_delay_ms=math.inf)
+    _, d = go(Mode.COOPERATIVE, link_ages_ms={"B": 100.0}, link_delay_ms=math.inf)
     assert d.mode == Mode.FALLBACK
     with pytest.raises(ValueError):
         SafetyConfig(max_link_delay_ms=0.0)
+
+
+def test_the_fallback_always_stops_before_the_line_whatever_its_settings() -> None:
+    """Braking with the fallback's command, recomputed at 50 Hz, stops the vehicle before the entry line from
+    every start it chose to brake from (the supervisor never promised a stop it cannot make)."""
+    for p0 in (-250.0, -120.0, -60.0, -30.0, -22.0):
+        for v0 in (6.0, 10.0, 14.0):
+            for cfg in (CFG, replace(CFG, stop_factor=1.0, min_decel=0.1), replace(CFG, stop_factor=3.0)):
+                st, d = safety_step(SafetyState(mode=Mode.COOPERATIVE), inp(p=p0, v=v0, link_active=False), cfg)
+                if d.mode != Mode.FALLBACK:
+                    assert d.mode == Mode.FALLBACK_CONTINUE and d.required_decel > cfg.b_max
+                    continue
+                p, v, dt = p0, v0, 0.02
+                while v > 0:
+                    st, d = safety_step(st, inp(p=p, v=v, link_active=False), cfg)
+                    assert d.mode == Mode.FALLBACK and d.u_override is not None
+                    v = max(0.0, v + d.u_override * dt)
+                    p += v * dt
+                assert p < ENTRY, (p0, v0, cfg)
+
+
+def test_the_allowance_is_what_the_link_normally_delivers_a_retransmission_included() -> None:
+    # 5 % loss over TCP: the median 220 ms, the 99th percentile one retransmission (200 ms) later
+    base = dict(member_ages_ms={}, link_delay_ms=220.0, link_delay_p99_ms=430.0)
+    _, d = go(Mode.COOPERATIVE, link_ages_ms={"B": 720.0, "link status": 700.0}, **base)
+    assert d.mode == Mode.COOPERATIVE
+    _, d = go(Mode.COOPERATIVE, link_ages_ms={"B": 100.0, "link status": 740.0}, **base)
+    assert d.mode == Mode.FALLBACK and d.event is not None and "link status: 740 ms > 730 ms" in d.event.reason
+    # never more than twice max_link_delay_ms, however bad the tail
+    _, d = go(
+        Mode.COOPERATIVE, link_ages_ms={"B": 1150.0}, member_ages_ms={}, link_delay_ms=220.0, link_delay_p99_ms=5000.0
+    )
+    assert d.mode == Mode.FALLBACK and d.event is not None and "B: 1150 ms > 1100 ms" in d.event.reason
