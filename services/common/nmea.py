@@ -75,28 +75,25 @@ class LineFramer:
 
     def feed(self, data: bytes) -> list[bytes]:
         """Feed bytes; returns the complete lines (without terminators, empty lines skipped)."""
-        self.counters.bytes += len(data)
+        c = self.counters
+        c.bytes += len(data)
         out: list[bytes] = []
-        start = 0
-        n = len(data)
-        while start < n:
-            # find the next terminator (\r or \n)
-            i_n = data.find(b"\n", start)
-            i_r = data.find(b"\r", start)
-            if i_n < 0 and i_r < 0:
-                end = -1
-            elif i_n < 0:
-                end = i_r
-            elif i_r < 0:
-                end = i_n
+        pieces = data.replace(b"\r", b"\n").split(b"\n")  # every piece but the last ends at a terminator
+        last = pieces.pop()
+        buf = self._buf
+        limit = self.max_line
+        for piece in pieces:
+            if buf or self._discarding:  # a line begun in an earlier chunk, or being dropped
+                self._append(piece)
+                self._finish_line(out)
+            elif not piece:
+                continue  # an empty line (the \n of a \r\n)
+            elif len(piece) > limit:
+                c.too_long += 1  # dropped whole: it ends here
             else:
-                end = min(i_n, i_r)
-            if end < 0:
-                self._append(data[start:])
-                break
-            self._append(data[start:end])
-            self._finish_line(out)
-            start = end + 1
+                out.append(bytes(piece))
+                c.lines += 1
+        self._append(last)
         return out
 
     def flush(self) -> list[bytes]:

@@ -131,3 +131,38 @@ def test_framer_reset_drops_the_partial_line() -> None:
     assert fr.feed(b"$GPGGA,1234") == []
     fr.reset()
     assert fr.feed(b"$OK*00\n") == [b"$OK*00"] and fr.counters.lines == 1
+
+
+def _reference_framer_feed(fr: LineFramer, data: bytes) -> list[bytes]:
+    """The framer's general rule, a terminator at a time (what LineFramer.feed's split must equal)."""
+    fr.counters.bytes += len(data)
+    out: list[bytes] = []
+    start = 0
+    while start < len(data):
+        ends = [i for i in (data.find(b"\n", start), data.find(b"\r", start)) if i >= 0]
+        if not ends:
+            fr._append(data[start:])
+            break
+        end = min(ends)
+        fr._append(data[start:end])
+        fr._finish_line(out)
+        start = end + 1
+    return out
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.lists(
+        st.lists(st.sampled_from([b"\r", b"\n", b"\r\n", b"$GPA*00", b"x" * 9, b"y" * 20, b""]), max_size=12).map(
+            b"".join
+        ),
+        max_size=8,
+    ),
+    st.integers(8, 24),
+)
+def test_framer_split_equals_the_terminator_by_terminator_rule(chunks: list[bytes], limit: int) -> None:
+    fast, ref = LineFramer(max_line=limit), LineFramer(max_line=limit)
+    for chunk in chunks:
+        assert fast.feed(chunk) == _reference_framer_feed(ref, chunk)
+        assert fast.counters == ref.counters and fast._discarding == ref._discarding and fast._buf == ref._buf
+    assert fast.flush() == ref.flush()
