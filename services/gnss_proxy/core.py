@@ -89,17 +89,108 @@ class _Invalid(ValueError):
     pass
 
 
+# --- field access ---------------------------------------------------------------------------------------
+# pynmea2 converts a field each time it is read, through NMEASentence.__getattr__; the handlers below read
+# the fields through _field instead: the same rule (the field's converter, None for an empty field, the raw
+# text when the converter fails), with the look-up done once per sentence type and field, and the results
+# of the costly pure converters (fix time, date: strptime) and of pynmea2's degrees-minutes conversion
+# remembered per raw text (the GGA and RMC of one epoch carry the same time and position).
+_NO_CONVERTER = object()
+_FIELDS: dict[tuple[type, str], tuple[int, Any, bool]] = {}  # (type, field) -> (index, converter, memo?)
+_MEMO_MAX = 64
+_CONVERTED: dict[tuple[Any, str], Any] = {}  # (converter, raw text) -> its result, for _MEMO_CONVERTERS
+_MEMO_CONVERTERS: frozenset[Any] = frozenset()
+_DEGREES: dict[str, float] = {}  # raw ddmm.mmmm -> pynmea2's dm_to_sd
+_dm_to_sd: Any = None
+_pynmea2: Any = None
+
+
+def _load_pynmea2() -> Any:
+    global _pynmea2, _dm_to_sd, _MEMO_CONVERTERS
+    import pynmea2  # imported on first use (STYLE: optional deps at use)
+    from pynmea2 import nmea_utils
+
+    _dm_to_sd = nmea_utils.dm_to_sd
+    _MEMO_CONVERTERS = frozenset((nmea_utils.timestamp, nmea_utils.datestamp))
+    _pynmea2 = pynmea2
+    return pynmea2
+
+
+def _field_spec(cls: Any, name: str) -> tuple[int, Any, bool]:
+    try:
+        i = cls.name_to_idx[name]
+    except KeyError:
+        raise AttributeError(name) from None  # as pynmea2: not a field of this sentence type
+    f = cls.fields[i]
+    conv = f[2] if len(f) >= 3 else _NO_CONVERTER
+    spec = _FIELDS[(cls, name)] = (i, conv, conv in _MEMO_CONVERTERS)
+    return spec
+
+
+def _field(m: Any, name: str) -> Any:
+    """``getattr(m, name)`` for a field of a parsed pynmea2 sentence, as NMEASentence.__getattr__ gives it."""
+    spec = _FIELDS.get((type(m), name))
+    i, conv, memo = spec if spec is not None else _field_spec(type(m), name)
+    data = m.data
+    v = data[i] if i < len(data) else ""
+    if conv is _NO_CONVERTER:
+        return v
+    if v == "":
+        return None
+    if memo:
+        key = (conv, v)
+        try:
+            return _CONVERTED[key]
+        except KeyError:
+            pass
+        if len(_CONVERTED) >= _MEMO_MAX:
+            _CONVERTED.clear()
+        r = _CONVERTED[key] = _convert(conv, v)
+        return r
+    return _convert(conv, v)
+
+
+def _convert(conv: Any, v: str) -> Any:
+    try:
+        return conv(v)
+    except:  # noqa: E722  # pynmea2's own rule: whatever fails, the raw text
+        return v
+
+
+def _degrees(dm: str) -> float:
+    """pynmea2's dm_to_sd (ValueError for a value that is not ddmm.mmm), remembered per text."""
+    v = _DEGREES.get(dm)
+    if v is None:
+        v = float(_dm_to_sd(dm))
+        if len(_DEGREES) >= _MEMO_MAX:
+            _DEGREES.clear()
+        _DEGREES[dm] = v
+    return v
+
+
+def _field_or(m: Any, name: str, default: Any) -> Any:
+    """``getattr(m, name, default)`` for a field name (the default when the sentence type has no such field)."""
+    try:
+        return _field(m, name)
+    except AttributeError:
+        return default
+
+
 def _tod(m: Any) -> _dt.time:
-    t = getattr(m, "timestamp", None)
+    t = _field_or(m, "timestamp", None)
     if not isinstance(t, _dt.time):
         raise _Invalid(f"bad time field {t!r}")
     return t
 
 
 def _latlon(m: Any) -> tuple[float, float]:
-    if not m.lat or not m.lon or m.lat_dir not in ("N", "S") or m.lon_dir not in ("E", "W"):
+    lat_text, lon_text = _field(m, "lat"), _field(m, "lon")
+    lat_dir, lon_dir = _field(m, "lat_dir"), _field(m, "lon_dir")
+    if not lat_text or not lon_text or lat_dir not in ("N", "S") or lon_dir not in ("E", "W"):
         raise _Invalid("empty position fields")
-    lat, lon = float(m.latitude), float(m.longitude)
+    # pynmea2's LatLonFix.latitude / .longitude: dm_to_sd, signed by the direction
+    lat = _degrees(lat_text) if lat_dir == "N" else -_degrees(lat_text)
+    lon = _degrees(lon_text) if lon_dir == "E" else -_degrees(lon_text)
     if not (math.isfinite(lat) and math.isfinite(lon) and -90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
         raise _Invalid(f"position out of range ({lat}, {lon})")
     return lat, lon
@@ -120,6 +211,15 @@ def _course(deg: float | None) -> float | None:
     if not 0.0 <= deg <= 360.0:
         raise _Invalid(f"course/heading out of range: {deg}")
     return math.radians(deg) % (2.0 * math.pi)
+
+
+_EPOCH_ORDINAL = _dt.date(1970, 1, 1).toordinal()
+
+
+def _utc_seconds(date: _dt.date, us_of_day: int) -> float:
+    """``datetime.combine(date, time of day, tzinfo=UTC).timestamp()``, in integers: exactly what datetime
+    computes (whole microseconds since the epoch, one correctly rounded division), without the objects."""
+    return ((date.toordinal() - _EPOCH_ORDINAL) * 86_400_000_000 + us_of_day) / 1_000_000
 
 
 @dataclass
@@ -144,8 +244,7 @@ class NmeaDecoder:
     # -- input ------------------------------------------------------------------------------------
     def feed(self, line: bytes | str, now: float) -> list[Reading]:
         """Decode one line (terminator optional); returns the readings it completes."""
-        import pynmea2  # imported on first use (STYLE: optional deps at use)
-
+        pynmea2 = _pynmea2 or _load_pynmea2()
         c = self.counters
         c.sentences += 1
         if isinstance(line, bytes):
@@ -206,8 +305,7 @@ class NmeaDecoder:
                     date -= _dt.timedelta(days=1)
                 elif now_key - key > 43_200_000_000:
                     date += _dt.timedelta(days=1)
-        t = _dt.datetime.combine(date, tod.replace(tzinfo=None), tzinfo=_UTC).timestamp()
-        return key, t
+        return key, _utc_seconds(date, key)
 
     def _enter(self, tod: _dt.time, date: _dt.date | None, now: float) -> _Epoch:
         key, t = self._fix_time(tod, date, now)
@@ -252,7 +350,7 @@ class NmeaDecoder:
     # -- sentences --------------------------------------------------------------------------------
     def _gga(self, m: Any, now: float) -> list[Reading]:
         tod = _tod(m)
-        q = m.gps_qual
+        q = _field(m, "gps_qual")
         if isinstance(q, str):
             if q.strip() != "":
                 raise _Invalid(f"bad quality field {q!r}")
@@ -266,27 +364,29 @@ class NmeaDecoder:
 
     def _rmc(self, m: Any, now: float) -> list[Reading]:
         tod = _tod(m)
-        date = m.datestamp
+        date = _field(m, "datestamp")
         if date is not None and not isinstance(date, _dt.date):
             raise _Invalid(f"bad date field {date!r}")
-        if m.status not in ("A", "V"):
-            raise _Invalid(f"bad status {m.status!r}")
+        status = _field(m, "status")
+        if status not in ("A", "V"):
+            raise _Invalid(f"bad status {status!r}")
         if date is not None:
             self._date = date
             self._date_key = ((tod.hour * 60 + tod.minute) * 60 + tod.second) * 1_000_000 + tod.microsecond
         e = self._enter(tod, date, now)
-        mode = getattr(m, "mode_indicator", "") or ""
-        if m.status == "V" or mode == "N":
+        mode = _field_or(m, "mode_indicator", "") or ""
+        if status == "V" or mode == "N":
             return self._lost(e)
         lat, lon = _latlon(m)
-        knots = _opt_float(m.spd_over_grnd)
+        knots = _opt_float(_field(m, "spd_over_grnd"))
         out = self._position(e, lat, lon)
-        out += self._speed_course(e, None if knots is None else knots * _KNOT, _course(_opt_float(m.true_course)))
+        course = _course(_opt_float(_field(m, "true_course")))
+        out += self._speed_course(e, None if knots is None else knots * _KNOT, course)
         return out
 
     def _gns(self, m: Any, now: float) -> list[Reading]:
         tod = _tod(m)
-        mode = str(m.mode_indicator or "")
+        mode = str(_field(m, "mode_indicator") or "")
         e = self._enter(tod, None, now)
         if not mode or all(ch == "N" for ch in mode):
             return self._lost(e)
@@ -295,22 +395,22 @@ class NmeaDecoder:
 
     def _vtg(self, m: Any, now: float) -> list[Reading]:
         e = self._epoch
-        if (getattr(m, "faa_mode", "") or "") == "N":
+        if (_field_or(m, "faa_mode", "") or "") == "N":
             return []
-        kmph = _opt_float(m.spd_over_grnd_kmph)
+        kmph = _opt_float(_field(m, "spd_over_grnd_kmph"))
         if kmph is not None:
             speed: float | None = kmph / 3.6
         else:
-            kts = _opt_float(m.spd_over_grnd_kts)
+            kts = _opt_float(_field(m, "spd_over_grnd_kts"))
             speed = None if kts is None else kts * _KNOT
-        course = _course(_opt_float(m.true_track))
+        course = _course(_opt_float(_field(m, "true_track")))
         if e is None:
             return []
         return self._speed_course(e, speed, course)
 
     def _hdt(self, m: Any, now: float) -> list[Reading]:
         e = self._epoch
-        heading = _course(_opt_float(m.heading))
+        heading = _course(_opt_float(_field(m, "heading")))
         if e is None or heading is None or not e.valid:
             return []
         self._hdt_time = e.time

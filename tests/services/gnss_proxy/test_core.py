@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+from typing import Any
 
 import pytest
 from hypothesis import given, settings
@@ -170,3 +171,74 @@ def test_random_bytes_never_raise(data: bytes) -> None:
     d.feed(b"$" + data, NOW)
     c = d.counters
     assert c.sentences == 2
+
+
+# --- the decoder's field access equals pynmea2's own ---------------------------------------------------
+def _latlon_reference(m: Any) -> tuple[float, float]:
+    """The position through pynmea2's attributes (m.latitude: LatLonFix), as the decoder once read it."""
+    if not m.lat or not m.lon or m.lat_dir not in ("N", "S") or m.lon_dir not in ("E", "W"):
+        raise ValueError("empty position fields")
+    lat, lon = float(m.latitude), float(m.longitude)
+    if not (math.isfinite(lat) and math.isfinite(lon) and -90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        raise ValueError(f"position out of range ({lat}, {lon})")
+    return lat, lon
+
+
+_FIELD_SAMPLES = ["", "0", "A", "V", "N", "S", "E", "W", "T", "x", "nan", "12", "1x", "120000.10", "010524", "320299"]
+_FIELD_TEXT = st.one_of(
+    st.sampled_from(_FIELD_SAMPLES),
+    st.from_regex(r"\A[0-9]{1,5}\.[0-9]{1,6}\Z"),
+    st.text(alphabet="0123456789.-+eE", max_size=10),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(["GGA", "RMC", "GNS", "VTG", "HDT"]), st.lists(_FIELD_TEXT, max_size=16))
+def test_field_access_equals_pynmea2_getattr(kind: str, data: list[str]) -> None:
+    import pynmea2
+
+    from services.gnss_proxy import core
+
+    core._pynmea2 or core._load_pynmea2()
+    m = pynmea2.TalkerSentence.sentence_types[kind]("GN", kind, data)
+    for _, name, *_ in type(m).fields:
+        for _ in range(2):  # the second read may come from the memo
+            got, want = core._field(m, name), getattr(m, name)
+            assert type(got) is type(want) and (got == want or got != got and want != want), name
+    with pytest.raises(AttributeError):
+        core._field(m, "no_such_field")
+    assert core._field_or(m, "no_such_field", "d") == "d"
+    if isinstance(m, pynmea2.nmea_utils.LatLonFix):  # the decoder's position equals pynmea2's latitude/longitude
+        try:
+            want_pos: object = _latlon_reference(m)
+        except ValueError:
+            want_pos = "invalid"
+        try:
+            got_pos: object = core._latlon(m)
+        except ValueError:
+            got_pos = "invalid"
+        assert got_pos == want_pos
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.dates(), st.times())
+def test_fix_time_in_integers_equals_datetime(date: dt.date, tod: dt.time) -> None:
+    from services.gnss_proxy.core import _utc_seconds
+
+    key = ((tod.hour * 60 + tod.minute) * 60 + tod.second) * 1_000_000 + tod.microsecond
+    assert _utc_seconds(date, key) == dt.datetime.combine(date, tod, tzinfo=dt.UTC).timestamp()
+
+
+def test_field_access_equals_pynmea2_getattr_for_every_field_and_sample() -> None:
+    import pynmea2
+
+    from services.gnss_proxy import core
+
+    core._pynmea2 or core._load_pynmea2()
+    for kind in ("GGA", "RMC", "GNS", "VTG", "HDT"):
+        cls = pynmea2.TalkerSentence.sentence_types[kind]
+        for i, (_, name, *_) in enumerate(cls.fields):
+            for text in _FIELD_SAMPLES:
+                m = cls("GN", kind, [""] * i + [text])
+                got, want = core._field(m, name), getattr(m, name)
+                assert type(got) is type(want) and (got == want or got != got and want != want), (kind, name, text)
