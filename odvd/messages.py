@@ -90,6 +90,7 @@ class _Codec:
         "native",
         "checked",
         "in_range",
+        "fields_plan",
     )
 
     def __init__(self, spec: MessageSpec, cls: type[Message], framed: type[Message]) -> None:
@@ -109,10 +110,68 @@ class _Codec:
         self.nested: tuple[tuple[str, _Codec], ...] = ()  # nested fields whose type has narrow integers
         self.checked = False  # has narrow integers, here or nested: decoding and encoding check their range
         self.in_range: Callable[[Any], bool] = _always  # compiled once every codec exists
+        self.fields_plan: _FieldsPlan | None = None  # MessageSet.encode_fields' fast path (set once native is known)
 
 
 def _always(msg: Any) -> bool:
     return True
+
+
+#: (leading nested fields: name and tag; then every other field: name and the one Python type it must have)
+_FieldsPlan = tuple[tuple[tuple[str, bytes], ...], tuple[tuple[str, type], ...]]
+#: ODVD types whose value protobuf writes exactly as the compiled encoder does when it has this Python type
+#: (float is not here: protobuf narrows a double that overflows float32 to inf, the encoder refuses it)
+_EXACT_TYPE: dict[str, type] = {t: int for t in _INT_BITS if t != "char"} | {
+    "bool": bool,
+    "double": float,
+    "string": str,
+    "bytes": bytes,
+}
+
+
+def _fields_plan(codec: _Codec) -> _FieldsPlan | None:
+    """How :meth:`MessageSet.encode_fields` may let protobuf write a native message type from field values:
+    its leading nested fields given as bytes are copied in, and protobuf serializes the rest, which must all
+    be scalars of a type in :data:`_EXACT_TYPE`.  None: not a native type, or one of another shape."""
+    if not codec.native:
+        return None
+    fields = codec.spec.fields
+    k = 0
+    while k < len(fields) and fields[k].is_message:
+        k += 1
+    rest = []
+    for f in fields[k:]:
+        t = _EXACT_TYPE.get(f.type)
+        if t is None:
+            return None
+        rest.append((f.name, t))
+    return tuple((f.name, _tag(f.id, 2)) for f in fields[:k]), tuple(rest)
+
+
+def _encode_planned(codec: _Codec, plan: _FieldsPlan, values: Mapping[str, Any]) -> bytes | None:
+    """The payload of ``values`` by :func:`_fields_plan`, or None if they do not fit it (the caller then runs
+    the compiled encoder, which decides as it always has)."""
+    lead, rest = plan
+    parts: list[bytes] = []
+    for name, tag in lead:
+        v = values[name]
+        if v.__class__ is not bytes:
+            return None
+        parts += (tag, uvarint(len(v)), v)
+    kwargs = {}
+    for name, t in rest:
+        v = values[name]
+        if v.__class__ is not t:
+            return None
+        kwargs[name] = v
+    try:
+        msg = codec.cls(**kwargs)  # every field given, so every one is present and written
+    except (ValueError, TypeError):  # out of the field's range, or text that is not UTF-8
+        return None
+    if codec.checked and not codec.in_range(msg):
+        return None
+    parts.append(msg.SerializePartialToString())  # partial: the leading nested fields are not in it
+    return b"".join(parts)
 
 
 def _compile_range_check(codec: _Codec) -> Callable[[Any], bool]:
@@ -254,6 +313,8 @@ class MessageSet:
                 if c.native and any(f.is_message and not self._codecs[f.type].native for f in c.spec.fields):
                     c.native = False
                     changed = True
+        for c in self._codecs.values():
+            c.fields_plan = _fields_plan(c)
 
     def _in_dependency_order(self) -> list[_Codec]:
         """Every codec after the codecs of its nested types (the message graph has no cycles)."""
@@ -521,6 +582,11 @@ class MessageSet:
             if key not in values:
                 raise EncodeError(f"{codec.spec.name} has no field {key!r}")
             values[key] = value
+        plan = codec.fields_plan
+        if plan is not None:  # protobuf's serializer writes libcluon's bytes (see _fields_plan)
+            fast = _encode_planned(codec, plan, values)
+            if fast is not None:
+                return fast
         try:
             return codec.encode(SimpleNamespace(**values))
         except EncodeError:

@@ -466,3 +466,62 @@ def test_the_fast_path_is_not_taken_for_partial_messages_or_out_of_range_values(
     odd = MessageSet([parse_odvd("message T [id = 7] { uint32 b [id = 2]; uint32 a [id = 1]; }", "t.odvd")])
     t = odd.new("T", a=1, b=2)
     assert not odd._codec("T").native and odd.encode(t) == bytes.fromhex("10020801")
+
+
+# --- MessageSet.encode_fields: protobuf's serializer for native types, the compiled encoder otherwise -----
+def _odd_value(ftype: str) -> st.SearchStrategy[object]:
+    """A field value as a caller might pass it: right, out of range, or of another type."""
+    return st.one_of(
+        _field_strategy(ftype) if not ms._codecs.get(ftype) else st.binary(max_size=20),
+        st.integers(-(2**65), 2**65),
+        st.booleans(),
+        st.floats(),
+        st.text(max_size=5),
+        st.sampled_from(["\udc80", b"\xff", None, 3.0]),
+    )
+
+
+def _compiled_encode_fields(name: str, values: dict[str, object]) -> object:
+    """What encode_fields gives with the compiled libcluon encoder only: the payload, or EncodeError."""
+    from types import SimpleNamespace
+
+    codec = ms._codec(name)
+    try:
+        return codec.encode(SimpleNamespace(**{**codec.defaults, **values}))
+    except Exception:
+        return EncodeError
+
+
+@pytest.mark.parametrize("name", [n for n in ms.names if ms._codec(n).fields_plan is not None])
+@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_encode_fields_fast_path_writes_the_compiled_encoders_bytes(name: str, data: st.DataObject) -> None:
+    spec = ms.spec(name)
+    right = data.draw(st.booleans())
+    values = {
+        f.name: data.draw(_field_strategy(f.type) if right and not f.is_message else _odd_value(f.type))
+        for f in spec.fields
+        if data.draw(st.booleans())
+    }
+    for f in spec.fields:
+        if f.is_message and f.name in values and right:
+            values[f.name] = ms.encode(ms.from_dict(f.type, data.draw(_message_strategy(ms.spec(f.type)))))
+    try:
+        got: object = ms.encode_fields(name, **values)
+    except EncodeError:
+        got = EncodeError
+    assert got == _compiled_encode_fields(name, values)
+
+
+def test_encode_fields_takes_the_fast_path_for_the_replayed_neighbour_state() -> None:
+    from odvd import messages
+
+    codec = ms._codec("cic.NeighbourState")
+    assert codec.fields_plan is not None
+    values = {**codec.defaults, "status": b"\x0a\x02ab", "nodeId": 3, "globalTimestamp": -5, "active": True}
+    assert messages._encode_planned(codec, codec.fields_plan, values) == _compiled_encode_fields(
+        "cic.NeighbourState", values
+    )
+    assert messages._encode_planned(codec, codec.fields_plan, {**values, "clockStatus": 256}) is None  # uint8
+    assert messages._encode_planned(codec, codec.fields_plan, {**values, "nodeId": 2**32}) is None
+    assert messages._encode_planned(codec, codec.fields_plan, {**values, "active": 1}) is None  # not a bool
