@@ -100,6 +100,8 @@ class ClockOffsetEstimator:
         self.samples = 0
         self.jumps = 0
         self.rejected = 0
+        self._memo: tuple[float, int, ClockEstimate] | None = None  # the last estimate: (now, version, it)
+        self._version = 0  # +1 at every change of the samples or the jump state
 
     def sample(self, t1_us: int, t2_us: int, t3_us: int, t4_us: int, now: float) -> ClockSample | None:
         """One round trip (µs; see the module doc).  Returns the sample, or None if it is not one."""
@@ -109,6 +111,7 @@ class ClockOffsetEstimator:
             return None
         s = ClockSample(now, ((t2_us - t1_us) + (t3_us - t4_us)) / 2.0, float(delay))
         self.samples += 1
+        self._version += 1
         best = self._current(now)
         if best is not None and not self._agrees(s, best, now):
             self._disagree.append(s)
@@ -146,10 +149,23 @@ class ClockOffsetEstimator:
             return None
         best = self._best
         if best is None:
-            best = self._best = min(samples, key=lambda x: x.delay_us + self.drift * (now - x.at) * 1e6)
+            drift = self.drift
+            # the sample of least delay + drift since (the first of equals), with the very float operations of
+            # min(samples, key=lambda x: x.delay_us + drift * (now - x.at) * 1e6), in a third of the time
+            keys = [x.delay_us + drift * (now - x.at) * 1e6 for x in samples]
+            best = self._best = samples[keys.index(min(keys))]
         return best
 
     def estimate(self, now: float) -> ClockEstimate:
+        """The offset estimate now (the same object again for the same ``now`` and samples: it is frozen)."""
+        memo = self._memo
+        if memo is not None and memo[0] == now and memo[1] == self._version:
+            return memo[2]
+        est = self._estimate(now)
+        self._memo = (now, self._version, est)
+        return est
+
+    def _estimate(self, now: float) -> ClockEstimate:
         best = self._current(now)
         if best is None:
             return ClockEstimate(0, math.inf, ClockStatus.UNKNOWN, "no round trip to Hermes yet")

@@ -116,3 +116,42 @@ def test_timestamps_that_are_not_a_round_trip_are_refused() -> None:
     assert est.rejected == 4 and est.estimate(1.0).status is ClockStatus.UNKNOWN
     with pytest.raises(ValueError):
         ClockOffsetEstimator(max_uncertainty_ms=0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    st.lists(
+        st.tuples(
+            st.booleans(),  # a round trip, or an estimate only
+            st.floats(0.0, 3.0),  # time step (s)
+            st.floats(-500.0, 500.0),  # offset (ms)
+            st.floats(0.0, 80.0),  # uplink (ms)
+            st.floats(0.0, 80.0),  # downlink (ms)
+        ),
+        max_size=90,
+    ),
+    st.integers(1, 8),
+)
+def test_the_estimate_is_that_of_the_least_delay_sample_computed_afresh(
+    steps: list[tuple[bool, float, float, float, float]], max_samples: int
+) -> None:
+    """The estimator remembers its best sample and its last estimate: each estimate must equal the one a
+    fresh search of the window gives (min by delay plus drift, the first of equals), twice in a row."""
+    import copy
+
+    est = ClockOffsetEstimator(max_samples=max_samples, window_s=5.0, max_age_s=8.0, hold_s=1.0, drift_ppm=500.0)
+    now = 0.0
+    for trip, dt, offset, up, down in steps:
+        now += dt
+        if trip:
+            round_trip(est, now, offset, up, down)
+        fresh = copy.deepcopy(est)
+        fresh._memo = None
+        fresh._best = None
+        got = est.estimate(now)
+        assert est.estimate(now) is got
+        assert got == fresh.estimate(now)
+        samples = fresh._samples
+        if samples:
+            want = min(samples, key=lambda x: x.delay_us + fresh.drift * (now - x.at) * 1e6)
+            assert fresh._best is want
