@@ -16,7 +16,7 @@ import statistics
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import yaml
 
@@ -96,6 +96,15 @@ def checksum8(data: bytes, algorithm: str) -> int:
 
 
 CHECKSUMS = ("crc8-sae-j1850", "xor8", "sum8")
+_MEMO_SIZE = 512  # entries of each of CanMapping's memos of cantools' results
+
+
+def _remember(memo: dict[Any, Any], key: Any, value: Any) -> None:
+    if len(memo) >= _MEMO_SIZE:
+        memo.clear()  # a new set of frames (another run, a changing value): start again
+    memo[key] = value
+
+
 _COMBINE: dict[str, Callable[[list[float]], float]] = {
     "mean": statistics.fmean,
     "min": min,
@@ -136,6 +145,18 @@ class CommandSpec:
     checksum: str | None = None
     checksum_algorithm: str = "crc8-sae-j1850"
     constants: Mapping[str, float] = field(default_factory=dict)
+
+
+class _EncodePlan(NamedTuple):
+    """What encoding a message needs, looked up once: its cantools message, name and id, each signal's range,
+    its alive counter (signal, modulus), and whether its encodings may be remembered."""
+
+    message: Any
+    name: str
+    frame_id: int
+    ranges: tuple[tuple[str, float, float], ...]
+    counter: tuple[str, int] | None
+    memo: bool
 
 
 @dataclass(frozen=True)
@@ -179,6 +200,13 @@ class CanMapping:
         self._by_id: dict[tuple[int, bool], Any] = {}
         self._range_cache: dict[str, tuple[tuple[str, float, float], ...]] = {}
         self._signal_cache: dict[tuple[str, str, str], int] = {}
+        # cantools' results remembered per input (it is a pure function of the message and the bytes or the
+        # values; frames repeat: the switches, the pedals, a steady speed); see _remember
+        self._readings_memo: dict[tuple[int, bool, bytes], dict[str, float]] = {}
+        self._command_memo: dict[tuple[int, bool, bytes], CommandFrame] = {}
+        self._encode_memo: dict[tuple[str, tuple[float, ...]], bytes] = {}
+        self._plans: dict[str, _EncodePlan] = {}  # message name -> what encoding it needs, looked up once
+        self._checksummed: dict[bytes, bytes] = {}  # a command frame with checksum 0 -> with its checksum
         self._readings_by_msg: dict[str, list[ReadingSpec]] = {}
         for spec in self.readings.values():
             self._readings_by_msg.setdefault(spec.message, []).append(spec)
@@ -371,6 +399,10 @@ class CanMapping:
 
         Raises :class:`DecodeFailure` if the frame does not decode or a value is not finite.
         """
+        key = (frame_id, is_extended, data if data.__class__ is bytes else bytes(data))
+        hit = self._readings_memo.get(key)
+        if hit is not None:
+            return dict(hit)
         m = self._by_id.get((frame_id, is_extended))
         if m is None:
             return None
@@ -387,6 +419,7 @@ class CanMapping:
             if not math.isfinite(v):
                 raise DecodeFailure(f"{m.name}: {spec.kind} is not finite")
             out[spec.kind] = v
+        _remember(self._readings_memo, key, dict(out))
         return out
 
     def decode_driver(
@@ -416,6 +449,10 @@ class CanMapping:
         c = self.command
         if c is None:
             return None
+        key = (frame_id, is_extended, data if data.__class__ is bytes else bytes(data))
+        hit = self._command_memo.get(key)
+        if hit is not None:
+            return hit  # frozen
         m = self._by_id.get((frame_id, is_extended))
         if m is None or m.name != c.message:
             return None
@@ -428,13 +465,15 @@ class CanMapping:
         a = c.scale * float(sig[c.acceleration]) + c.offset
         if not math.isfinite(a):
             raise DecodeFailure(f"{m.name}: acceleration is not finite")
-        return CommandFrame(
+        frame = CommandFrame(
             acceleration=a,
             enable=bool(int(sig[c.enable])) if c.enable else True,
             mode=int(sig[c.mode]) if c.mode else 1,
             counter=int(sig[c.counter]) if c.counter else None,
             checksum_ok=ok,
         )
+        _remember(self._command_memo, key, frame)
+        return frame
 
     def _byte_of(self, m: Any, signal: str) -> int:
         key = (m.name, signal, "byte")
@@ -471,17 +510,45 @@ class CanMapping:
             self._range_cache[m.name] = r
         return r
 
+    def _plan(self, name: str) -> _EncodePlan:
+        plan = self._plans.get(name)
+        if plan is None:
+            m = self._message(name, "message")
+            cname = self.counters.get(name)
+            plan = self._plans[name] = _EncodePlan(
+                m,
+                name,
+                int(m.frame_id),
+                self._ranges(m),
+                (cname, 1 << m.get_signal_by_name(cname).length) if cname else None,
+                # 0.0 and -0.0 are one key of the memo: only integer signals encode them alike
+                not any(sg.conversion.is_float for sg in m.signals),
+            )
+        return plan
+
     def _encode(self, m: Any, values: Mapping[str, float]) -> bytes:
+        return self._encode_plan(self._plan(m.name), values)
+
+    def _encode_plan(self, plan: _EncodePlan, values: Mapping[str, float]) -> bytes:
         full: dict[str, float] = {}
         get = values.get
-        for name, lo, hi in self._ranges(m):
+        for name, lo, hi in plan.ranges:
             v = float(get(name, 0.0))
             if v - v != 0.0:  # NaN or infinite: 0, as if absent
                 v = 0.0
             full[name] = lo if v < lo else (hi if v > hi else v)
+        if plan.memo:
+            # the raw integers cantools packs (its own conversion): equal ones are equal frames
+            key = (plan.name, tuple(full.values()))
+            hit = self._encode_memo.get(key)
+            if hit is not None:
+                return hit
         # every value is clamped to its signal's range above: cantools' own range check (strict) would only
         # repeat it, at a third of the encoding's cost
-        return bytes(m.encode(full, scaling=True, strict=False))
+        data = bytes(plan.message.encode(full, scaling=True, strict=False))
+        if plan.memo:
+            _remember(self._encode_memo, key, data)
+        return data
 
     def encode_command(
         self, acceleration: float, *, enable: bool, mode: int = 1, counter: int = 0
@@ -490,7 +557,8 @@ class CanMapping:
         c = self.command
         if c is None:
             raise MappingError(f"{self.source}: no command message in the mapping")
-        m = self._message(c.message, "command.message")
+        plan = self._plan(c.message)
+        m = plan.message
         values: dict[str, float] = dict(c.constants)
         values[c.acceleration] = (acceleration - c.offset) / c.scale
         if c.enable:
@@ -501,11 +569,17 @@ class CanMapping:
             values[c.counter] = float(counter % (1 << self._bits_of(m, c.counter)))
         if c.checksum:
             values[c.checksum] = 0.0
-        data = bytearray(self._encode(m, values))
+        data = self._encode_plan(plan, values)
         if c.checksum:
-            i = self._byte_of(m, c.checksum)
-            data[i] = checksum8(bytes(data[:i] + data[i + 1 :]), c.checksum_algorithm)
-        return int(m.frame_id), bytes(data)
+            summed = self._checksummed.get(data)
+            if summed is None:
+                i = self._byte_of(m, c.checksum)
+                frame = bytearray(data)
+                frame[i] = checksum8(bytes(frame[:i] + frame[i + 1 :]), c.checksum_algorithm)
+                summed = bytes(frame)
+                _remember(self._checksummed, data, summed)
+            data = summed
+        return plan.frame_id, data
 
     def encode_readings(self, values: Mapping[str, float], counter: int = 0) -> list[tuple[int, bytes]]:
         """Frames carrying the given readings (``{kind: cic value}``), one per message; for the vehicle side.
@@ -514,21 +588,24 @@ class CanMapping:
         the same value (e.g. all four wheel speeds).  Alive counters in ``counters`` get ``counter``.
         """
         per_msg: dict[str, dict[str, float]] = {}
+        readings = self.readings
         for kind, value in values.items():
-            spec = self.readings.get(kind)
+            spec = readings.get(kind)
             if spec is None:
                 continue
-            d = per_msg.setdefault(spec.message, {})
+            d = per_msg.get(spec.message)
+            if d is None:
+                d = per_msg[spec.message] = {}
+            raw = spec.to_dbc(value)
             for s in spec.signals:
-                d[s] = spec.to_dbc(value)
+                d[s] = raw
         out = []
         for name, sigvals in per_msg.items():
-            m = self._message(name, "message")
-            cname = self.counters.get(name)
-            if cname:
-                bits = m.get_signal_by_name(cname).length
-                sigvals[cname] = float(counter % (1 << bits))
-            out.append((int(m.frame_id), self._encode(m, sigvals)))
+            plan = self._plan(name)
+            alive = plan.counter
+            if alive is not None:
+                sigvals[alive[0]] = float(counter % alive[1])
+            out.append((plan.frame_id, self._encode_plan(plan, sigvals)))
         return out
 
     def message_of(self, kind: str) -> str | None:

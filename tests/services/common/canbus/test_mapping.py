@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import cantools
 import pytest
@@ -273,3 +275,92 @@ def test_can_options() -> None:
     }
     with pytest.raises(CanConfigError):
         parse_can_options(["novalue"])
+
+
+# --- the memos of cantools' results: always what a mapping with empty memos gives ----------------------
+def _fresh(m: CanMapping) -> CanMapping:
+    return CanMapping(m.db, m.readings, m.command, m.counters, source=m.source, dbc_path=m.dbc_path)
+
+
+def _outcome(fn: Callable[..., object], *args: object, **kw: object) -> tuple[object, ...]:
+    try:
+        return ("ok", fn(*args, **kw))
+    except Exception as exc:
+        return ("raised", type(exc), str(exc))
+
+
+_VALUE = st.one_of(st.sampled_from([0.0, -0.0, 1.5, 10.0, -3.25, math.nan, math.inf, 1e9]), st.floats())
+_KINDS = ["ground_speed", "acceleration", "accelerator_pedal", "brake_pedal", "driver_override", "automation_enable"]
+_OP = st.one_of(
+    st.tuples(st.just("encode_readings"), st.dictionaries(st.sampled_from(_KINDS), _VALUE), st.integers(0, 40)),
+    st.tuples(st.just("encode_command"), _VALUE, st.booleans(), st.integers(0, 3), st.integers(0, 40)),
+    st.tuples(
+        st.sampled_from(["decode_readings", "decode_command", "decode_driver"]),
+        st.sampled_from([0x0A0, 0x0B0, 0x0C0, 0x0D0, 0x0E0, 0x123]),
+        st.one_of(st.sampled_from([b"\x00" * 8, b"\x01\x00", b"\xff" * 8, b"\x00" * 3]), st.binary(max_size=9)),
+    ),
+)
+
+
+def _apply(m: CanMapping, op: tuple[Any, ...]) -> tuple[object, ...]:
+    name = op[0]
+    if name == "encode_readings":
+        return _outcome(m.encode_readings, op[1], counter=op[2])
+    if name == "encode_command":
+        return _outcome(m.encode_command, op[1], enable=op[2], mode=op[3], counter=op[4])
+    return _outcome(getattr(m, str(name)), op[1], op[2])
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(_OP, max_size=30))
+def test_remembered_results_equal_a_fresh_mapping(ops: list[tuple[Any, ...]]) -> None:
+    m = _fresh(M)
+    for op in ops:
+        got, want = _apply(m, op), _apply(_fresh(M), op)
+        assert got == want, op
+        if got[0] == "ok" and isinstance(got[1], dict):
+            got[1]["ground_speed"] = -1.0  # the caller's dict is its own: the memo's is not touched
+    for op in ops:  # and again, now from the memos
+        assert _apply(m, op) == _apply(_fresh(M), op), op
+
+
+def test_remembered_results_tell_frames_and_messages_apart() -> None:
+    """Every input that differs in one part only (a byte, the id, the counter, the message) after another."""
+    ops: list[tuple[Any, ...]] = []
+    for fid in (0x0A0, 0x0B0, 0x0C0, 0x0D0, 0x0E0):
+        for data in (b"\x00" * 8, b"\xff" * 8, b"\x00" * 7 + b"\x01", b"\x01" + b"\x00" * 7, b"\x03\x00"):
+            ops += [(name, fid, data) for name in ("decode_readings", "decode_command", "decode_driver")]
+    for counter in (0, 1, 2, 17):
+        for acc in (0.0, -0.0, 1.5):
+            ops.append(("encode_command", acc, True, 1, counter))
+            ops.append(("encode_readings", dict.fromkeys(_KINDS, acc), counter))
+            ops += [("encode_readings", {k: acc}, counter) for k in _KINDS]
+    m = _fresh(M)
+    for op in ops + ops:
+        assert _apply(m, op) == _apply(_fresh(M), op), op
+
+
+FLOAT_DBC = """VERSION ""
+
+NS_ :
+
+BS_:
+
+BU_: GW
+
+BO_ 1280 Imu: 8 GW
+ SG_ AccX : 0|32@1- (1,0) [-1000|1000] "m/s^2" GW
+
+SIG_VALTYPE_ 1280 AccX : 1;
+"""
+
+
+def test_a_float_signal_keeps_the_sign_of_zero(tmp_path: Path) -> None:
+    (tmp_path / "f.dbc").write_text(FLOAT_DBC)
+    doc = {"dbc": "f.dbc", "readings": {"acceleration": {"message": "Imu", "signal": "AccX"}}}
+    p = tmp_path / "f.yaml"
+    p.write_text(yaml.safe_dump(doc))
+    m = CanMapping.load(p)
+    plus = m.encode_readings({"acceleration": 0.0})
+    minus = m.encode_readings({"acceleration": -0.0})  # 0.0 == -0.0: the memo must not answer for it
+    assert plus != minus and minus == _fresh(m).encode_readings({"acceleration": -0.0})
