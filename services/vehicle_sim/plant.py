@@ -263,6 +263,7 @@ class VehicleModel:
         self._last_counter: int | None = None
         self._stuck_u: float | None = None
         self._sched_on: set[int] = set()
+        self._fast_kinds: tuple[CanMapping, frozenset[str]] | None = None  # a mapping, the kinds of its fast frames
         if self.speed_profile is None:
             self.speed_profile = SpeedProfile(self.v0)
 
@@ -408,8 +409,14 @@ class VehicleModel:
             return []
         values = self.can_readings()
         if tick % SLOW_FRAME_DIVIDER != 0:
-            fast = {mapping.message_of("ground_speed"), mapping.message_of("acceleration")}
-            values = {k: v for k, v in values.items() if mapping.message_of(k) in fast}
+            known = self._fast_kinds
+            if known is not None and known[0] is mapping:
+                fast_kinds = known[1]
+            else:  # the kinds that share a message with the speed or the acceleration, found once per mapping
+                fast = {mapping.message_of("ground_speed"), mapping.message_of("acceleration")}
+                fast_kinds = frozenset(k for k in values if mapping.message_of(k) in fast)
+                self._fast_kinds = (mapping, fast_kinds)
+            values = {k: v for k, v in values.items() if k in fast_kinds}
         return mapping.encode_readings(values, counter=tick)
 
     def can_readings(self) -> dict[str, float]:
