@@ -206,7 +206,6 @@ class CanMapping:
         self._command_memo: dict[tuple[int, bool, bytes], CommandFrame] = {}
         self._encode_memo: dict[tuple[str, tuple[float, ...]], bytes] = {}
         self._plans: dict[str, _EncodePlan] = {}  # message name -> what encoding it needs, looked up once
-        self._checksummed: dict[bytes, bytes] = {}  # a command frame with checksum 0 -> with its checksum
         self._readings_by_msg: dict[str, list[ReadingSpec]] = {}
         for spec in self.readings.values():
             self._readings_by_msg.setdefault(spec.message, []).append(spec)
@@ -529,7 +528,9 @@ class CanMapping:
     def _encode(self, m: Any, values: Mapping[str, float]) -> bytes:
         return self._encode_plan(self._plan(m.name), values)
 
-    def _encode_plan(self, plan: _EncodePlan, values: Mapping[str, float]) -> bytes:
+    def _encode_plan(self, plan: _EncodePlan, values: Mapping[str, float], *, remember: bool = True) -> bytes:
+        """The frame of ``values`` (clamped to the signals' ranges), from the memo when these values were
+        encoded before (``remember``: use the memo)."""
         full: dict[str, float] = {}
         get = values.get
         for name, lo, hi in plan.ranges:
@@ -537,8 +538,8 @@ class CanMapping:
             if v - v != 0.0:  # NaN or infinite: 0, as if absent
                 v = 0.0
             full[name] = lo if v < lo else (hi if v > hi else v)
-        if plan.memo:
-            # the raw integers cantools packs (its own conversion): equal ones are equal frames
+        memo = remember and plan.memo
+        if memo:
             key = (plan.name, tuple(full.values()))
             hit = self._encode_memo.get(key)
             if hit is not None:
@@ -546,7 +547,7 @@ class CanMapping:
         # every value is clamped to its signal's range above: cantools' own range check (strict) would only
         # repeat it, at a third of the encoding's cost
         data = bytes(plan.message.encode(full, scaling=True, strict=False))
-        if plan.memo:
+        if memo:
             _remember(self._encode_memo, key, data)
         return data
 
@@ -569,17 +570,13 @@ class CanMapping:
             values[c.counter] = float(counter % (1 << self._bits_of(m, c.counter)))
         if c.checksum:
             values[c.checksum] = 0.0
-        data = self._encode_plan(plan, values)
+        # not remembered: the alive counter changes every frame and a controller's request is continuous, so
+        # on a vehicle the memo would cost more than it saves
+        data = bytearray(self._encode_plan(plan, values, remember=False))
         if c.checksum:
-            summed = self._checksummed.get(data)
-            if summed is None:
-                i = self._byte_of(m, c.checksum)
-                frame = bytearray(data)
-                frame[i] = checksum8(bytes(frame[:i] + frame[i + 1 :]), c.checksum_algorithm)
-                summed = bytes(frame)
-                _remember(self._checksummed, data, summed)
-            data = summed
-        return plan.frame_id, data
+            i = self._byte_of(m, c.checksum)
+            data[i] = checksum8(bytes(data[:i] + data[i + 1 :]), c.checksum_algorithm)
+        return plan.frame_id, bytes(data)
 
     def encode_readings(self, values: Mapping[str, float], counter: int = 0) -> list[tuple[int, bytes]]:
         """Frames carrying the given readings (``{kind: cic value}``), one per message; for the vehicle side.
