@@ -28,7 +28,9 @@ One step
    A member reported inactive (``NeighbourState.active`` false) or flagging its own inputs stale
    (``VehicleStatus.inputsStale``) counts as stale at once.
 4. Command: cooperative -> the consensus law (:func:`~services.controller.law.step_one`: prediction and
-   boundary layer as configured, saturation to ``[-b_max, a_max]``, jerk limit ``law.j_max``); fallback
+   boundary layer as configured, saturation to ``[-b_max, a_max]``, jerk limit ``law.j_max``), no higher
+   than the conflict-area guard allows (:func:`~services.controller.safety.conflict_area_guard`: not into
+   the conflict area before the predecessor in the platoon has left it); fallback
    -> the supervisor's braking (saturated, never jerk-limited: its stopping distance assumes it starts at
    once); fallback-continue, idle (outside the zone) and crossed -> hold speed (or track ``cruise_speed``),
    saturated and jerk-limited; passive (human-driven) -> no request at all.
@@ -55,7 +57,14 @@ from services.common.geometry import Intersection, Path
 from services.controller import law
 from services.controller.law import LawConfig, LawError
 from services.controller.platoon import MemberInfo, PlatoonControl, VirtualPlatoon, has_crossed
-from services.controller.safety import Mode, SafetyConfig, SafetyEvent, SafetyInputs, SafetySupervisor
+from services.controller.safety import (
+    Mode,
+    SafetyConfig,
+    SafetyEvent,
+    SafetyInputs,
+    SafetySupervisor,
+    conflict_area_guard,
+)
 
 __all__ = [
     "AUTOMATION_AUTONOMOUS",
@@ -84,6 +93,7 @@ MAX_SPEED_MPS = 100.0
 MAX_ABS_ACCEL = 50.0
 MAX_LENGTH_M = 100.0
 MAX_STEP_DT_S = 0.1  # longest time step used for jerk limiting and dead reckoning
+MAX_ORDER_PREDICTION_S = 1.0  # the platoon order sees a neighbour at most this far ahead of its state
 WRONG_WAY_COST_M = 1000.0  # path matching: penalty for a path that runs against the heading
 HEADING_COST_M_PER_RAD = 10.0  # path matching: cost of a heading difference
 AMBIGUOUS_M = 1.0  # path matching: a runner-up this close in cost makes the match ambiguous
@@ -282,6 +292,7 @@ class ControllerCore:
         self._link_t: float | None = None
         self._link_delay_ms = 0.0  # the link's median state RTT (LinkStatus.stateRttP50), 0 until measured
         self._link_delay_p99_ms = 0.0  # and its 99th percentile (stateRttP99)
+        self._guarding: str | None = None  # the predecessor the conflict-area guard waits for
         self._u_prev: float | None = None
         self._t_prev: float | None = None
         self._graph_key: tuple[int, bytes] | None = None
@@ -308,6 +319,8 @@ class ControllerCore:
             "mode_changes": 0,
             "forgotten": 0,
             "waiting_for_path": 0,
+            "guard_engaged": 0,  # times the conflict-area guard started to wait for a predecessor
+            "guard_steps": 0,  # steps it lowered the law's command
         }
 
     # -- times ----------------------------------------------------------------------------------------
@@ -599,7 +612,11 @@ class ControllerCore:
             # a silent or inactive member stays connected (and stale) until forgotten;
             # a vehicle not yet in the platoon must be active, its time on this vehicle's clock, to join
             connected = (nb.active and nb.clock_ok) or nb.whoami in members_before
-            infos.append(MemberInfo(nb.whoami, nb.p, nb.length, nb.ca_exit, nb.proximity, connected, nb.human))
+            # where it is now, as the own position is: an order from the own fresh position against the
+            # others' states as sampled (a round trip ago) puts every vehicle ahead of its near-equals, and two
+            # vehicles would each take the other's slot
+            p_now = nb.p + nb.v * min(max(now - nb.t_valid, 0.0), MAX_ORDER_PREDICTION_S)
+            infos.append(MemberInfo(nb.whoami, p_now, nb.length, nb.ca_exit, nb.proximity, connected, nb.human))
         order = self.platoon.update(infos, self.control)
         rank_opt = self.platoon.rank(cfg.whoami)
         in_zone = own_info.distance <= self.r_cz
@@ -653,6 +670,12 @@ class ControllerCore:
         request = not cfg.human
         if mode == Mode.COOPERATIVE and rank_opt is not None:
             u = self._consensus(rank_opt, v, members, graph, now, dt)
+            cap = self._guard(order, rank_opt, p, v, path.ca_entry, now)
+            binding = cap is not None and cap < u
+            self._note_guard(order[rank_opt - 1] if binding else None)
+            if cap is not None and binding:
+                u = max(cap, -cfg.b_max)
+                self.counters["guard_steps"] += 1
         elif mode == Mode.FALLBACK:
             u = min(
                 max(decision.u_override if decision.u_override is not None else -cfg.comfort_decel, -cfg.b_max),
@@ -682,6 +705,32 @@ class ControllerCore:
         )
         self.last = res
         return res
+
+    def _guard(
+        self, order: tuple[str, ...], rank: int, p: float, v: float, ca_entry: float, now: float
+    ) -> float | None:
+        """The conflict-area guard's limit on the command (:func:`~services.controller.safety.conflict_area_guard`):
+        the predecessor in the platoon, predicted to now, must have left the conflict area before the own
+        arrival."""
+        if rank == 0 or self.cfg.human:
+            return None
+        ahead = self.neighbours.get(order[rank - 1])
+        if ahead is None:
+            return None
+        age = min(max(now - ahead.t_valid, 0.0), 1.0)
+        clears_in = _time_to_travel(ahead.ca_exit + ahead.length - ahead.p, ahead.v, ahead.a) - age
+        return conflict_area_guard(p, v, ca_entry, max(clears_in, 0.0), self.supervisor.cfg)
+
+    def _note_guard(self, waiting_for: str | None) -> None:
+        """Log (and count) when the guard starts to hold the vehicle back, and when it lets go."""
+        if waiting_for == self._guarding:
+            return
+        if waiting_for is not None:
+            self.counters["guard_engaged"] += 1
+            log.info("conflict-area guard: waiting for %s to leave the conflict area", waiting_for)
+        else:
+            log.info("conflict-area guard released")
+        self._guarding = waiting_for
 
     def _waiting(self, now: float, dt: float, v: float) -> StepResult:
         """No own position yet: idle, and (autonomous) a comfortable deceleration request."""
@@ -773,3 +822,16 @@ class ControllerCore:
 
     def speed_source_in_use(self, now: float) -> str:
         return self._speed_reading(now)[1]
+
+
+def _time_to_travel(s: float, v: float, a: float) -> float:
+    """Time to cover ``s`` metres from speed ``v`` at constant acceleration ``a`` (0 if ``s <= 0``; inf if
+    the vehicle stops first: a predecessor braking at the line is not about to clear it)."""
+    if s <= 0.0:
+        return 0.0
+    if abs(a) < 1e-6:
+        return s / v if v > 0.05 else math.inf
+    disc = v * v + 2.0 * a * s
+    if disc < 0.0:
+        return math.inf
+    return (math.sqrt(disc) - v) / a

@@ -27,6 +27,12 @@ harder than that keeps the platoon's formation for when the data comes back (a 1
 line costs 0.5 m/s, not 2.5).  If ``v^2 / (2 d)`` exceeds ``b_max`` (or the front is already past the line)
 the vehicle holds its speed and continues across (mode 3).  Recovery to cooperative once all data is fresh
 again (optionally for ``recover_after_ms``).  Every mode change yields a :class:`SafetyEvent` with a reason.
+
+The conflict-area guard (:func:`conflict_area_guard`) is the last line while cooperative: the law's formation
+puts every vehicle's predecessor out of the conflict area before it arrives, but nothing in the law itself
+forbids entering early (a start it could not sort out in time, a human driver ahead slowing down).  So a
+vehicle whose predecessor will still be inside when it arrives brakes to stop before the line, as late as
+``guard_decel`` allows, and drives on when the predecessor has cleared.
 """
 
 from __future__ import annotations
@@ -45,11 +51,14 @@ __all__ = [
     "SafetyInputs",
     "SafetyState",
     "SafetySupervisor",
+    "conflict_area_guard",
     "required_decel",
     "safety_step",
 ]
 
 log = logging.getLogger(__name__)
+
+GUARD_GAIN = 2.0  # 1/s, how fast the guard pulls the speed under its envelope
 
 
 class Mode(IntEnum):
@@ -71,12 +80,19 @@ class SafetyConfig:
     max_link_delay_ms: float = 400.0  # a slower link (median state RTT) is a trigger of its own
     stop_factor: float = 1.5  # fallback: brake this many times harder than the stop at the line needs
     min_decel: float = 0.5  # m/s^2, and at least this hard
+    guard_decel: float = 1.5  # m/s^2: the guard brakes once a stop before the line needs this much
+    guard_margin_s: float = 0.1  # the predecessor must have cleared this long before the own arrival
+    guard_horizon_s: float = 5.0  # the guard acts this close to the arrival (before that: the law's job)
 
     def __post_init__(self) -> None:
         if self.stale_ms <= 0 or self.comfort_decel <= 0 or self.b_max <= 0 or not self.max_link_delay_ms > 0:
             raise ValueError("stale_ms, comfort_decel, b_max and max_link_delay_ms must be > 0")
         if not self.stop_factor >= 1.0 or not 0.0 < self.min_decel <= self.b_max:
             raise ValueError("stop_factor must be >= 1 and min_decel in (0, b_max]")
+        if not 0.0 < self.guard_decel <= self.b_max or not self.guard_margin_s >= 0.0:
+            raise ValueError("guard_decel must be in (0, b_max] and guard_margin_s >= 0")
+        if not self.guard_horizon_s > 0.0:
+            raise ValueError("guard_horizon_s must be > 0")
         if self.stop_margin_m < 0 or self.recover_after_ms < 0:
             raise ValueError("stop_margin_m and recover_after_ms must be >= 0")
 
@@ -131,6 +147,46 @@ def required_decel(v: float, distance: float) -> float:
     if distance <= 0.0:
         return math.inf
     return v * v / (2.0 * distance)
+
+
+def conflict_area_guard(
+    p: float, v: float, ca_entry: float, predecessor_clears_in_s: float, cfg: SafetyConfig
+) -> float | None:
+    """The most a cooperative vehicle may accelerate (m/s^2) so that it does not enter the conflict area
+    before its predecessor in the platoon has left it; None when there is no such limit.
+
+    ``predecessor_clears_in_s``: until the predecessor's rear passes its exit (0 once it has, inf if it is
+    stopping first).  Within ``guard_horizon_s`` of the own arrival (at the current speed), an arrival
+    before ``T = clears_in + guard_margin_s`` is put back to ``T``: the constant acceleration that reaches
+    the entry line at ``T``, ``2 (d - v T) / T^2`` (gentle when the arrival is only a little early, a creep
+    forward from a standstill), or, where that would stop the vehicle first, the stop before the line.  A
+    predecessor that is not going to clear keeps the vehicle able to stop before the line: a speed envelope
+    ``sqrt(2 guard_decel d)``, braking along the stop profile once on it.  No limit when stopping before the
+    line would need more than ``b_max`` (too late: it would stop inside).
+    """
+    to_entry = ca_entry - p
+    if predecessor_clears_in_s <= 0.0 or to_entry <= 0.0:  # cleared, or the own front is already in
+        return None
+    d = to_entry - cfg.stop_margin_m  # to the stop line
+    if math.isinf(predecessor_clears_in_s):
+        b = _stop_decel(v, d, to_entry)
+        if b > cfg.b_max:
+            return None
+        if b >= cfg.guard_decel:
+            return -b
+        return GUARD_GAIN * (math.sqrt(2.0 * cfg.guard_decel * max(d, 0.0)) - v)
+    t_clear = predecessor_clears_in_s + cfg.guard_margin_s
+    if v > 0.1 and (to_entry / v >= t_clear or to_entry / v > cfg.guard_horizon_s):
+        return None
+    cap = 2.0 * (to_entry - v * t_clear) / (t_clear * t_clear)
+    if v + cap * t_clear < 0.0:  # that deceleration stops the vehicle before t_clear: stop before the line
+        cap = -_stop_decel(v, d, to_entry)
+    return None if cap < -cfg.b_max else cap
+
+
+def _stop_decel(v: float, d_stop: float, to_entry: float) -> float:
+    """Deceleration to stop at the stop line, or (already past it) before the entry line itself."""
+    return required_decel(v, d_stop) if d_stop > 0.0 else required_decel(v, to_entry)
 
 
 def _trigger(inp: SafetyInputs, cfg: SafetyConfig) -> str | None:

@@ -15,7 +15,7 @@ from services.common.geometry import Intersection
 from services.controller import law
 from services.controller.core import ControllerConfig, ControllerCore, match_path
 from services.controller.law import LawConfig
-from services.controller.safety import Mode
+from services.controller.safety import Mode, required_decel
 from tests.services.controller.lan import INTERSECTION_FILE
 
 MS = default_message_set()
@@ -299,3 +299,43 @@ def test_a_newcomer_whose_time_is_not_on_this_vehicles_clock_does_not_join_until
     feed(core, t, ("south_north", -129.6, 10.0), {"FH16": ("west_east", -119.6, 10.0)}, 3)
     res = core.step(t)
     assert (res.mode, res.platoon_size) == (Mode.COOPERATIVE, 3)
+
+
+def test_two_vehicles_at_nearly_the_same_distance_agree_on_the_order_over_a_delayed_link() -> None:
+    """XC90 is truly 1 m closer to the centre than S90.  Each hears of the other 0.3 s late (2.7 m at 9 m/s):
+    ordered by the own fresh position against the other's as sampled, each would put itself first and both
+    would take slot 0.  Seen where the other is now, both agree."""
+    t = T0 + 0.3
+    ranks = {}
+    for me, (my_path, my_p), (other, other_path, other_p) in (
+        ("XC90", ("west_east", -100.0), ("S90", "north_south", -101.0)),
+        ("S90", ("north_south", -101.0), ("XC90", "west_east", -100.0)),
+    ):
+        core = ControllerCore(ControllerConfig(whoami=me, path=my_path), INTER)
+        lat, lon = INTER.wgs84_at(my_path, my_p)
+        core.on_heading(INTER.path(my_path).heading_at(my_p) % (2 * math.pi), t, t)
+        core.on_wgs84(lat, lon, t, t)
+        core.on_speed("can", 9.0, t, t)
+        core.on_link_status(1, t)
+        sampled = other_p - 9.0 * 0.3  # where it was 0.3 s ago
+        assert core.on_neighbour(neighbour_msg(other, other_path, sampled, 9.0, T0, node=10, seq=1), 10, T0, t)
+        res = core.step(t)
+        ranks[me] = res.rank
+        assert res.order == ("XC90", "S90")
+    assert ranks == {"XC90": 0, "S90": 1}
+
+
+def test_a_follower_does_not_enter_while_its_predecessor_stands_in_the_conflict_area() -> None:
+    """FH16 (first in the platoon) has stopped in the middle of the conflict area; XC90, 30 m before the line
+    at 10 m/s with fresh data, is cooperative but brakes along the stop profile rather than follow the law."""
+    core = ControllerCore(ControllerConfig(whoami="XC90", path="west_east"), INTER)
+    feed(core, T0, ("west_east", -30.0, 10.0), {"FH16": ("south_north", 0.0, 0.0)}, 1)
+    res = core.step(T0)
+    assert res.mode == Mode.COOPERATIVE and res.order == ("FH16", "XC90")
+    entry = INTER.path("west_east").ca_entry
+    assert res.u == pytest.approx(-required_decel(10.0, entry + 30.0 - 1.0), abs=1e-6)
+    assert core.counters["guard_engaged"] == 1
+    # FH16 drives out: the guard lets go
+    t = T0 + 0.02
+    feed(core, t, ("west_east", -29.8, 10.0), {"FH16": ("south_north", 30.0, 10.0)}, 2)
+    assert core.step(t).u > -0.5

@@ -13,6 +13,7 @@ from services.controller.safety import (
     SafetyInputs,
     SafetyState,
     SafetySupervisor,
+    conflict_area_guard,
     required_decel,
     safety_step,
 )
@@ -213,3 +214,41 @@ def test_the_allowance_is_what_the_link_normally_delivers_a_retransmission_inclu
         Mode.COOPERATIVE, link_ages_ms={"B": 1150.0}, member_ages_ms={}, link_delay_ms=220.0, link_delay_p99_ms=5000.0
     )
     assert d.mode == Mode.FALLBACK and d.event is not None and "B: 1150 ms > 1100 ms" in d.event.reason
+
+
+def test_the_conflict_area_guard_stops_a_vehicle_whose_predecessor_is_still_inside() -> None:
+    """A follower at 10 m/s whose predecessor leaves the conflict area only after it would arrive: from where
+    a stop needs the guard's deceleration it brakes along the stop profile, stops before the line, waits,
+    and drives on once the predecessor has cleared.  With the predecessor out in time it never interferes."""
+    cfg = CFG
+    assert conflict_area_guard(-200.0, 10.0, ENTRY, 6.0, cfg) is None  # arrives in 19 s, it clears in 6
+    assert conflict_area_guard(-60.0, 10.0, ENTRY, 2.0, cfg) is None  # arrives in 5.1 s, it clears in 2
+    assert conflict_area_guard(-60.0, 10.0, ENTRY, 0.0, cfg) is None  # cleared
+    assert conflict_area_guard(-9.0, 10.0, ENTRY, 6.0, cfg) is None  # too late to stop before the line
+    assert conflict_area_guard(-200.0, 10.0, ENTRY, 30.0, cfg) is None  # 19 s away: the law's job yet
+    # a little early (arrives in 4.7 s, it clears in 5): arrive at 5.1 s with a gentle, constant deceleration
+    gentle = conflict_area_guard(-55.0, 10.0, ENTRY, 5.0, cfg)
+    assert gentle == pytest.approx(2 * ((55.0 + ENTRY) - 10.0 * 5.1) / 5.1**2) and -0.3 < gentle < 0
+    # far too early (it clears in 30 s): that deceleration would stop it first, so the stop before the line
+    assert conflict_area_guard(-30.0, 10.0, ENTRY, 30.0, cfg) == pytest.approx(-required_decel(10.0, 30.0 + ENTRY - 1))
+    # waiting at the line: creep forward to arrive as it clears
+    creep = conflict_area_guard(-9.0, 0.0, ENTRY, 3.0, cfg)
+    assert creep == pytest.approx(2 * (9.0 + ENTRY) / 3.1**2)
+    # a predecessor that stops before clearing: keep able to stop (an envelope), the stop profile once on it
+    envelope = conflict_area_guard(-200.0, 10.0, ENTRY, math.inf, cfg)
+    assert envelope is not None and envelope > 10.0
+    assert conflict_area_guard(-30.0, 10.0, ENTRY, math.inf, cfg) == pytest.approx(-required_decel(10.0, 21.335))
+    assert conflict_area_guard(-9.0, 0.0, ENTRY, math.inf, cfg) == pytest.approx(2.0 * math.sqrt(2 * 1.5 * 0.335))
+    p, v, t, dt = -80.0, 10.0, 0.0, 0.02
+    clears_at, entered_at, v_min = 14.0, None, v
+    while t < 20.0:
+        cap = conflict_area_guard(p, v, ENTRY, max(clears_at - t, 0.0), cfg)
+        u = 1.0 if cap is None else min(1.0, cap)  # a law that wants to go on at +1 m/s^2
+        assert cap is None or cap >= -cfg.b_max
+        v = min(max(0.0, v + u * dt), 12.0)
+        p += v * dt
+        t += dt
+        v_min = min(v_min, v)
+        if entered_at is None and p > ENTRY:
+            entered_at = t
+    assert v_min < 0.5 and entered_at is not None and clears_at < entered_at < clears_at + 1.0

@@ -48,6 +48,8 @@ def test_the_paper_scenario_forms_before_the_conflict_area(
     assert m["crossing_order"] == ["FH16", "XC90", "S90"] == m["virtual_platoon_order"]
     assert m["min_gap_at_ca_entry_m"] >= robust.r
     assert fallback_outcome(run) == "none"
+    # the formation alone kept them apart: the conflict-area guard never had to hold anyone back
+    assert all(c.get("guard_engaged") == 0 for w, c in run.counters.items() if w != "hermes")
     # the RTT the vehicles measured: the network's plus the wait for Hermes' 20 Hz tick
     rtts = [x for tr in run.traces.values() for x in tr.rtt_ms]
     assert rtt_ms - 10.0 <= float(np.median(rtts)) <= rtt_ms + 10.0 + 50.0 + 5.0
