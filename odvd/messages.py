@@ -400,7 +400,8 @@ class MessageSet:
         codec = self._codec(msg)
         if codec.native and msg.IsInitialized() and (not codec.checked or codec.in_range(msg)):
             msg.DiscardUnknownFields()  # libcluon skips unknown ids when it decodes: they never come back
-            return msg.SerializeToString()  # type: ignore[no-any-return]
+            out: bytes = msg.SerializeToString()
+            return out
         try:
             return codec.encode(msg)
         except EncodeError:

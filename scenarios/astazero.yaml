@@ -15,7 +15,8 @@ law:                                          # finite-time consensus law
   eps_v: 0.0                                  # m/s, boundary layer of the speed term
   predict: false                              # predict neighbour states to the present
   j_max: null                                 # m/s^3 command jerk limit (null: off)
-  exponents: paper                            # paper: sig(e)^(2a/(1+a)), sig(dv)^a; homogeneous: swapped
+  exponents: homogeneous                      # sig(e)^a, sig(dv)^(2a/(1+a)): finite time (the README's
+                                              # controller section); paper: the paper's sig(e)^(2a/(1+a)), sig(dv)^a
   # For delayed 5G data use `predict: true, eps_p: 1.0, eps_v: 0.5` (or `cic sim ... --predict --eps-p 1
   # --eps-v 0.5`): the exact law on sampled, delayed data is biased (neighbours look behind) and chatters;
   # see benchmarks/bench_controller.py for the conflict rates with and without.

@@ -95,7 +95,7 @@ class LawError(ValueError):
 
 @dataclass(frozen=True)
 class LawConfig:
-    """Parameters of the consensus law (defaults: the paper's Table II, exact law)."""
+    """Parameters of the consensus law (defaults: the paper's Table II, exact law, in the finite-time form)."""
 
     alpha: float = 0.1
     h: float = 0.8  # s, time gap on the follower's own speed
@@ -110,9 +110,11 @@ class LawConfig:
     max_prediction_s: float = 1.0  # never extrapolate further than this
     j_max: float | None = None  # m/s^3 jerk limit of the command (None: off)
     # "paper": position exponent 2a/(1+a), speed exponent a (the law as written in the paper).
-    # "homogeneous": position exponent a, speed exponent 2a/(1+a): the homogeneous form of negative degree
-    # (Bhat & Bernstein) that provably converges in finite time; the paper form only decays polynomially.
-    exponents: Exponents = "paper"
+    # "homogeneous" (the default): position exponent a, speed exponent 2a/(1+a): the homogeneous form of
+    # negative degree (Bhat & Bernstein 2005; Li, Du & Lin 2011) that provably converges in finite time; the
+    # paper form only decays polynomially.  The deployed-code Monte Carlo (README, controller) settles more
+    # often and more smoothly with it.
+    exponents: Exponents = "homogeneous"
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha < 1.0:

@@ -115,7 +115,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--exponents",
         choices=("paper", "homogeneous"),
         default=None,
-        help="paper: sig(e)^(2a/(1+a)), sig(dv)^a (default); homogeneous: swapped",
+        help="homogeneous (default): sig(e)^a, sig(dv)^(2a/(1+a)), finite time; paper: the paper's "
+        "sig(e)^(2a/(1+a)), sig(dv)^a",
     )
     lw.add_argument("--k-p", type=_finite, default=None, help="position gain (default 1)")
     lw.add_argument("--k-v", type=_finite, default=None, help="speed gain (default 1)")

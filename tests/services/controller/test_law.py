@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from services.controller import law
-from services.controller.law import LawConfig, LawError, NeighbourStates
+from services.controller.law import Exponents, LawConfig, LawError, NeighbourStates, Topology
 
 # 4^(2/3), 2^(2/3) for alpha = 0.5 (position exponent 2a/(1+a) = 2/3, speed exponent a = 1/2)
 C4 = 4.0 ** (2.0 / 3.0)  # 2.519842...
@@ -20,7 +20,7 @@ def test_two_vehicles_by_hand() -> None:
     # gap behind the leader: r + h v1 + L0 = 10 + 9 + 5 = 24 (the follower's own speed), so D_10 = -24.
     # x_10 = p1 - p0 - D_10 = -20 - 0 + 24 = 4 (4 m too close); v1 - v0 = -1.
     # u_1 = -sig(4)^(2/3) - sig(-1)^(1/2) = -2.5198 + 1 = -1.5198 ; u_0 = -u_1 = +1.5198.
-    cfg = LawConfig(alpha=0.5, h=1.0, r=10.0)
+    cfg = LawConfig(alpha=0.5, h=1.0, r=10.0, exponents="paper")
     u = law.consensus_input([0.0, -20.0], [10.0, 9.0], [5.0, 4.6], cfg)
     np.testing.assert_allclose(u, [C4 - 1.0, -(C4 - 1.0)], rtol=1e-12)
     assert u[1] == pytest.approx(-1.5198421, abs=1e-6)
@@ -35,10 +35,10 @@ def test_three_vehicles_complete_and_chain_by_hand() -> None:
     #   u2 = -[sig(2) + sig(4)] - [sig(1) + sig(1)] = -(C2 + C4) - 2 = -6.1072
     # chain (0-1, 1-2):
     #   u0 = -sig(2) - sig(0) = -C2 ; u1 = same as complete ; u2 = -sig(4) - sig(1) = -C4 - 1
-    cfg = LawConfig(alpha=0.5, h=0.0, r=10.0, include_length=False)
+    cfg = LawConfig(alpha=0.5, h=0.0, r=10.0, include_length=False, exponents="paper")
     p, v, ln = [0.0, -12.0, -18.0], [10.0, 10.0, 11.0], [4.0, 4.0, 4.0]
     np.testing.assert_allclose(law.consensus_input(p, v, ln, cfg), [1.0, C2 + C4 + 1.0, -(C2 + C4) - 2.0], rtol=1e-12)
-    chain = LawConfig(alpha=0.5, h=0.0, r=10.0, include_length=False, topology="chain")
+    chain = LawConfig(alpha=0.5, h=0.0, r=10.0, include_length=False, topology="chain", exponents="paper")
     np.testing.assert_allclose(law.consensus_input(p, v, ln, chain), [-C2, C2 + C4 + 1.0, -C4 - 1.0], rtol=1e-12)
 
 
@@ -167,14 +167,21 @@ def test_step_one_and_step_all_share_the_core() -> None:
     jerk=st.booleans(),
 )
 def test_step_one_fast_path_is_the_vectorised_law(
-    m: int, seed: int, exponents: str, topology: str, predict: bool, include_length: bool, eps: bool, jerk: bool
+    m: int,
+    seed: int,
+    exponents: Exponents,
+    topology: Topology,
+    predict: bool,
+    include_length: bool,
+    eps: bool,
+    jerk: bool,
 ) -> None:
     """step_one's plain-Python path (small platoons) gives what law.step gives for the same view, in every
     configuration: prediction (with vehicles braking to a stop), both exponent forms, both topologies."""
     cfg = LawConfig(
         alpha=0.5,
-        exponents=exponents,  # type: ignore[arg-type]
-        topology=topology,  # type: ignore[arg-type]
+        exponents=exponents,
+        topology=topology,
         predict=predict,
         include_length=include_length,
         eps_p=0.5 if eps else 0.0,
@@ -244,9 +251,10 @@ def test_config_validation() -> None:
         LawConfig(eps_p=-1.0)
     with pytest.raises(LawError):
         law.step_one(3, 0.0, 0.0, NeighbourStates.from_lists([0.0], [0.0], [0.0], [0.0], [4.0]), 0.0, LawConfig(), 2, 4)
-    assert LawConfig(alpha=0.5).beta_p == pytest.approx(2 / 3) and LawConfig(alpha=0.5).beta_v == 0.5
-    hom = LawConfig(alpha=0.5, exponents="homogeneous")
-    assert hom.beta_p == 0.5 and hom.beta_v == pytest.approx(2 / 3)
+    paper = LawConfig(alpha=0.5, exponents="paper")
+    assert paper.beta_p == pytest.approx(2 / 3) and paper.beta_v == 0.5
+    hom = LawConfig(alpha=0.5)  # the default: the finite-time form
+    assert hom.exponents == "homogeneous" and hom.beta_p == 0.5 and hom.beta_v == pytest.approx(2 / 3)
 
 
 DT = 4e-3
@@ -301,7 +309,7 @@ def test_finite_time_convergence_ideal() -> None:
 
 def test_paper_exponents_only_converge_polynomially() -> None:
     """Documented finding: with the paper's exponent assignment the ideal loop is not finite-time."""
-    cfg = LawConfig(alpha=0.5, h=0.0, r=10.0, include_length=False)
+    cfg = LawConfig(alpha=0.5, h=0.0, r=10.0, include_length=False, exponents="paper")
     err = _ideal_errors(cfg, 14.0)
     t2 = _first_below(err, 1e-2)
     assert t2 < 14.0
