@@ -1,0 +1,127 @@
+"""The safety figures, from the deployed code: Monte Carlo cells of ``cic sim``'s default model.
+
+Every run is the services' own cores on a simulated clock (:mod:`tools.sim.deployed`) with the demo's law
+settings, randomised as :mod:`tools.sim.montecarlo` says (starts, tick phases, clock offsets up to
++-50 ms, the truck driver's +-1 m/s, a 1 s outage in 10 % of runs).  Prints, per cell, conflicts with the
+95 % upper bound on the conflict probability, the settled-before-the-conflict-area rate, settling times,
+jerk RMS, the fallback's outcomes and the measured state RTT; and the wall time per 1000 runs.
+
+1. ``--cells``: state RTT 0, 70 and 200 ms x loss 0 and 5 %, 10 ms jitter (``--runs`` per cell).
+2. ``--exponents``: the paper's exponents against the finite-time form at 0, 70 and 200 ms: the paper
+   scenario itself and a Monte Carlo of ``--exponent-runs``.
+
+Run: ``.venv/bin/python -m benchmarks.bench_sim_deployed [--runs N] [--cells] [--exponents] [--json F]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from benchmarks.support import REPO
+from services.common.scenario import Scenario
+from services.controller.law import ROBUST_LAW, LawConfig
+from tools.analysis.metrics import compute_metrics, summarise_monte_carlo
+from tools.sim.deployed import NetworkModel, RunSpec, fallback_outcome, simulate_deployed
+from tools.sim.montecarlo import DeployedMonteCarlo, deployed_monte_carlo
+
+SCENARIO = REPO / "scenarios" / "astazero.yaml"
+RTTS = (0.0, 70.0, 200.0)
+LOSSES = (0.0, 0.05)
+JITTER_MS = 10.0
+
+
+def _law(sc: Scenario, exponents: str | None = None) -> LawConfig:
+    section = {**sc.law, **ROBUST_LAW}
+    if exponents is not None:
+        section["exponents"] = exponents
+    return LawConfig.from_mapping(section, source=sc.source)
+
+
+def _row(label: str, s: dict[str, Any], wall: float) -> str:
+    st = s["settling_time_s"]
+    bound = s["conflict_probability_upper_95"] * 100
+    per_1000 = wall / max(1, s["runs"]) * 1000
+    return (
+        f"{label:24s} conflicts {s['runs_with_conflict']:4d}/{s['runs']:<5d} (95 % bound {bound:5.2f} %)"
+        f" | settled before CA {s['settled_before_ca_rate'] * 100:5.1f} %"
+        f" | settling p50 {st['p50']} s p95 {st['p95']} s | jerk RMS {s['steady_jerk_rms_mean']:.3f} m/s^3"
+        f" | min gap at entry {s['min_gap_at_ca_entry_m']} m | fallback {s.get('fallback_outcomes')}"
+        f" | state RTT p50 {s.get('state_rtt_p50_ms_median')} ms | {wall:6.1f} s ({per_1000:5.0f} s/1000)"
+    )
+
+
+def bench_cells(sc: Scenario, runs: int, workers: int | None, seed: int) -> dict[str, Any]:
+    print(f"\n== 1. Monte Carlo cells, {runs} deployed-code runs each ==", flush=True)
+    law = _law(sc)
+    out: dict[str, Any] = {}
+    for rtt in RTTS:
+        for loss in LOSSES:
+            mc = DeployedMonteCarlo(network=NetworkModel.state_rtt(rtt, jitter_ms=JITTER_MS, loss=loss))
+            t0 = time.perf_counter()
+            per = deployed_monte_carlo(sc, runs, mc, seed=seed, law_cfg=law, workers=workers)
+            wall = time.perf_counter() - t0
+            s = summarise_monte_carlo(per)
+            s["wall_s"] = wall
+            s["settled_before_ca_rate_without_outage"] = sum(
+                m["settled_before_ca"] for m in per if not m["outage"]
+            ) / max(1, sum(not m["outage"] for m in per))
+            out[f"rtt{rtt:g}_loss{loss:g}"] = s
+            print(_row(f"RTT {rtt:3.0f} ms, loss {loss * 100:2.0f} %", s, wall), flush=True)
+    return out
+
+
+def bench_exponents(sc: Scenario, runs: int, workers: int | None, seed: int) -> dict[str, Any]:
+    print(f"\n== 2. exponents: the paper scenario, then {runs} randomised runs, per state RTT ==", flush=True)
+    out: dict[str, Any] = {}
+    for form in ("paper", "homogeneous"):
+        law = _law(sc, form)
+        for rtt in RTTS:
+            net = NetworkModel.state_rtt(rtt, jitter_ms=JITTER_MS)
+            run = simulate_deployed(sc, RunSpec(network=net, seed=seed), law=law)
+            m = compute_metrics(run.result)[0]
+            mc = DeployedMonteCarlo(network=net)
+            t0 = time.perf_counter()
+            s = summarise_monte_carlo(deployed_monte_carlo(sc, runs, mc, seed=seed, law_cfg=law, workers=workers))
+            wall = time.perf_counter() - t0
+            out[f"{form}/rtt{rtt:g}"] = {"paper_scenario": m, "fallback": fallback_outcome(run), "monte_carlo": s}
+            print(
+                f"{form:11s} RTT {rtt:3.0f} ms | paper scenario: settling {m['settling_time_s']} s, settled "
+                f"before CA {m['settled_before_ca']}, jerk RMS {m['steady_jerk_rms']:.3f}, conflicts "
+                f"{m['ca_conflicts']}",
+                flush=True,
+            )
+            print("   " + _row(f"{runs} runs", s, wall), flush=True)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--runs", type=int, default=1000, help="runs per Monte-Carlo cell (default 1000)")
+    ap.add_argument("--exponent-runs", type=int, default=200, help="runs per exponent comparison (default 200)")
+    ap.add_argument("--cells", action="store_true", help="the Monte-Carlo cells")
+    ap.add_argument("--exponents", action="store_true", help="the exponent comparison")
+    ap.add_argument("--workers", type=int, default=None, help="processes (default: CPUs)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    args = ap.parse_args()
+    if not (args.cells or args.exponents):
+        args.cells = args.exponents = True
+    sc = Scenario.load(SCENARIO)
+    print(f"{os.cpu_count()} CPUs, workers {args.workers or os.cpu_count()}", flush=True)
+    out: dict[str, Any] = {}
+    if args.exponents:
+        out["exponents"] = bench_exponents(sc, args.exponent_runs, args.workers, args.seed)
+    if args.cells:
+        out["cells"] = bench_cells(sc, args.runs, args.workers, args.seed)
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2, default=str))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
