@@ -7,14 +7,17 @@ This kernel has no netem, so tests, benchmarks and the demo put a :class:`LinkEm
         url = f"ws://127.0.0.1:{emu.port}/v1/vehicles"
         ...
         emu.set_delay(50, jitter_ms=5)   # both directions
+        emu.set_loss(0.05)               # 5 % of the segments are lost: each comes again one RTO later
         emu.stall(0.5)                   # hold every byte for 0.5 s (a radio stall: the TCP stays open)
         emu.cut(refuse_for=1.0)          # reset every connection, refuse new ones for 1 s (a link loss)
 
 Each direction of each connection is a FIFO: a chunk read at time t is due at t + delay + jitter, and is
 released at max(its due time, the previous chunk's release), so jitter never reorders bytes within a TCP
 stream (as on a real link, where TCP delivers in order).  Jitter is uniform in [-jitter, +jitter] around
-the delay, clamped at zero.  A direction buffers at most ``max_buffer`` bytes; above that it stops reading,
-so TCP back-pressure reaches the sender as it would through a slow link.
+the delay, clamped at zero.  Loss is what TCP makes of it: a chunk "lost" (with probability ``loss``, again
+for each retransmission) is due one retransmission timeout (``rto_ms``, Linux's minimum 200 ms) later, and
+holds back every byte behind it; nothing is dropped.  A direction buffers at most ``max_buffer`` bytes;
+above that it stops reading, so TCP back-pressure reaches the sender as it would through a slow link.
 """
 
 from __future__ import annotations
@@ -59,6 +62,14 @@ class LinkCounters:
 class _Shape:
     delay: float = 0.0  # s
     jitter: float = 0.0  # s
+    loss: float = 0.0  # probability that a chunk is lost (and sent again rto later)
+    rto: float = 0.2  # s
+
+    def due(self, now: float, rng: random.Random) -> float:
+        d = self.delay + rng.uniform(-self.jitter, self.jitter) if self.jitter else self.delay
+        while self.loss and rng.random() < self.loss:
+            d += self.rto
+        return now + max(0.0, d)
 
 
 class _Pipe:
@@ -89,8 +100,7 @@ class _Pipe:
             while True:
                 await self.space.wait()
                 chunk = await self.reader.read(CHUNK_SIZE)
-                now = loop.time()
-                due = now + max(0.0, shape.delay + self.emu._rng.uniform(-shape.jitter, shape.jitter))
+                due = shape.due(loop.time(), self.emu._rng)
                 release = max(due, self.last_release)
                 self.last_release = release
                 if not chunk:
@@ -203,6 +213,8 @@ class LinkEmulator:
         target_port: int,
         delay_ms: float = 0.0,
         jitter_ms: float = 0.0,
+        loss: float = 0.0,
+        rto_ms: float = 200.0,
         max_buffer: int = DEFAULT_MAX_BUFFER,
         seed: int | None = None,
     ) -> None:
@@ -223,6 +235,7 @@ class LinkEmulator:
         self._stall_changed = asyncio.Event()
         self._refuse_until = 0.0
         self.set_delay(delay_ms, jitter_ms)
+        self.set_loss(loss, rto_ms)
 
     # --- lifecycle --------------------------------------------------------------------------------
     async def start(self) -> LinkEmulator:
@@ -271,6 +284,14 @@ class LinkEmulator:
             shape = self._shape[name]
             shape.delay = delay_ms / 1e3
             shape.jitter = jitter_ms / 1e3
+
+    def set_loss(self, loss: float, rto_ms: float = 200.0, direction: Direction = "both") -> None:
+        """Segment loss of a direction, as TCP turns it into delay: a lost chunk is due ``rto_ms`` later."""
+        if not 0.0 <= loss < 1.0 or not rto_ms > 0:
+            raise ValueError(f"loss must be in [0, 1) and rto_ms > 0, got {loss}, {rto_ms}")
+        for name in ("up", "down") if direction == "both" else (direction,):
+            self._shape[name].loss = loss
+            self._shape[name].rto = rto_ms / 1e3
 
     def delay_ms(self, direction: Literal["up", "down"] = "up") -> float:
         return self._shape[direction].delay * 1e3

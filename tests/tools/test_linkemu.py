@@ -96,6 +96,24 @@ def test_jitter_never_reorders_bytes(run) -> None:
     run(main())
 
 
+def test_loss_is_a_retransmission_later_never_a_gap(run) -> None:
+    """30 % of the chunks are lost on the way up: every byte still arrives, in order, and the lost ones (and
+    what waits behind them) one RTO (100 ms here) later."""
+
+    async def main() -> None:
+        async with echo_server() as port, LinkEmulator(target_port=port, loss=0.3, rto_ms=100, seed=3) as emu:
+            emu.set_loss(0.0, direction="down")
+            reader, writer = await asyncio.open_connection("127.0.0.1", emu.port)
+            rtts = [await round_trip(reader, writer, f"{i:04d}".encode()) for i in range(40)]
+            late = [r for r in rtts if r >= 0.1]
+            assert 4 <= len(late) <= 24, rtts  # about 30 % of 40
+            assert all(r < 0.03 or r >= 0.1 for r in rtts), rtts  # on time, or one (or more) RTO late
+            assert max(rtts) >= 0.1 and min(rtts) < 0.01
+            writer.close()
+
+    run(main())
+
+
 def test_stall_holds_bytes_and_keeps_the_connection(run) -> None:
     async def main() -> None:
         async with echo_server() as port, LinkEmulator(target_port=port) as emu:
@@ -205,3 +223,7 @@ def test_bad_settings_are_refused() -> None:
         LinkEmulator(target_port=1, delay_ms=-1)
     with pytest.raises(ValueError):
         LinkEmulator(target_port=1, max_buffer=0)
+    with pytest.raises(ValueError):
+        LinkEmulator(target_port=1, loss=1.0)
+    with pytest.raises(ValueError):
+        LinkEmulator(target_port=1, loss=0.1, rto_ms=0)

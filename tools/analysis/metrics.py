@@ -24,6 +24,7 @@ __all__ = [
     "SETTLE_SPACING_M",
     "SETTLE_SPEED_MPS",
     "SimResult",
+    "agreement",
     "binomial_upper_bound",
     "compute_metrics",
     "spacing_error_series",
@@ -91,6 +92,8 @@ def compute_metrics(res: SimResult) -> list[dict[str, Any]]:
       needs more than the conflict-area length).
     * ``max_abs_accel`` (actuated vehicles), ``steady_accel_rms`` / ``steady_jerk_rms``: chatter in the
       5 s before the first entry.
+    * ``spacing_error_at_ca_entry_m`` / ``speed_difference_at_ca_entry_mps``: each follower's spacing error
+      and speed difference to its predecessor (platoon order) at the first entry into the conflict area.
     """
     t = res.t
     s_len = t.shape[0]
@@ -151,6 +154,9 @@ def compute_metrics(res: SimResult) -> list[dict[str, Any]]:
         g_at = gap[np.clip(s_ent_r, 0, None), np.arange(k)[:, None], np.arange(n - 1)[None, :]]
         gap_at = np.where(valid, g_at, np.inf)
     min_gap_entry = gap_at.min(axis=1) if n > 1 else np.full(k, np.inf)
+    s_at = np.clip(s_first, 0, s_len - 1)
+    e_at = e[s_at, np.arange(k)]  # (K, N-1)
+    dv_at = dv[s_at, np.arange(k)]
     out = []
     for r in range(k):
         occ = [
@@ -176,6 +182,10 @@ def compute_metrics(res: SimResult) -> list[dict[str, Any]]:
                 "min_gap_at_ca_entry_m": _json_num(min_gap_entry[r]),
                 "steady_accel_rms": _json_num(acc_rms[r]),
                 "steady_jerk_rms": _json_num(jerk_rms[r]),
+                "spacing_error_at_ca_entry_m": [_json_num(x) for x in e_at[r]] if np.isfinite(first_entry[r]) else None,
+                "speed_difference_at_ca_entry_mps": [_json_num(x) for x in dv_at[r]]
+                if np.isfinite(first_entry[r])
+                else None,
             }
         )
     return out
@@ -184,6 +194,30 @@ def compute_metrics(res: SimResult) -> list[dict[str, Any]]:
 def _json_num(x: Any) -> float | None:
     x = float(x)
     return round(x, 4) if math.isfinite(x) else None
+
+
+def agreement(
+    live: Mapping[str, Any], sim: Mapping[str, Any], *, settling_s: float = 1.0, spacing_m: float = 0.3
+) -> list[str]:
+    """Where a live run's metrics and a simulation's disagree (empty: they agree): the crossing order, the
+    settling time (within ``settling_s``; both settled before the conflict area, or neither) and every
+    spacing error at the first entry into the conflict area (within ``spacing_m``)."""
+    out = []
+    if list(live.get("crossing_order") or []) != list(sim.get("crossing_order") or []):
+        out.append(f"crossing order: live {live.get('crossing_order')}, simulated {sim.get('crossing_order')}")
+    ls, ss = live.get("settling_time_s"), sim.get("settling_time_s")
+    if bool(live.get("settled_before_ca")) != bool(sim.get("settled_before_ca")):
+        out.append(f"settled before the conflict area: live {ls} s, simulated {ss} s")
+    elif ls is not None and ss is not None and abs(ls - ss) > settling_s:
+        out.append(f"settling time: live {ls:.2f} s, simulated {ss:.2f} s (more than {settling_s:g} s apart)")
+    le, se = live.get("spacing_error_at_ca_entry_m"), sim.get("spacing_error_at_ca_entry_m")
+    if le is None or se is None or len(le) != len(se):
+        out.append(f"spacing errors at the first conflict-area entry: live {le}, simulated {se}")
+    else:
+        for k, (a, b) in enumerate(zip(le, se, strict=True)):
+            if a is None or b is None or abs(a - b) > spacing_m:
+                out.append(f"spacing error of follower {k + 1} at the first entry: live {a} m, simulated {b} m")
+    return out
 
 
 def binomial_upper_bound(k: int, n: int, confidence: float = 0.95) -> float:

@@ -47,7 +47,8 @@ class Track:
     rank_t: list[float] = field(default_factory=list)
     rank: list[int] = field(default_factory=list)
     modes: list[tuple[float, int]] = field(default_factory=list)  # mode changes
-    rtt_ms: list[float] = field(default_factory=list)
+    rtt_ms: list[float] = field(default_factory=list)  # each LinkStatus' latest state RTT, scenario ms
+    update_t: list[float] = field(default_factory=list)  # when comm_5g put each cic.TrafficUpdate on the LAN
     envelopes: int = 0
     undecodable: int = 0
     by_type: dict[str, int] = field(default_factory=dict)
@@ -61,7 +62,6 @@ def load_track(
     gnss_id: int = 0,
     can_id: int = 1,
     controller_id: int | None = None,
-    time_scale: float = 1.0,
 ) -> Track:
     """Read one vehicle's recording.  ``project(lat, lon)`` gives the path position of a WGS84 fix."""
     ms = default_message_set()
@@ -75,6 +75,7 @@ def load_track(
             "cic.LinkStatus",
         )
     }
+    id_update = ms.id_of("cic.TrafficUpdate")
     tr = Track(whoami)
     lat: list[float] = []
     lon: list[float] = []
@@ -89,6 +90,9 @@ def load_track(
             tr.undecodable += 1
             continue
         tr.by_type[name] = tr.by_type.get(name, 0) + 1
+        if dt == id_update:
+            tr.update_t.append(env.sent.to_float())
+            continue
         if dt not in ids.values():
             continue
         try:
@@ -119,7 +123,7 @@ def load_track(
         elif dt == ids["cic.LinkStatus"]:
             rtt = float(msg.stateRtt)
             if math.isfinite(rtt) and rtt > 0:
-                tr.rtt_ms.append(rtt / time_scale)
+                tr.rtt_ms.append(rtt)  # comm_5g's clock runs at the scenario's rate: scenario ms
     if lat:
         order = np.argsort(np.asarray(tr.pos_t), kind="stable")
         tr.pos_t = [tr.pos_t[i] for i in order]

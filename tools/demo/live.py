@@ -113,7 +113,7 @@ class LiveView:
         def on_link(msg: Any, env: Envelope) -> None:
             v.link = int(msg.status)
             rtt = float(msg.stateRtt)
-            v.rtt_ms = rtt / self.time_scale if math.isfinite(rtt) else None  # warped ms -> real ms
+            v.rtt_ms = rtt if math.isfinite(rtt) else None  # on comm_5g's (warped) clock: scenario ms
 
         od4.on("opendlv.proxy.GeodeticWgs84Reading", on_wgs84)
         od4.on("opendlv.proxy.GroundSpeedReading", on_speed)

@@ -2,6 +2,7 @@
 
     cic demo [--scenario scenarios/astazero.yaml] [--out DIR] [--time-scale S] [--duration S]
              [--no-monitor] [--port P] [--cid-base N]
+             [--delay-ms RTT | --uplink-delay-ms U --downlink-delay-ms D] [--jitter-ms J] [--loss L]
 
 It starts ``cic hermes`` and, for every vehicle of the scenario (one OD4 CID each, from ``--cid-base``),
 ``cic vehicle-sim``, ``gnss-proxy``, ``can-proxy``, ``actuation``, ``controller``, ``comm-5g`` and a recorder
@@ -14,8 +15,16 @@ platoon rank, state RTT and phase (approaching, cooperating, settled, crossing, 
 output folder holds ``<WHOAMI>.rec`` per vehicle, ``hermes.log`` (Hermes' event log), ``logs/`` (each
 child's output), ``metrics.json`` (the keys ``cic sim`` writes, from the recordings) and the figures.
 
-Exit code: 0 only if every vehicle crossed, in the scenario's expected order (its virtual platoon order),
-with no conflict-area overlap; 1 if not; 2 for a configuration error; 130 when stopped by Ctrl-C.
+With a delay, jitter or loss, a link emulator (:mod:`tools.linkemu`, in this process) sits between each
+vehicle's comm_5g and Hermes: ``U`` ms up and ``D`` ms down (``--delay-ms RTT``: half each way), +-``J`` ms
+that never reorders, and loss as TCP makes it (a lost segment comes again 200 ms later), all in scenario
+time.  ``metrics.json`` reports what the vehicles measured (update rate, state RTT) next to it.
+
+Exit code: 0 only if the paper's claim held: every vehicle crossed, in the scenario's expected order (its
+virtual platoon order), with no conflict-area overlap, the platoon settled (every |e| < 0.5 m and
+|dv| < 0.1 m/s) from before the first entry into the conflict area until then, and every follower at
+least ``r`` behind its predecessor when it entered; each failure is named.  1 if not; 2 for a
+configuration error; 130 when stopped by Ctrl-C.
 
 ``--time-scale S`` runs the whole fleet S times faster than real time (every child process's clocks are
 warped together, see :mod:`tools.demo.timewarp`); metrics and figures are in scenario seconds.
@@ -46,6 +55,7 @@ from tools.demo.procs import ProcessGroup
 from tools.demo.timewarp import ENV as WARP_ENV
 from tools.demo.timewarp import PREIMPORT_ENV, START_ENV, START_FILE_ENV, WarpSpec
 from tools.demo.timewarp import release as release_start
+from tools.linkemu import LinkEmulator
 from tools.net import free_port, port_free
 
 __all__ = ["DemoPlan", "VehiclePlan", "build_parser", "main", "plan_demo"]
@@ -87,8 +97,49 @@ def build_parser() -> argparse.ArgumentParser:
         help="robust (default): the controllers predict neighbour states and use boundary layers, as "
         "recommended for delayed 5G data; scenario: the scenario's law section as it is",
     )
+    net = p.add_argument_group("5G link (a link emulator between each comm_5g and Hermes; scenario ms)")
+    net.add_argument("--delay-ms", type=float, default=None, help="network state RTT: half up, half down")
+    net.add_argument("--uplink-delay-ms", type=float, default=None, help="comm_5g -> Hermes, one way")
+    net.add_argument("--downlink-delay-ms", type=float, default=None, help="Hermes -> comm_5g, one way")
+    net.add_argument("--jitter-ms", type=float, default=0.0, help="uniform +- on each direction (never reorders)")
+    net.add_argument("--loss", type=float, default=0.0, help="segment loss: a lost one comes again --rto-ms later")
+    net.add_argument("--rto-ms", type=float, default=200.0, help="TCP retransmission timeout (default 200)")
     p.add_argument("--verbose", action="store_true", help="debug logging in the children")
     return p
+
+
+@dataclass(frozen=True)
+class LinkShape:
+    """The emulated 5G link of every vehicle (scenario ms)."""
+
+    uplink_ms: float = 0.0
+    downlink_ms: float = 0.0
+    jitter_ms: float = 0.0
+    loss: float = 0.0
+    rto_ms: float = 200.0
+
+    def __post_init__(self) -> None:
+        for name in ("uplink_ms", "downlink_ms", "jitter_ms"):
+            v = getattr(self, name)
+            if not (v == v and 0.0 <= v <= 10_000.0):
+                raise ValueError(f"--{name.replace('_', '-')} must be in 0..10000, got {v}")
+        if not 0.0 <= self.loss < 1.0 or not 0.0 < self.rto_ms <= 10_000.0:
+            raise ValueError(f"--loss must be in [0, 1) and --rto-ms in (0, 10000], got {self.loss}, {self.rto_ms}")
+
+    @property
+    def emulated(self) -> bool:
+        return bool(self.uplink_ms or self.downlink_ms or self.jitter_ms or self.loss)
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> LinkShape:
+        half = (args.delay_ms or 0.0) / 2.0
+        return cls(
+            uplink_ms=half if args.uplink_delay_ms is None else args.uplink_delay_ms,
+            downlink_ms=half if args.downlink_delay_ms is None else args.downlink_delay_ms,
+            jitter_ms=args.jitter_ms,
+            loss=args.loss,
+            rto_ms=args.rto_ms,
+        )
 
 
 @dataclass
@@ -116,6 +167,7 @@ class DemoPlan:
     time_scale: float
     hermes_port: int
     law_flags: tuple[str, ...] = ()
+    link: LinkShape = LinkShape()
 
     def health_file(self, name: str) -> Path:
         return self.out / "health" / f"{name}.json"
@@ -159,6 +211,7 @@ def plan_demo(
     time_scale: float,
     port: int,
     law_overrides: dict[str, Any] | None = None,
+    link: LinkShape | None = None,
 ) -> DemoPlan:
     vehicles = []
     for i, vs in enumerate(scenario.vehicles):
@@ -171,11 +224,16 @@ def plan_demo(
         )
     inter = _intersection_file(scenario_file)
     flags = law_flags(law_overrides or {})
-    return DemoPlan(scenario_file.resolve(), inter, out.resolve(), vehicles, time_scale, port, flags)
+    return DemoPlan(
+        scenario_file.resolve(), inter, out.resolve(), vehicles, time_scale, port, flags, link or LinkShape()
+    )
 
 
-def child_commands(plan: DemoPlan, hermes_url: str, *, verbose: bool = False) -> list[tuple[str, list[str]]]:
-    """(name, cic argv) of every vehicle's children, in start order (the simulators come last)."""
+def child_commands(
+    plan: DemoPlan, hermes_url: str | Mapping[str, str], *, verbose: bool = False
+) -> list[tuple[str, list[str]]]:
+    """(name, cic argv) of every vehicle's children, in start order (the simulators come last).
+    ``hermes_url``: Hermes' base URL, or each vehicle's (through its link emulator)."""
     sc, inter = str(plan.scenario_file), str(plan.intersection_file)
     common = ["--mcast-if", "127.0.0.1"] + (["--verbose"] if verbose else [])
     out: list[tuple[str, list[str]]] = []
@@ -232,9 +290,10 @@ def child_commands(plan: DemoPlan, hermes_url: str, *, verbose: bool = False) ->
             "--path",
             v.path,
         ]
+        base = hermes_url if isinstance(hermes_url, str) else hermes_url[w]
         link = [
             "--hermes",
-            f"{hermes_url}/v1/vehicles",
+            f"{base}/v1/vehicles",
             "--intersection",
             inter,
             "--gnss-id",
@@ -308,6 +367,8 @@ class Demo:
         self.stop = asyncio.Event()
         self.stopped_by_signal = False
         self.hermes_url = ""
+        self.vehicle_urls: dict[str, str] = {}  # each comm_5g's way to Hermes (its link emulator's, if any)
+        self.links: dict[str, LinkEmulator] = {}
         self.t_move = 0.0  # real wall-clock time the vehicles start moving
         self.tty = sys.stdout.isatty()
 
@@ -357,13 +418,41 @@ class Demo:
                 raise KeyboardInterrupt
         raise DemoFailed("Hermes did not come up in time")
 
+    async def start_links(self) -> None:
+        """One link emulator per vehicle between its comm_5g and Hermes, shaped in scenario time."""
+        shape, scale = self.plan.link, self.plan.time_scale
+        if not shape.emulated:
+            return
+        host, port = _host_port(self.hermes_url)
+        for v in self.plan.vehicles:
+            emu = LinkEmulator(
+                "127.0.0.1",
+                target_host=host,
+                target_port=port,
+                loss=shape.loss,
+                rto_ms=shape.rto_ms / scale,
+                seed=v.cid,
+            )
+            emu.set_delay(shape.uplink_ms / scale, shape.jitter_ms / scale, direction="up")
+            emu.set_delay(shape.downlink_ms / scale, shape.jitter_ms / scale, direction="down")
+            self.links[v.whoami] = await emu.start()
+            self.vehicle_urls[v.whoami] = f"ws://127.0.0.1:{emu.port}"
+        self.say(
+            f"5G link emulated: {shape.uplink_ms:g} ms up, {shape.downlink_ms:g} ms down, +-{shape.jitter_ms:g} ms, "
+            f"loss {shape.loss * 100:g} % (each comm_5g through its own emulator)"
+        )
+
+    async def close_links(self) -> None:
+        for emu in self.links.values():
+            await emu.close()
+
     async def start_vehicles(self) -> None:
         """Every vehicle's services, then the simulators (together, at one instant), then gnss_proxy.
 
         gnss_proxy comes after the simulators' NMEA servers listen (its first connect succeeds, no backoff),
         and before they start moving (``--start-delay``), so every controller has a position from the start.
         """
-        cmds = child_commands(self.plan, self.hermes_url, verbose=self.args.verbose)
+        cmds = child_commands(self.plan, self.vehicle_urls or self.hermes_url, verbose=self.args.verbose)
         services = [(n, a) for n, a in cmds if not n.endswith(("vehicle_sim", "gnss_proxy"))]
         sims = [(n, a) for n, a in cmds if n.endswith("vehicle_sim")]
         gnss = [(n, a) for n, a in cmds if n.endswith("gnss_proxy")]
@@ -485,12 +574,25 @@ class Demo:
         await self.start_hermes()
         if not self.args.no_monitor:
             self.say(f"monitor: {self.hermes_url.replace('ws://', 'http://')}/")
-        await self.start_vehicles()
-        self.say(
-            f"{len(self.plan.vehicles)} vehicles up; the scenario starts"
-            + (f" (time scale {self.plan.time_scale:g})" if self.plan.time_scale != 1.0 else "")
-        )
-        return await self.run_live()
+        try:
+            await self.start_links()
+            await self.start_vehicles()
+            self.say(
+                f"{len(self.plan.vehicles)} vehicles up; the scenario starts"
+                + (f" (time scale {self.plan.time_scale:g})" if self.plan.time_scale != 1.0 else "")
+            )
+            return await self.run_live()
+        finally:
+            await self.close_links()
+
+
+def _host_port(url: str) -> tuple[str, int]:
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(url)
+    if parts.hostname is None or parts.port is None:
+        raise DemoFailed(f"cannot tell Hermes' address from {url!r}")
+    return parts.hostname, parts.port
 
 
 def _expected_order(scenario: Any) -> list[str]:
@@ -522,15 +624,24 @@ def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True)
                 gnss_id=lan.GNSS,
                 can_id=lan.CAN,
                 controller_id=lan.CONTROLLER,
-                time_scale=plan.time_scale,
             )
         )
     crossing = crossing_metrics(scenario, tracks)
     law = LawConfig.from_mapping(scenario.law, source=scenario.source)
+    rates = {tr.whoami: _rate_hz(tr.update_t) for tr in tracks}
+    rtts = {tr.whoami: _rtt_summary(tr.rtt_ms) for tr in tracks}
+    measured_rates = sorted(r for r in rates.values() if r is not None)
+    measured_rtts = sorted(float(r["p50"]) for r in rtts.values() if r["p50"] is not None)
     metrics: dict[str, Any] = {
         "scenario": scenario.name,
         "law": {k: getattr(law, k) for k in law.__dataclass_fields__},
-        "comm": {"hermes": "cic hermes (local)", "rate_hz": 20.0},
+        "comm": {
+            "hermes": "cic hermes (local)",
+            "link": {**dataclasses.asdict(plan.link), "emulated": plan.link.emulated},
+            # what the vehicles saw: traffic updates on their LAN, and comm_5g's state RTT (scenario time)
+            "update_rate_hz_measured": measured_rates[len(measured_rates) // 2] if measured_rates else None,
+            "state_rtt_ms_measured": measured_rtts[len(measured_rtts) // 2] if measured_rtts else None,
+        },
         "source": "recordings",
         **crossing.metrics,
         "wall_time_s": round(wall_s, 3),
@@ -542,7 +653,8 @@ def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True)
                 "recording": plan.rec_file(v).name,
                 "envelopes": tr.envelopes,
                 "positions": len(tr.pos_t),
-                "state_rtt_ms": _rtt_summary(tr.rtt_ms),
+                "state_rtt_ms": rtts[tr.whoami],
+                "update_rate_hz": rates[tr.whoami],
                 "modes": [{"t": round(t - crossing.t0, 3), "mode": m} for t, m in tr.modes][:50],
             }
             for tr, v in zip(tracks, plan.vehicles, strict=True)
@@ -573,6 +685,14 @@ def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True)
     return metrics
 
 
+def _rate_hz(times: Sequence[float]) -> float | None:
+    """Messages per (scenario) second over the recording."""
+    if len(times) < 2:
+        return None
+    span = max(times) - min(times)
+    return round((len(times) - 1) / span, 3) if span > 0 else None
+
+
 def _rtt_summary(values: Sequence[float]) -> dict[str, float | int | None]:
     if not values:
         return {"count": 0, "p50": None, "p99": None, "max": None}
@@ -588,19 +708,43 @@ def _rtt_summary(values: Sequence[float]) -> dict[str, float | int | None]:
 
 
 def verdict(metrics: dict[str, Any]) -> tuple[bool, str]:
-    """Pass only if every vehicle entered and left the conflict area, in the expected order, one at a time."""
+    """Pass only if the paper's claim held: every vehicle crossed, in the expected order, one at a time;
+    settled before the first entry into the conflict area; every follower at least r behind its
+    predecessor when it entered.  Returns (ok, what held or every part that failed)."""
     order, expected = metrics.get("crossing_order") or [], metrics.get("expected_order") or []
     conflicts = metrics.get("ca_conflicts")
+    r = float((metrics.get("law") or {}).get("r", 0.0))
+    failed: list[str] = []
     stuck = [
         o["vehicle"] for o in metrics.get("ca_occupancy") or [] if o.get("enter_s") is None or o.get("exit_s") is None
     ]
     if stuck:
-        return False, f"not crossed: {', '.join(stuck)}"
+        failed.append(f"not crossed: {', '.join(stuck)}")
     if order != expected:
-        return False, f"crossing order {' > '.join(order) or '-'}, expected {' > '.join(expected)}"
+        failed.append(f"crossing order {' > '.join(order) or '-'}, expected {' > '.join(expected)}")
     if conflicts != 0:
-        return False, f"{conflicts} conflict-area overlap(s)"
-    return True, f"all {len(order)} crossed in order {' > '.join(order)}, no conflict-area overlap"
+        failed.append(f"{conflicts} conflict-area overlap(s)")
+    entry = metrics.get("first_ca_entry_s")
+    if not metrics.get("settled_before_ca"):
+        e = metrics.get("spacing_error_at_ca_entry_m") or []
+        dv = metrics.get("speed_difference_at_ca_entry_mps") or []
+        at = (
+            f" (at the first entry, {entry:.1f} s: spacing errors {', '.join(f'{x:+.2f}' for x in e)} m, "
+            f"speed differences {', '.join(f'{x:+.2f}' for x in dv)} m/s)"
+            if entry is not None
+            else ""
+        )
+        failed.append("not settled before the conflict area: |e| < 0.5 m and |dv| < 0.1 m/s did not hold" + at)
+    gap = metrics.get("min_gap_at_ca_entry_m")
+    if gap is None or gap < r:
+        failed.append(f"min gap at conflict-area entry {'-' if gap is None else f'{gap:.2f}'} m < r = {r:g} m")
+    if failed:
+        return False, "; ".join(failed)
+    return True, (
+        f"all {len(order)} crossed in order {' > '.join(order)}, no conflict-area overlap, settled before the "
+        f"conflict area (at {metrics['settling_time_s']:.1f} s, first entry {entry:.1f} s), min gap at entry "
+        f"{gap:.2f} m >= r = {r:g} m"
+    )
 
 
 def main(argv: Sequence[str]) -> int:
@@ -639,6 +783,7 @@ def main(argv: Sequence[str]) -> int:
             time_scale=args.time_scale,
             port=port,
             law_overrides=overrides,
+            link=LinkShape.from_args(args),
         )
     except (ScenarioError, IntersectionError, ValueError, OSError) as exc:
         print(f"cic demo: {exc}", file=sys.stderr)
@@ -672,12 +817,12 @@ def main(argv: Sequence[str]) -> int:
         print(f"cic demo: cannot analyse the recordings: {exc}", file=sys.stderr)
         return 1
     ok, why = verdict(metrics)
-    settling = metrics.get("settling_time_s")
-    settled = f"settled at {settling:.1f} s" if settling is not None else "spacing errors never all below 0.5 m"
-    gap = metrics.get("min_gap_m")
+    comm = metrics["comm"]
+    rate, rtt = comm.get("update_rate_hz_measured"), comm.get("state_rtt_ms_measured")
     print(
-        f"{'PASS' if ok else 'FAIL'}: {why}; {settled}, "
-        f"min gap {'-' if gap is None else f'{gap:.2f}'} m; {wall:.1f} s wall time\n"
+        f"{'PASS' if ok else 'FAIL'}: {why}\n"
+        f"measured: {'-' if rate is None else f'{rate:.1f}'} traffic updates/s, state RTT p50 "
+        f"{'-' if rtt is None else f'{rtt:.0f}'} ms; {wall:.1f} s wall time\n"
         f"metrics: {plan.out / 'metrics.json'}; figures: {', '.join(metrics.get('plots', []))}",
         flush=True,
     )

@@ -1,9 +1,12 @@
 """`cic demo` itself, as a user runs it: Hermes and three vehicles' services as local processes.
 
-Faster than real time (``--time-scale 2``: the whole fleet's clocks are warped together).  Checked the
-same way as the fleet in Docker: every vehicle subscribed at Hermes, the crossing order, no overlap in the
-conflict area -- from the demo's metrics and again, independently, from its recordings -- and no child
-process left behind, also after a Ctrl-C.
+In real time at 0 ms and at the paper's measured 70 ms state RTT (35 + 35 ms and 10 ms jitter through the
+link emulator); the Ctrl-C test faster (``--time-scale 2``: the whole fleet's clocks warped together).  Checked:
+PASS, which is the paper's claim (the crossing order, no overlap in the conflict area, settled before the
+first entry, at least r between the vehicles there), every vehicle subscribed at Hermes, the same figures
+again, independently, from the recordings, what the vehicles measured of the link, and the agreement
+with the deployed-code simulation of the same scenario and delays; no child process left behind, also
+after a Ctrl-C.
 """
 
 from __future__ import annotations
@@ -21,8 +24,10 @@ from pathlib import Path
 import pytest
 
 from services.common.scenario import Scenario
-from tools.analysis.metrics import compute_metrics
+from services.controller.law import ROBUST_LAW, LawConfig
+from tools.analysis.metrics import agreement, compute_metrics
 from tools.analysis.recordings import crossing_metrics, load_track
+from tools.sim.deployed import NetworkModel, RunSpec, simulate_deployed
 from tools.sim.ideal import simulate
 
 REPO = Path(__file__).resolve().parents[3]
@@ -47,7 +52,7 @@ def _processes_naming(text: str) -> list[str]:
     return found
 
 
-def _demo(out: Path, cid_base: int, *extra: str) -> subprocess.Popen[str]:
+def _demo(out: Path, cid_base: int, *extra: str, time_scale: float = 2.0) -> subprocess.Popen[str]:
     cmd = [
         sys.executable,
         "-m",
@@ -60,7 +65,7 @@ def _demo(out: Path, cid_base: int, *extra: str) -> subprocess.Popen[str]:
         "--cid-base",
         str(cid_base),
         "--time-scale",
-        "2",
+        f"{time_scale:g}",
         *extra,
     ]
     return subprocess.Popen(
@@ -74,22 +79,31 @@ def _demo(out: Path, cid_base: int, *extra: str) -> subprocess.Popen[str]:
 
 
 @pytest.mark.timeout(240)
-def test_the_demo_crosses_in_order_with_no_conflict(tmp_path: Path) -> None:
+@pytest.mark.parametrize(("rtt_ms", "cid_base"), [(0.0, 200), (70.0, 207)], ids=["0ms", "70ms"])
+def test_the_demo_reaches_the_formation_before_the_conflict_area(tmp_path: Path, rtt_ms: float, cid_base: int) -> None:
     out = tmp_path / "demo"
     t0 = time.monotonic()
-    proc = _demo(out, 200, "--no-monitor")
+    link = ["--uplink-delay-ms", f"{rtt_ms / 2:g}", "--downlink-delay-ms", f"{rtt_ms / 2:g}", "--jitter-ms", "10"]
+    # in real time: the simulation it is held to runs every service at its real rate
+    proc = _demo(out, cid_base, "--no-monitor", *(link if rtt_ms else []), time_scale=1.0)
     stdout, stderr = proc.communicate(timeout=200)
     wall = time.monotonic() - t0
-    print(f"cic demo --time-scale 2: {wall:.1f} s wall time")
+    print(f"cic demo at {rtt_ms:g} ms: {wall:.1f} s wall time")
     assert proc.returncode == 0, f"exit {proc.returncode}\n{stdout[-3000:]}\n{stderr[-3000:]}"
-    assert f"output folder: {out}" in stdout and "PASS" in stdout
+    assert f"output folder: {out}" in stdout and "PASS" in stdout and "settled before the conflict area" in stdout
 
     metrics = json.loads((out / "metrics.json").read_text())
     sim_keys = set(compute_metrics(simulate(SCENARIO, duration_s=5.0))[0])
     assert sim_keys <= set(metrics), f"missing {sim_keys - set(metrics)}"
     assert metrics["crossing_order"] == EXPECTED == metrics["expected_order"]
     assert metrics["ca_conflicts"] == 0
-    assert metrics["time_scale"] == 2.0
+    assert metrics["time_scale"] == 1.0
+    assert metrics["settled_before_ca"] and metrics["min_gap_at_ca_entry_m"] >= metrics["law"]["r"]
+    # what the vehicles measured: Hermes' 20 Hz, and the emulated delay plus the wait for Hermes' tick
+    comm = metrics["comm"]
+    assert comm["link"]["emulated"] == bool(rtt_ms)
+    assert 19.0 <= comm["update_rate_hz_measured"] <= 21.0
+    assert rtt_ms <= comm["state_rtt_ms_measured"] <= rtt_ms + 10.0 + 50.0 + 30.0
     assert {p for p in metrics["plots"]} == {"timeseries.png", "phase_plane.png"}
     for p in metrics["plots"]:
         assert (out / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -109,6 +123,17 @@ def test_the_demo_crosses_in_order_with_no_conflict(tmp_path: Path) -> None:
     assert again["crossing_order"] == EXPECTED and again["ca_conflicts"] == 0
     occ = sorted(again["ca_occupancy"], key=lambda o: o["enter_s"])
     assert all(a["exit_s"] <= b["enter_s"] for a, b in zip(occ, occ[1:], strict=False))
+    assert again["settled_before_ca"]
+
+    # the deployed-code simulation of the same scenario and link agrees with the live run
+    law = LawConfig.from_mapping({**SCENARIO.law, **ROBUST_LAW})
+    net = NetworkModel.state_rtt(rtt_ms, jitter_ms=10.0 if rtt_ms else 0.0)
+    sim = compute_metrics(simulate_deployed(SCENARIO, RunSpec(network=net, seed=1), law=law).result)[0]
+    print(
+        f"settling live {metrics['settling_time_s']} s, simulated {sim['settling_time_s']} s; spacing errors at "
+        f"the first entry live {metrics['spacing_error_at_ca_entry_m']}, simulated {sim['spacing_error_at_ca_entry_m']}"
+    )
+    assert agreement(metrics, sim) == []
 
     assert not _processes_naming(str(out)), "children outlived the demo"
 
