@@ -64,6 +64,7 @@ from services.controller.safety import (
     SafetyInputs,
     SafetySupervisor,
     conflict_area_guard,
+    rear_clearance,
 )
 
 __all__ = [
@@ -321,6 +322,7 @@ class ControllerCore:
             "waiting_for_path": 0,
             "guard_engaged": 0,  # times the conflict-area guard started to wait for a predecessor
             "guard_steps": 0,  # steps it lowered the law's command
+            "rear_clearance_steps": 0,  # steps a human-driven follower's arrival raised it
         }
 
     # -- times ----------------------------------------------------------------------------------------
@@ -670,6 +672,10 @@ class ControllerCore:
         request = not cfg.human
         if mode == Mode.COOPERATIVE and rank_opt is not None:
             u = self._consensus(rank_opt, v, members, graph, now, dt)
+            floor = self._rear(order, rank_opt, p, v, path.ca_exit, now)
+            if floor is not None and floor > u:
+                u = min(floor, cfg.a_max)
+                self.counters["rear_clearance_steps"] += 1
             cap = self._guard(order, rank_opt, p, v, path.ca_entry, now)
             binding = cap is not None and cap < u
             self._note_guard(order[rank_opt - 1] if binding else None)
@@ -720,6 +726,27 @@ class ControllerCore:
         age = min(max(now - ahead.t_valid, 0.0), 1.0)
         clears_in = _time_to_travel(ahead.ca_exit + ahead.length - ahead.p, ahead.v, ahead.a) - age
         return conflict_area_guard(p, v, ca_entry, max(clears_in, 0.0), self.supervisor.cfg)
+
+    def _rear(self, order: tuple[str, ...], rank: int, p: float, v: float, ca_exit: float, now: float) -> float | None:
+        """The rear clearance's floor on the command (:func:`~services.controller.safety.rear_clearance`)
+        when the follower in the platoon is human-driven (an autonomous one holds itself back)."""
+        if rank + 1 >= len(order) or self.cfg.human:
+            return None
+        behind = self.neighbours.get(order[rank + 1])
+        if behind is None or not behind.human:
+            return None
+        path = self._follower_path(behind)
+        if path is None:
+            return None
+        age = min(max(now - behind.t_valid, 0.0), 1.0)
+        arrives_in = _time_to_travel(path.ca_entry - behind.p, behind.v, max(behind.a, 0.0)) - age
+        return rear_clearance(ca_exit + self.cfg.length - p, v, max(arrives_in, 0.0), self.supervisor.cfg)
+
+    def _follower_path(self, nb: Neighbour) -> Path | None:
+        try:
+            return self.inter.path(nb.path) if nb.path else None
+        except (KeyError, ValueError):
+            return None
 
     def _note_guard(self, waiting_for: str | None) -> None:
         """Log (and count) when the guard starts to hold the vehicle back, and when it lets go."""

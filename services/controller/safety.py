@@ -31,8 +31,10 @@ again (optionally for ``recover_after_ms``).  Every mode change yields a :class:
 The conflict-area guard (:func:`conflict_area_guard`) is the last line while cooperative: the law's formation
 puts every vehicle's predecessor out of the conflict area before it arrives, but nothing in the law itself
 forbids entering early (a start it could not sort out in time, a human driver ahead slowing down).  So a
-vehicle whose predecessor will still be inside when it arrives brakes to stop before the line, as late as
-``guard_decel`` allows, and drives on when the predecessor has cleared.
+vehicle whose predecessor will still be inside when it arrives is held back until the predecessor has
+cleared.  A human-driven follower cannot be held back: a vehicle with one behind it keeps clear of it
+(:func:`rear_clearance`), leaving the conflict area before the human arrives, as far as its own guard
+and ``a_max`` allow.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ __all__ = [
     "SafetyState",
     "SafetySupervisor",
     "conflict_area_guard",
+    "rear_clearance",
     "required_decel",
     "safety_step",
 ]
@@ -182,6 +185,21 @@ def conflict_area_guard(
     if v + cap * t_clear < 0.0:  # that deceleration stops the vehicle before t_clear: stop before the line
         cap = -_stop_decel(v, d, to_entry)
     return None if cap < -cfg.b_max else cap
+
+
+def rear_clearance(to_clear: float, v: float, follower_arrives_in_s: float, cfg: SafetyConfig) -> float | None:
+    """The least a cooperative vehicle must accelerate (m/s^2) to have left the conflict area
+    (``to_clear``: metres until its rear passes the exit) ``guard_margin_s`` before a human-driven
+    follower, who cannot be held back, arrives at it (``follower_arrives_in_s``); None when its current
+    speed does that, when the follower's arrival is further than ``guard_horizon_s`` away, or when it has
+    cleared.  The caller caps it at ``a_max``: a floor it cannot reach still gives the most it can do."""
+    if to_clear <= 0.0 or not follower_arrives_in_s <= cfg.guard_horizon_s:
+        return None
+    t = follower_arrives_in_s - cfg.guard_margin_s
+    if t <= 0.0:
+        return math.inf  # the follower is about to arrive: as fast as it can
+    need = 2.0 * (to_clear - v * t) / (t * t)
+    return need if need > 0.0 else None
 
 
 def _stop_decel(v: float, d_stop: float, to_entry: float) -> float:

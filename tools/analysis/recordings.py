@@ -25,7 +25,7 @@ from odvd.errors import FrameError, UnknownMessageError
 from odvd.rec import read_recording
 from services.controller.law import LawConfig
 
-__all__ = ["Track", "crossing_metrics", "load_track", "resample"]
+__all__ = ["Track", "crossing_metrics", "load_track", "order_from_ranks", "resample"]
 
 log = logging.getLogger(__name__)
 
@@ -214,20 +214,26 @@ def crossing_metrics(scenario: Any, tracks: Sequence[Track], *, t_start: float |
 
 def _recorded_order(trs: Sequence[Track]) -> list[int] | None:
     """Vehicle indices by the controllers' platoonRank, at the first time every vehicle had a rank >= 0."""
-    series = []
-    for tr in trs:
-        if not tr.rank_t:
-            return None
-        series.append((np.asarray(tr.rank_t), np.asarray(tr.rank)))
-    candidates = sorted({float(t) for ts, rk in series for t in ts[rk >= 0]})
+    if any(not tr.rank_t for tr in trs):
+        return None
+    return order_from_ranks([(tr.rank_t, tr.rank) for tr in trs])
+
+
+def order_from_ranks(series: Sequence[tuple[Sequence[float], Sequence[int]]]) -> list[int] | None:
+    """The platoon order the controllers agreed on: vehicle indices by rank at the first time every
+    vehicle's latest rank (``(times, ranks)`` per vehicle, -1: none) was >= 0 and the ranks were 0..N-1."""
+    arrs = [(np.asarray(ts, dtype=float), np.asarray(rk, dtype=int)) for ts, rk in series]
+    if any(ts.size == 0 for ts, _ in arrs):
+        return None
+    candidates = sorted({float(t) for ts, rk in arrs for t in ts[rk >= 0]})
     for t in candidates:
         ranks = []
-        for ts, rk in series:
+        for ts, rk in arrs:
             i = int(np.searchsorted(ts, t, side="right")) - 1
             if i < 0 or rk[i] < 0:
                 break
             ranks.append(int(rk[i]))
         else:
-            if sorted(ranks) == list(range(len(trs))):
+            if sorted(ranks) == list(range(len(arrs))):
                 return [int(i) for i in np.argsort(ranks)]
     return None

@@ -51,6 +51,7 @@ from services.gnss_proxy.core import Heading, NmeaDecoder, Position, Speed
 from services.hermes.hub import Client, Hub
 from services.vehicle_sim.plant import SpeedProfile, VehicleModel
 from tools.analysis.metrics import SimResult
+from tools.analysis.recordings import order_from_ranks
 
 __all__ = ["DeployedRun", "NetworkModel", "RunSpec", "fallback_outcome", "simulate_deployed"]
 
@@ -115,6 +116,8 @@ class RunSpec:
 class VehicleTrace:
     modes: list[tuple[float, int]] = field(default_factory=list)  # (t, mode) at each change
     reasons: list[str] = field(default_factory=list)
+    rank_t: list[float] = field(default_factory=list)  # (t, platoon rank) at each change
+    rank: list[int] = field(default_factory=list)
     rtt_ms: list[float] = field(default_factory=list)
     updates: int = 0
     clock_offset_ms: float = math.nan
@@ -378,10 +381,14 @@ class _Vehicle:
     # the controller ----------------------------------------------------------------------------------------
     def controller_tick(self) -> None:
         res: StepResult = self.controller.step(self.wall())
+        tr = self.trace
         if res.mode != self.last_mode:
             self.last_mode = int(res.mode)
-            self.trace.modes.append((self.sim.loop.t, int(res.mode)))
-            self.trace.reasons.append(res.reason)
+            tr.modes.append((self.sim.loop.t, int(res.mode)))
+            tr.reasons.append(res.reason)
+        if not tr.rank or res.rank != tr.rank[-1]:
+            tr.rank_t.append(self.sim.loop.t)
+            tr.rank.append(res.rank)
         if res.request:
             self.lan(self.actuation_request, res.u)
         if math.isfinite(res.p):
@@ -542,7 +549,10 @@ def simulate_deployed(
     loop.run_until(duration, lambda: crossed_at[0] is not None and loop.t >= crossed_at[0] + margin_s)
     arr = np.asarray(rows, dtype=np.float64).reshape(len(rows), n, 4)
     p = arr[:, None, :, 0]
-    order = _platoon_order(scenario, [v.model.p0 for v in vehicles])
+    # the order the controllers agreed on (from their starts if they never all had a rank)
+    order = order_from_ranks([(v.trace.rank_t, v.trace.rank) for v in vehicles]) or _platoon_order(
+        scenario, [v.model.p0 for v in vehicles]
+    )
     res = SimResult(
         t=np.asarray(times) - times[0],
         p=p,

@@ -339,3 +339,16 @@ def test_a_follower_does_not_enter_while_its_predecessor_stands_in_the_conflict_
     t = T0 + 0.02
     feed(core, t, ("west_east", -29.8, 10.0), {"FH16": ("south_north", 30.0, 10.0)}, 2)
     assert core.step(t).u > -0.5
+
+
+def test_a_vehicle_with_a_human_driven_follower_close_behind_clears_the_conflict_area_first() -> None:
+    """The truck (human-driven, last in the platoon) will reach the conflict area in about 2 s; XC90 ahead
+    of it has 22 m to clear at 8 m/s: it accelerates, whatever the law says, since the truck will not wait."""
+    core = ControllerCore(ControllerConfig(whoami="XC90", path="west_east"), INTER)
+    truck = ("south_north", -30.0, 12.0)
+    feed(core, T0, ("west_east", -10.0, 8.0), {"FH16": truck}, 1)
+    core.on_neighbour(neighbour_msg("FH16", *truck, T0, node=10, seq=2, length=7.8, automation=2), 10, T0, T0)
+    res = core.step(T0)
+    assert res.mode == Mode.COOPERATIVE and res.order == ("XC90", "FH16")
+    assert res.u == pytest.approx(2.0)  # a_max
+    assert core.counters["rear_clearance_steps"] == 1

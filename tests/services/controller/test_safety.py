@@ -14,6 +14,7 @@ from services.controller.safety import (
     SafetyState,
     SafetySupervisor,
     conflict_area_guard,
+    rear_clearance,
     required_decel,
     safety_step,
 )
@@ -252,3 +253,15 @@ def test_the_conflict_area_guard_stops_a_vehicle_whose_predecessor_is_still_insi
         if entered_at is None and p > ENTRY:
             entered_at = t
     assert v_min < 0.5 and entered_at is not None and clears_at < entered_at < clears_at + 1.0
+
+
+def test_rear_clearance_keeps_a_vehicle_ahead_of_a_human_driven_follower() -> None:
+    cfg = CFG
+    # 25 m to clear (the conflict area and its own length) at 10 m/s: 2.5 s; the human arrives in 3 s
+    assert rear_clearance(25.0, 10.0, 3.0, cfg) is None  # clears in time as it goes
+    # ... in 2 s: it must average 12.5 m/s over 1.9 s: accelerate
+    need = rear_clearance(25.0, 10.0, 2.0, cfg)
+    assert need == pytest.approx(2 * (25.0 - 10.0 * 1.9) / 1.9**2)
+    assert rear_clearance(25.0, 10.0, 0.05, cfg) == math.inf  # about to arrive: all it has
+    assert rear_clearance(-1.0, 10.0, 1.0, cfg) is None  # cleared
+    assert rear_clearance(25.0, 1.0, 30.0, cfg) is None  # the human is far away: the law's job
