@@ -25,7 +25,8 @@ class OdvdError(WireError, ValueError):
 
 
 class FrameError(WireError, ValueError):
-    """Bytes from a peer are not a valid OD4 frame or payload (bad magic, truncated, malformed protobuf)."""
+    """Bytes from a peer are not a valid OD4 frame or payload (bad magic, truncated, malformed protobuf, a
+    string field that is not UTF-8).  The only exception any decoder of the wire layer raises for its input."""
 
 
 class PayloadError(FrameError):

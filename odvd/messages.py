@@ -8,6 +8,14 @@ checked in.
 Payloads are encoded by a function compiled per message type at load time: every field is written, in
 .odvd declaration order, as libcluon's ToProtoVisitor does.  Payloads are decoded by protobuf's C parser
 when that is exact, and otherwise by a first-value-wins decoder that follows libcluon (od4-wire.md §2).
+
+Errors: every decoding entry point (:meth:`MessageSet.decode`, :meth:`MessageSet.unpack`,
+:meth:`MessageSet.decode_frame`, and :mod:`odvd.typed` on top of them) raises :class:`~odvd.FrameError` for
+a payload it cannot decode -- :class:`~odvd.PayloadError`, its subclass carrying the Envelope, where an
+Envelope was decoded first (``decode_frame``) -- and nothing else.  That includes a ``string`` field whose
+bytes are not UTF-8, in any occurrence of the field: libcluon copies a string's bytes as they are (a
+``std::string``), but a Python ``str`` must be text, so this decoder refuses the payload rather than hand
+out ``bytes`` where ``str`` is declared.  For valid UTF-8 the bytes and values are libcluon's.
 """
 
 from __future__ import annotations
@@ -410,14 +418,16 @@ class MessageSet:
             raise EncodeError(f"cannot encode {self.name_of(msg)}: {exc}") from exc
 
     def decode(self, key: str | int, payload: bytes) -> Message:
-        """Decode a payload as libcluon does: first value wins, missing fields keep ODVD defaults."""
+        """Decode a payload as libcluon does: first value wins, missing fields keep ODVD defaults.
+
+        Raises FrameError for a payload that does not decode, a string field that is not UTF-8 included."""
         return self._decode(self._codec(key), payload)
 
     def _decode(self, codec: _Codec, payload: bytes) -> Message:
         try:
             msg = codec.cls.FromString(payload)
-        except Exception as exc:
-            raise FrameError(f"malformed {codec.spec.name} payload: {exc}") from exc
+        except Exception:  # protobuf refused it (DecodeError): libcluon's rules below say what is wrong
+            return self._decode_first_wins(codec, payload, 0, len(payload))
         if msg.ByteSize() == len(payload) and (not codec.checked or codec.in_range(msg)):
             return msg
         return self._decode_first_wins(codec, payload, 0, len(payload))
@@ -596,8 +606,13 @@ class MessageSet:
             raise EncodeError(f"cannot encode {codec.spec.name}: {exc}") from exc
 
     def unpack(self, env: Envelope) -> Message:
-        """Decode an Envelope's payload by its dataType.  Raises UnknownMessageError or FrameError."""
-        return self._decode(self._codec(env.data_type), env.payload)
+        """Decode an Envelope's payload by its dataType.  Raises UnknownMessageError, or PayloadError (a
+        FrameError carrying the Envelope) for a payload that does not decode."""
+        codec = self._codec(env.data_type)
+        try:
+            return self._decode(codec, env.payload)
+        except FrameError as exc:
+            raise PayloadError(str(exc), env) from exc
 
     # --- dict / JSON form -----------------------------------------------------------------------
     def to_dict(self, msg: Message) -> dict[str, Any]:

@@ -11,6 +11,14 @@ tells whether a message has every field present: then, and only for a message ty
 declared in ascending id order with no ``char``, protobuf's serializer writes exactly what libcluon writes,
 and :meth:`odvd.messages.MessageSet.encode` takes that fast path; otherwise it runs the compiled libcluon
 encoder.
+
+The descriptors are protobuf *editions* (2023), not proto2, for one reason: a proto2 parser takes a
+``string`` field that is not UTF-8 and hands it out as ``bytes`` (``whoami=b'A\xffB'``), which no caller
+expects.  Editions keep every proto2 behaviour the codec relies on (required fields via
+``LEGACY_REQUIRED``, explicit presence, declared defaults, the same wire format) and add
+``utf8_validation = VERIFY``: the C parser refuses such a string, and the message set turns that into a
+FrameError.  (libcluon does not look at the bytes of a string; od4-wire.md §2.  For valid UTF-8 the bytes
+are the same either way.)
 """
 
 from __future__ import annotations
@@ -56,6 +64,7 @@ message cluon.data.TimeStamp [id = 12] {
 """
 
 _FDP = descriptor_pb2.FieldDescriptorProto
+_FEATURES = descriptor_pb2.FeatureSet
 _PROTO_TYPE = {
     "bool": _FDP.TYPE_BOOL,
     "float": _FDP.TYPE_FLOAT,
@@ -101,13 +110,19 @@ def build_classes(specs: Mapping[str, MessageSpec]) -> dict[str, ProtoClasses]:
     ``specs`` must hold every nested type (cluon.data.TimeStamp included, for the framed twins).
     Raises OdvdError naming the field of an unknown nested type, or when protobuf refuses the set.
     """
-    fdp = descriptor_pb2.FileDescriptorProto(name="odvd_message_set.proto", syntax="proto2")
+    fdp = descriptor_pb2.FileDescriptorProto(
+        name="odvd_message_set.proto", syntax="editions", edition=descriptor_pb2.EDITION_2023
+    )
     for m in specs.values():
         d = fdp.message_type.add(name=m.proto_name)
         for f in m.fields:
-            # required (proto2): IsInitialized() then says that every field is present -- the condition under
-            # which protobuf's own serializer writes exactly libcluon's bytes (odvd.messages uses it so)
-            fd = d.field.add(name=f.name, number=f.id, label=_FDP.LABEL_REQUIRED)
+            # required (proto2's, in editions LEGACY_REQUIRED): IsInitialized() then says that every field is
+            # present -- the condition under which protobuf's own serializer writes exactly libcluon's bytes
+            # (odvd.messages uses it so)
+            fd = d.field.add(name=f.name, number=f.id, label=_FDP.LABEL_OPTIONAL)
+            fd.options.features.field_presence = _FEATURES.LEGACY_REQUIRED
+            if f.type == "string":  # the parser refuses text that is not UTF-8 (proto2 would hand out bytes)
+                fd.options.features.utf8_validation = _FEATURES.VERIFY
             if f.is_message:
                 if f.type not in specs:
                     raise OdvdError(m.source, f.line, f"field {f.name} has unknown message type {f.type}")

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import base64
 import logging
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -154,11 +154,17 @@ _TS_COLUMNS = [
 ]
 
 
-def to_csv_tables(envelopes: Iterable[Envelope], ms: MessageSet) -> dict[str, str]:
+def to_csv_tables(
+    envelopes: Iterable[Envelope],
+    ms: MessageSet,
+    *,
+    on_skip: Callable[[Envelope, FrameError], None] | None = None,
+) -> dict[str, str]:
     """``{file name: CSV text}`` as cluon-rec2csv writes them, rows in sample-time order.
 
-    Envelopes of types not in ``ms`` are left out, as cluon-rec2csv does; undecodable payloads are skipped
-    and logged once.
+    Envelopes of types not in ``ms`` are left out, as cluon-rec2csv does.  An envelope whose payload does not
+    decode (malformed, or a string that is not UTF-8) is skipped: ``on_skip(envelope, error)`` is called for
+    each one, or, without ``on_skip``, the first of each dataType is logged.
     """
     tables: dict[str, list[str]] = {}
     warned: set[int] = set()
@@ -169,7 +175,9 @@ def to_csv_tables(envelopes: Iterable[Envelope], ms: MessageSet) -> dict[str, st
         except UnknownMessageError:
             continue
         except FrameError as exc:
-            if env.data_type not in warned:
+            if on_skip is not None:
+                on_skip(env, exc)
+            elif env.data_type not in warned:
                 warned.add(env.data_type)
                 log.warning("rec2csv: skipped an undecodable %d payload: %s", env.data_type, exc)
             continue

@@ -86,6 +86,38 @@ def envelope_json(env: Envelope, ms: MessageSet) -> dict[str, Any]:
     return doc
 
 
+class _Undecodable:
+    """Counts the envelopes whose payload does not decode, with one clear line on stderr for each."""
+
+    def __init__(self, cmd: str) -> None:
+        self.cmd = cmd
+        self.bad = 0
+
+    def line(self, env: Envelope, ms: MessageSet) -> str:
+        """The JSON line of ``env`` for stdout (``error`` set for a bad payload, which is also counted)."""
+        doc = envelope_json(env, ms)
+        if "error" in doc:
+            self._report(env, ms, doc["error"])
+        return json.dumps(doc)
+
+    def skipped(self, env: Envelope, exc: FrameError, ms: MessageSet) -> None:
+        self._report(env, ms, str(exc))
+
+    def _report(self, env: Envelope, ms: MessageSet, error: str) -> None:
+        self.bad += 1
+        name = f"{ms.name_of(env.data_type)} ({env.data_type})" if env.data_type in ms else f"dataType {env.data_type}"
+        print(
+            f"cic od4 {self.cmd}: undecodable payload #{self.bad}: {name} from senderStamp {env.sender_stamp}, "
+            f"sampled at {env.sample.to_float():.6f}: {error}",
+            file=sys.stderr,
+        )
+
+    def summary(self) -> None:
+        if self.bad:
+            left = "left out" if self.cmd == "rec2csv" else "printed with the payload in hex and the error"
+            print(f"cic od4 {self.cmd}: {self.bad} envelope(s) with an undecodable payload, {left}", file=sys.stderr)
+
+
 def _common(p: argparse.ArgumentParser, *, live: bool) -> None:
     p.add_argument("--odvd", action="append", default=[], help="message specification (repeatable)")
     if live:
@@ -162,12 +194,14 @@ async def _live(args: argparse.Namespace, ms: MessageSet) -> int:
         count = 0
         writer = RecordingWriter(args.output) if args.cmd == "record" else None
 
+        tally = _Undecodable(args.cmd)
+
         def on_env(env: Envelope) -> None:
             nonlocal count
             if writer is not None:
-                writer.write(env)
+                writer.write(env)  # as received: a recording keeps a bad payload for whoever looks at it later
             else:
-                print(json.dumps(envelope_json(env, ms)), flush=True)
+                print(tally.line(env, ms), flush=True)
             count += 1
             if args.count and count >= args.count:
                 stop.set()
@@ -184,6 +218,14 @@ async def _live(args: argparse.Namespace, ms: MessageSet) -> int:
             if writer is not None:
                 writer.close()
                 print(f"recorded {writer.count} envelopes to {args.output}", file=sys.stderr)
+            tally.summary()
+            bad = od4.counters.dropped_malformed
+            if bad:
+                print(
+                    f"cic od4 {args.cmd}: {bad} malformed datagram(s) or payload(s) on CID {args.cid} (a datagram that "
+                    "is not an OD4 frame is dropped; an Envelope with a bad payload is kept)",
+                    file=sys.stderr,
+                )
         return 0
 
 
@@ -192,15 +234,22 @@ def od4_main(argv: Sequence[str]) -> int:
     try:
         ms = load_message_set(args.odvd)
         if args.cmd == "dump" and args.file:
+            tally = _Undecodable("dump")
             for env in read_recording(args.file, strict=False):
-                print(json.dumps(envelope_json(env, ms)))
+                print(tally.line(env, ms))
+            tally.summary()
             return 0
         if args.cmd == "rec2csv":
             out = Path(args.out)
             out.mkdir(parents=True, exist_ok=True)
-            for name, text in to_csv_tables(read_recording(args.file, strict=False), ms).items():
+            tally = _Undecodable("rec2csv")
+            tables = to_csv_tables(
+                read_recording(args.file, strict=False), ms, on_skip=lambda e, x: tally.skipped(e, x, ms)
+            )
+            for name, text in tables.items():
                 (out / name).write_text(text)
                 print(out / name)
+            tally.summary()
             return 0
         if args.cmd == "dump" and args.cid is None:
             print("cic od4 dump: give a .rec file or --cid", file=sys.stderr)
