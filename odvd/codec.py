@@ -19,6 +19,7 @@ from odvd.varint import read_uvarint, skip_field, uvarint, zigzag, zigzag_decode
 
 __all__ = [
     "HEADER_SIZE",
+    "MAX_FRAME_OVERHEAD",
     "MAX_FRAME_SIZE",
     "Envelope",
     "TimeStamp",
@@ -29,6 +30,7 @@ __all__ = [
     "encode_frame",
     "frame_extent",
     "frame_payload",
+    "frame_size",
     "iter_frames",
     "split_frames",
 ]
@@ -36,6 +38,10 @@ __all__ = [
 #: Largest frame libcluon sends or receives: 65535 - 20 (IP) - 8 (UDP) bytes, header included.
 MAX_FRAME_SIZE = 65507
 HEADER_SIZE = 5
+#: The most bytes an Envelope's fields other than the payload take in a frame, header included: 5 + dataType
+#: 6 + payload tag and length 4 + three TimeStamps 14 each + senderStamp 6.  A payload of at most
+#: ``MAX_FRAME_SIZE - MAX_FRAME_OVERHEAD`` bytes fits a frame whatever the other (valid) fields hold.
+MAX_FRAME_OVERHEAD = 63
 _MAGIC0, _MAGIC1 = 0x0D, 0xA4
 
 _ONE_BYTE = [bytes((i,)) for i in range(128)]
@@ -201,16 +207,19 @@ def _timestamp_bytes(ts: TimeStamp) -> bytes:
 _HEAD_CACHE: dict[int, bytes] = {}  # field 1 (dataType, zigzag) and the tag of field 2, per dataType
 
 
+def _head_bytes(data_type: int) -> bytes:
+    if not _INT32_MIN <= data_type <= _INT32_MAX:
+        raise EncodeError(f"dataType {data_type} does not fit int32")
+    if len(_HEAD_CACHE) > 1024:
+        _HEAD_CACHE.clear()
+    head = _HEAD_CACHE[data_type] = b"\x08" + uvarint(zigzag(data_type)) + b"\x12"
+    return head
+
+
 def _envelope_bytes(
     data_type: int, payload: bytes, sent: TimeStamp, received: TimeStamp, sample: TimeStamp, sender_stamp: int
 ) -> bytes:
-    head = _HEAD_CACHE.get(data_type)
-    if head is None:
-        if not _INT32_MIN <= data_type <= _INT32_MAX:
-            raise EncodeError(f"dataType {data_type} does not fit int32")
-        if len(_HEAD_CACHE) > 1024:
-            _HEAD_CACHE.clear()
-        head = _HEAD_CACHE[data_type] = b"\x08" + uvarint(zigzag(data_type)) + b"\x12"
+    head = _HEAD_CACHE.get(data_type) or _head_bytes(data_type)
     if not 0 <= sender_stamp <= 0xFFFFFFFF:
         raise EncodeError(f"senderStamp {sender_stamp} does not fit uint32")
     tsb = _timestamp_bytes
@@ -261,6 +270,36 @@ def frame_bytes(envelope_bytes: bytes) -> bytes:
 def encode_frame(env: Envelope) -> bytes:
     """One OD4 frame (header + Envelope), exactly as libcluon puts it in a datagram or a .rec file."""
     return frame_bytes(encode_envelope(env))
+
+
+def _uvarint_size(value: int) -> int:
+    return 1 if value < 0x80 else (value.bit_length() + 6) // 7
+
+
+def frame_size(env: Envelope) -> int:
+    """``len(encode_frame(env))`` without building the frame: raises EncodeError exactly where
+    :func:`encode_frame` would (a value that does not fit its field, a frame over 65507 bytes).  For code that
+    hands Envelopes to a sender and must know now that they can be sent."""
+    head = _HEAD_CACHE.get(env.data_type) or _head_bytes(env.data_type)
+    stamp = env.sender_stamp
+    if not 0 <= stamp <= 0xFFFFFFFF:
+        raise EncodeError(f"senderStamp {stamp} does not fit uint32")
+    tsb = _timestamp_bytes
+    n = len(env.payload)
+    size = (
+        HEADER_SIZE
+        + len(head)
+        + _uvarint_size(n)
+        + n
+        + 4  # the tags of fields 3, 4, 5 and 6
+        + len(tsb(env.sent))
+        + len(tsb(env.received))
+        + len(tsb(env.sample))
+        + _uvarint_size(stamp)
+    )
+    if size > MAX_FRAME_SIZE:
+        raise EncodeError(f"frame of {size} bytes is over the OD4 limit of {MAX_FRAME_SIZE}")
+    return size
 
 
 def _frame_length(data: bytes | memoryview, pos: int) -> int:

@@ -24,8 +24,15 @@ Rules (the paper's, and what a vehicle with two modems needs):
 * a TrafficUpdate goes through the one SequenceFilter shared by all links (the first copy of each
   (serverEpoch, globalSequence) wins); accepted ones are replayed as NeighbourState per other vehicle, the
   TrafficUpdate summary and a LinkStatus;
-* a link is active while its updates come within ``link_timeout_ms``; with none active, LinkStatus(status=0)
-  goes out at once and then every ``inactive_period_s``;
+* a link is active while its updates come within ``link_timeout_ms``.  LinkStatus says status=1 only while a
+  link is active *and* an accepted update was replayed on the LAN within ``link_timeout_ms``: updates that
+  arrive but cannot be replayed (every one refused by the sequence filter, or its TrafficUpdate unsendable)
+  leave the controllers as blind as no link at all, so after ``link_timeout_ms`` LinkStatus says 0 (with
+  ``activeLinks`` still counting the links that bring updates).  When it goes to 0 it goes out at once, then
+  every ``inactive_period_s``;
+* one neighbour whose state cannot be put on the LAN (too big for a frame, a time a TimeStamp cannot carry)
+  is one counted drop (``dropped_unencodable_replay``, logged once per node); the other neighbours, the
+  TrafficUpdate and the LinkStatus of that update still go out;
 * a link refused as a duplicate whoami (4409) while another link is up stays a standby that retries at least
   every second.
 """
@@ -91,6 +98,7 @@ COUNTERS = (
     "dropped_unexpected",
     "dropped_relay_other_epoch",
     "dropped_unencodable_replay",
+    "dropped_unsendable_lan",
     "incomplete_updates",
     "updates_replayed",
     "relays_replayed",
@@ -181,7 +189,8 @@ class Comm5GCore:
             input_max_age=config.stale_input_ms / 1e3,
         )
         self.filter = SequenceFilter(failover_after=config.failover_after_s)
-        self.replayer = Replayer(self.ms, config.whoami, config.sender_stamp)
+        self._warn = LogOnce(log)
+        self.replayer = Replayer(self.ms, config.whoami, config.sender_stamp, warn=self._warn)
         self.rtt = StateRttTracker(window=config.rtt_log_period_s)
         self.clock = ClockOffsetEstimator(
             max_uncertainty_ms=config.clock_max_uncertainty_ms,
@@ -210,14 +219,19 @@ class Comm5GCore:
         self.next_sequence = 0  # localSequence of the next status
         self.started = False
         self._last_ts = 0
-        self._any_active = False
+        self._any_active = False  # what the last LinkStatus' status said (poll logs the changes)
         self._last_inactive = -math.inf
+        self._last_replayed = -math.inf  # monotonic time the last accepted update was replayed on the LAN
         self._last_rtt_log = -math.inf
-        self._warn = LogOnce(log)
 
     # --- introspection ----------------------------------------------------------------------------
     def active_links(self, now: float) -> int:
         return sum(1 for info in self.links if info.active(now, self.link_timeout))
+
+    def lan_active(self, now: float) -> bool:
+        """What LinkStatus.status says: a link brings updates, and one was replayed on the LAN, both within
+        ``link_timeout_ms`` (see the module doc)."""
+        return now - self._last_replayed <= self.link_timeout and self.active_links(now) > 0
 
     def state_rtt(self, now: float) -> dict[str, float]:
         """Latest state RTT and p50/p99 over the window (ms), and the software share (RTT minus tick wait)."""
@@ -251,6 +265,9 @@ class Comm5GCore:
             for k, v in info.counters.items():
                 out[k] = out.get(k, 0) + v
         out["active_links"] = self.active_links(now)
+        out["lan_active"] = int(self.lan_active(now))
+        out["dropped_unreplayable_update"] = self.replayer.dropped_unreplayable_update
+        out["dropped_relay_flood"] = self.replayer.dropped_relay_flood
         out["links_connected"] = sum(1 for info in self.links if info.state == "subscribed")
         for info in self.links:
             out[f"link{info.index}_updates"] = info.counters["updates"]
@@ -531,12 +548,18 @@ class Comm5GCore:
                 )
             if not su.complete:
                 self.counters_["incomplete_updates"] += 1
+            replayer = self.replayer
+            dropped = replayer.dropped_unreplayable_neighbour
             try:
-                lan.extend(self.replayer.update(su, now_ts, self.clock.estimate(now)))
-            except EncodeError as exc:
-                self.counters_["dropped_unencodable_replay"] += 1
-                self._warn("replay-encode", logging.WARNING, "cannot replay an update: %s", exc)
-            self.counters_["updates_replayed"] += 1
+                lan.extend(replayer.update(su, now_ts, self.clock.estimate(now)))
+            except Exception as exc:  # a bug: what cannot be replayed is dropped and counted in the replayer
+                replayer.update_replayed = False
+                self.counters_["handler_errors"] += 1
+                self._warn("replay-bug", logging.ERROR, "error replaying an update: %r", exc, exc_info=True)
+            self.counters_["dropped_unencodable_replay"] += replayer.dropped_unreplayable_neighbour - dropped
+            if replayer.update_replayed:
+                self.counters_["updates_replayed"] += 1
+                self._last_replayed = now
             lan.append(self._link_status(now, now_ts))
         for rs in parsed.relays:
             info.counters["relays"] += 1
@@ -550,33 +573,44 @@ class Comm5GCore:
             if self.filter.epoch is not None and info.server_epoch != self.filter.epoch:
                 self.counters_["dropped_relay_other_epoch"] += 1
                 continue
+            replayer = self.replayer
+            dropped = replayer.dropped_unreplayable_neighbour
             try:
-                relayed = self.replayer.relay(rs, now_ts, self.clock.estimate(now))
-            except EncodeError as exc:
-                self.counters_["dropped_unencodable_replay"] += 1
-                self._warn("relay-encode", logging.WARNING, "cannot replay a relay: %s", exc)
+                relayed = replayer.relay(rs, now_ts, self.clock.estimate(now), now=now)
+            except Exception as exc:  # a bug: what cannot be replayed is dropped and counted in the replayer
+                self.counters_["handler_errors"] += 1
+                self._warn("relay-bug", logging.ERROR, "error replaying a relay: %r", exc, exc_info=True)
                 continue
+            self.counters_["dropped_unencodable_replay"] += replayer.dropped_unreplayable_neighbour - dropped
             if relayed is not None:
                 lan.append(relayed)
                 self.counters_["relays_replayed"] += 1
         return out
 
+    def lan_send_failed(self, env: Envelope, exc: EncodeError) -> None:
+        """The adapter could not send an Envelope the core returned (a bug of the core's checks): counted."""
+        self.counters_["dropped_unsendable_lan"] += 1
+        self._warn(
+            f"lan-send:{env.data_type}", logging.ERROR, "cannot send a dataType %d on the LAN: %s", env.data_type, exc
+        )
+
     # --- link status ------------------------------------------------------------------------------
     def _link_changed(self, now: float, now_ts: TimeStamp) -> Output:
         """A link subscribed or went down: with no active link left, tell the LAN at once."""
         out = Output()
-        if self.started and self.active_links(now) == 0:
+        if self.started and not self.lan_active(now):
             self._any_active = False
             out.lan.append(self._link_status(now, now_ts))
         return out
 
     def _link_status(self, now: float, now_ts: TimeStamp, *, force_inactive: bool = False) -> Envelope:
         active = 0 if force_inactive else self.active_links(now)
+        up = active > 0 and now - self._last_replayed <= self.link_timeout
         n, p50, p99 = self.rtt.stats(now)
         ctx = self.replayer.context
         clock = self.clock.estimate(now)
         msg = self._ls_cls(
-            status=1 if active else 0,
+            status=1 if up else 0,
             stateRtt=self.rtt.latest_ms,
             stateRttP50=p50 if n else 0.0,
             stateRttP99=p99 if n else 0.0,
@@ -591,7 +625,7 @@ class Comm5GCore:
             clockReason=clock.reason,
         )
         self.counters_["link_status_sent"] += 1
-        if not active:
+        if not up:
             self._last_inactive = now
             self.counters_["link_status_inactive_sent"] += 1
         return self.ms.envelope(msg, sender_stamp=self.config.sender_stamp, sent=now_ts)
@@ -601,14 +635,23 @@ class Comm5GCore:
         cfg = self.config
         out = Output()
         active = self.active_links(now)
-        if active == 0:
+        up = self.lan_active(now)
+        if not up:
             if self._any_active or now - self._last_inactive >= cfg.inactive_period_s - 1e-6:
                 if self._any_active:
-                    log.info("no active Hermes link: LinkStatus inactive")
+                    if active:
+                        log.warning(
+                            "updates from Hermes arrive on %d link(s) but none was replayed on the LAN for %.0f ms: "
+                            "LinkStatus inactive",
+                            active,
+                            (now - self._last_replayed) * 1e3,
+                        )
+                    else:
+                        log.info("no active Hermes link: LinkStatus inactive")
                 out.lan.append(self._link_status(now, now_ts))
         elif not self._any_active:
             log.info("Hermes link active (%d of %d)", active, len(self.links))
-        self._any_active = active > 0
+        self._any_active = up
         for info in self.links:
             if info.state == "subscribed" and now - info.last_rx > cfg.silence_timeout_s:
                 info.counters["silence_aborts"] += 1

@@ -27,6 +27,7 @@ import time
 from typing import Any
 
 from odvd.codec import Envelope, TimeStamp
+from odvd.errors import EncodeError
 from odvd.messages import MessageSet, default_message_set
 from odvd.session import OD4Session
 from services.comm_5g.config import Comm5GConfig
@@ -158,7 +159,10 @@ class Comm5G:
     def _carry_out(self, out: Output) -> None:
         send = self.od4.send_envelope
         for env in out.lan:
-            send(env)
+            try:
+                send(env)
+            except EncodeError as exc:  # the core returns only sendable Envelopes: should one not be, it alone
+                self.core.lan_send_failed(env, exc)  # is lost (counted), never the ones after it
         for i in out.abort:
             self._links[i].abort()
 

@@ -21,7 +21,7 @@ from odvd import (
     iter_frames,
     split_frames,
 )
-from odvd.codec import MAX_FRAME_SIZE, decode_envelope
+from odvd.codec import MAX_FRAME_OVERHEAD, MAX_FRAME_SIZE, decode_envelope, frame_size
 from odvd.errors import PayloadError, UnknownMessageError
 from odvd.messages import MessageSet
 from odvd.schema import MessageSpec, parse_odvd
@@ -525,3 +525,41 @@ def test_encode_fields_takes_the_fast_path_for_the_replayed_neighbour_state() ->
     assert messages._encode_planned(codec, codec.fields_plan, {**values, "clockStatus": 256}) is None  # uint8
     assert messages._encode_planned(codec, codec.fields_plan, {**values, "nodeId": 2**32}) is None
     assert messages._encode_planned(codec, codec.fields_plan, {**values, "active": 1}) is None  # not a bool
+
+
+_I32 = st.integers(-(2**31), 2**31 - 1)
+_TS = st.builds(TimeStamp, _I32 | st.sampled_from([2**31, -(2**31) - 1]), _I32)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    st.integers(-(2**31), 2**31 - 1) | st.sampled_from([2**31, -(2**31) - 1]),
+    st.integers(0, 64) | st.integers(MAX_FRAME_SIZE - 100, MAX_FRAME_SIZE),
+    _TS,
+    _TS,
+    _TS,
+    st.integers(0, 2**32 - 1) | st.sampled_from([-1, 2**32]),
+)
+def test_frame_size_is_the_encoded_size_and_refuses_what_encoding_refuses(
+    dt: int, n: int, sent: TimeStamp, received: TimeStamp, sample: TimeStamp, stamp: int
+) -> None:
+    """What hands Envelopes to a sender checks them with frame_size: it must say what encode_frame would."""
+    env = Envelope(dt, b"p" * n, sent, received, sample, stamp)
+    try:
+        want: int | None = len(encode_frame(env))
+    except EncodeError:
+        want = None
+    try:
+        got: int | None = frame_size(env)
+    except EncodeError:
+        got = None
+    assert got == want
+
+
+def test_a_payload_within_the_overhead_bound_always_fits() -> None:
+    worst = TimeStamp(-(2**31), -(2**31))
+    env = Envelope(-(2**31), b"x" * (MAX_FRAME_SIZE - MAX_FRAME_OVERHEAD), worst, worst, worst, 2**32 - 1)
+    assert len(encode_frame(env)) == frame_size(env) == MAX_FRAME_SIZE  # the bound is tight
+    env.payload += b"x"
+    with pytest.raises(EncodeError):
+        frame_size(env)

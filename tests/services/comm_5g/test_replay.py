@@ -86,7 +86,7 @@ def test_replay_forgets_node_ids_on_a_new_epoch() -> None:
     st.integers(0, 2**32 - 1),
     st.integers(0, 2**64 - 1),
     st.integers(0, 2**64 - 1),
-    st.integers(-(2**63), 2**63 - 1),
+    st.integers(-(2**63), (2**31 - 1) * 10**6),  # a globalTimestamp a TimeStamp can carry (later: below)
     st.integers(0, 2**32 - 1),
     st.sampled_from([0, 1]),
     st.text(max_size=20),
