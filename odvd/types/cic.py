@@ -317,7 +317,7 @@ class LinkStatus(Protocol):
     ODVD_ID: ClassVar[Literal[7405]] = 7405
 
     status: int
-    """uint8 [id = 1]: 0 inactive, 1 active"""
+    """uint8 [id = 1]: 1 while updates are replayed on this LAN (see comm_5g core), else 0"""
 
     stateRtt: float
     """float [id = 2]: ms, latest"""
