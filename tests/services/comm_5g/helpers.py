@@ -18,8 +18,10 @@ from websockets.asyncio.client import ClientConnection, connect
 from websockets.asyncio.server import Server, ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
-from odvd import Envelope, decode_frame, default_message_set
+from odvd import Envelope, decode_envelope, decode_frame, default_message_set, frame_payload, split_frames
+from odvd.codec import MAX_FRAME_SIZE
 from odvd.session import OD4Session
+from odvd.varint import uvarint
 from services.comm_5g.config import Comm5GConfig
 from services.comm_5g.node import Comm5G
 from services.common.geometry import Intersection
@@ -34,6 +36,7 @@ ID_NEIGHBOUR = ms.id_of("cic.NeighbourState")
 ID_UPDATE = ms.id_of("cic.TrafficUpdate")
 ID_LINK = ms.id_of("cic.LinkStatus")
 ID_SUBSCRIBE = ms.id_of("cic.Subscribe")
+ID_STATUS = ms.id_of("cic.VehicleStatus")
 CIC_IDS = {ID_NEIGHBOUR, ID_UPDATE, ID_LINK}
 
 
@@ -226,11 +229,19 @@ class TamperRelay:
     """A WebSocket relay between comm_5g and the real Hermes that forwards every message both ways unchanged
     and can inject extra messages towards the client: how the tests put malformed frames "from the server"
     on a live link.  It does not answer anything itself; Hermes does.  It records what the client sends
-    (``from_client``), and ``rewrite_up`` may change each client message before it goes on to Hermes."""
+    (``from_client``), ``rewrite_up`` may change each client message before it goes on to Hermes, and
+    ``rewrite_down`` each of Hermes' messages before it goes on to the client (how the tests play a Hermes
+    that forwards what it should not)."""
 
-    def __init__(self, target: str, rewrite_up: Callable[[bytes], bytes] | None = None) -> None:
+    def __init__(
+        self,
+        target: str,
+        rewrite_up: Callable[[bytes], bytes] | None = None,
+        rewrite_down: Callable[[bytes], bytes] | None = None,
+    ) -> None:
         self.target = target
         self.rewrite_up = rewrite_up
+        self.rewrite_down = rewrite_down
         self.server: Server | None = None
         self.clients: list[ServerConnection] = []
         self.forwarded = 0
@@ -270,6 +281,8 @@ class TamperRelay:
                         self.from_client.append(m)
                         if self.rewrite_up is not None:
                             m = self.rewrite_up(m)
+                    elif count and isinstance(m, bytes) and self.rewrite_down is not None:
+                        m = self.rewrite_down(m)
                     await dst.send(m)
                     if count:
                         self.forwarded += 1
@@ -310,3 +323,47 @@ def without_link_session(message: bytes) -> bytes:
     sub = ms.unpack(env)
     sub.linkSession = 0
     return ms.frame(sub, sender_stamp=env.sender_stamp)
+
+
+def rewrite_statuses(message: bytes, whoami: str, change: Callable[[Any, bytes], bytes]) -> bytes:
+    """A message from Hermes with the payload of every VehicleStatus of ``whoami`` replaced by
+    ``change(status, payload)`` (the frames kept in order, every other frame as it was)."""
+    out = []
+    for start, end in split_frames(message):
+        env = decode_envelope(message[start:end])
+        if env.data_type == ID_STATUS:
+            st = ms.unpack(env)
+            if st.whoami == whoami:
+                out.append(
+                    frame_payload(
+                        env.data_type,
+                        change(st, env.payload),
+                        sender_stamp=env.sender_stamp,
+                        sent=env.sent,
+                        received=env.received,
+                        sample=env.sample,
+                    )
+                )
+                continue
+        out.append(message[start - 5 : end])
+    return b"".join(out)
+
+
+def fill_updates(message: bytes) -> bytes:
+    """A message from Hermes with every TrafficUpdate padded (an unknown field) so that its frame is exactly
+    65,507 bytes with the timestamps left zero: a frame a Hermes may send, whose summary comm_5g cannot put
+    on its LAN (its replay stamps real times and its own sender stamp, a few bytes more).  The other frames
+    are kept as they were."""
+    out = []
+    for start, end in split_frames(message):
+        env = decode_envelope(message[start:end])
+        if env.data_type == ID_UPDATE:
+            room = MAX_FRAME_SIZE - len(frame_payload(ID_UPDATE, b"", sender_stamp=env.sender_stamp))
+            tag = uvarint((999 << 3) | 2)
+            n = room - len(env.payload) - len(tag) - 3 - 2  # 3: the filler's length; 2: the payload's grows to 3
+            frame = frame_payload(ID_UPDATE, env.payload + tag + uvarint(n) + b"\0" * n, sender_stamp=env.sender_stamp)
+            assert len(frame) == MAX_FRAME_SIZE, len(frame)
+            out.append(frame)
+            continue
+        out.append(message[start - 5 : end])
+    return b"".join(out)
