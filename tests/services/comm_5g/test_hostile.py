@@ -315,3 +315,43 @@ def test_the_service_sends_the_envelopes_after_one_it_cannot_send(run: Any, cid:
             await lan.close()
 
     run(main(), 20)
+
+
+def test_a_status_whose_name_is_not_utf8_is_one_malformed_frame_and_the_rest_of_the_update_goes_out() -> None:
+    """A status whose whoami is not UTF-8 (item 5 reaching comm_5g): one malformed frame, counted; the
+    other neighbours, the TrafficUpdate and a LinkStatus that says the link is fine still go out.  It is
+    never replayed: its NeighbourState would be one no controller can decode."""
+    link = Link()
+    for gseq in range(1, 21):
+        link.t += 0.05
+        bad = ms.encode(status("EVIL", gseq)).replace(b"EVIL", b"EV\xffL", 1)
+        envs = link.update(gseq, [(2, ms.encode(status("FH16", gseq))), (4, bad), (3, ms.encode(status("S90", gseq)))])
+        assert [(e.data_type, e.sender_stamp) for e in envs] == [(ID_NS, 2), (ID_NS, 3), (ID_TU, 9), (ID_LINK, 9)]
+        assert [ms.unpack(e).status.whoami for e in envs[:2]] == ["FH16", "S90"]
+        assert [ls.status for ls in link_statuses(envs)] == [1]
+    c = link.core.counters(link.t)
+    assert c["dropped_malformed"] == 20 and c["incomplete_updates"] == 20, c
+    assert c["updates_replayed"] == 20 and c["handler_errors"] == 0 and c["lan_active"] == 1
+
+
+def test_a_flood_of_relays_through_the_core_is_counted_and_the_other_vehicles_relays_go_out() -> None:
+    """Hermes' immediate relay mode, one vehicle relayed 200 times in a second: the core replays at most the
+    burst plus the rate of them and counts the rest (dropped_relay_flood); the other vehicle's relays in
+    the same messages all go out."""
+    link = Link()
+    link.t += 0.05
+    link.update(1, [(2, ms.encode(status("FH16", 0))), (4, ms.encode(status("EVIL", 0)))])
+    evil = fh16 = 0
+    for i in range(1, 201):
+        link.t += 0.005
+        frames = frame_payload(ID_STATUS, ms.encode(status("EVIL", i)), sender_stamp=4)
+        if i % 10 == 0:  # FH16 at its own 20 Hz
+            frames += frame_payload(ID_STATUS, ms.encode(status("FH16", i)), sender_stamp=2)
+        envs = sendable(link.core.on_message(0, frames, link.t, link.ts()).lan)
+        evil += sum(e.sender_stamp == 4 for e in envs)
+        fh16 += sum(e.sender_stamp == 2 for e in envs)
+    assert fh16 == 20
+    assert evil <= RELAY_BURST + RELAY_RATE_HZ * 1.0 + 1, evil
+    c = link.core.counters(link.t)
+    assert c["dropped_relay_flood"] == 200 - evil and c["relays_replayed"] == evil + fh16, c
+    assert c["handler_errors"] == 0
