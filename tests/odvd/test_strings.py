@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 from odvd import FrameError, PayloadError, decode_frame, default_message_set, frame_payload, typed
 from odvd.rec import read_recording
+from odvd.session import group_address
 from odvd.types.cic import Subscribe, VehicleStatus
 from odvd.varint import uvarint
 
@@ -182,11 +183,11 @@ def test_live_dump_and_record_go_on_after_the_bad_envelope(cic: list[str], tmp_p
     )
     time.sleep(1.5)  # both join the group
     good = ms.frame(ms.new("opendlv.proxy.GroundSpeedReading", groundSpeed=2.5), sender_stamp=4)
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # as tests/odvd/test_session.py: out on loopback only
     try:
         s.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
         for frame in (good, ISSUE_FRAME, good):
-            s.sendto(frame, (f"225.0.0.{cid}", 12175))
+            s.sendto(frame, (group_address(cid), 12175))
             time.sleep(0.05)
     finally:
         s.close()
