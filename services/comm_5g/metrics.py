@@ -16,7 +16,7 @@ from prometheus_client.registry import Collector
 __all__ = ["Comm5GCollector", "MetricsServer", "new_registry", "serve_metrics"]
 
 #: counters that are gauges (the rest only grow)
-_GAUGES = {"active_links", "links_connected", "state_rtt_ms", "state_rtt_p50_ms", "state_rtt_p99_ms"}
+_GAUGES = {"active_links", "lan_active", "links_connected", "state_rtt_ms", "state_rtt_p50_ms", "state_rtt_p99_ms"}
 
 
 class Comm5GCollector(Collector):
@@ -51,6 +51,13 @@ class Comm5GCollector(Collector):
         lc = GaugeMetricFamily("comm5g_links_connected", "Hermes links subscribed (connected)", labels=["whoami"])
         lc.add_metric([whoami], float(counters.get("links_connected", 0)))
         yield lc
+        la = GaugeMetricFamily(
+            "comm5g_lan_active",
+            "what LinkStatus.status says: 1 while a link brings updates and one was replayed on the LAN",
+            labels=["whoami"],
+        )
+        la.add_metric([whoami], float(counters.get("lan_active", 0)))
+        yield la
 
 
 def new_registry(comm: Any) -> CollectorRegistry:

@@ -231,6 +231,10 @@ def test_metrics(run, cid) -> None:
         assert 'comm5g_dropped_out_of_sequence_total{whoami="XC90"} 0.0' in text
         assert 'comm5g_active_links{whoami="XC90"} 1.0' in text
         assert "comm5g_reconnects_total" in text and "comm5g_dropped_malformed_total" in text
+        # LinkStatus.status is a gauge (it goes back to 0), the drops of a hostile neighbour are counters
+        assert 'comm5g_lan_active{whoami="XC90"} 1.0' in text and "comm5g_lan_active_total" not in text
+        for name in ("dropped_unencodable_replay", "dropped_unreplayable_update", "dropped_relay_flood"):
+            assert f'comm5g_{name}_total{{whoami="XC90"}} 0.0' in text, name
 
     run(main(), 30)
 
