@@ -192,10 +192,13 @@ def test_a_tampered_neighbour_costs_the_others_nothing(run, cids, mode: str) -> 
                     await wait_until(
                         lambda: {s.env.sender_stamp for s in xc.lan.neighbours()} >= {nodes["FH16"], nodes["S90"]}, 5
                     )
+                    before = xc.comm.counters().get(counter or "", 0)
                     rates, updates, link = await measure(xc, nodes)
                     c = check_unharmed(xc, rates, updates, link)
                     if counter is not None:
-                        assert c.get(counter, 0) >= 2 * WINDOW_S * 10, (counter, c[counter])
+                        # every update brings EVIL's status, tampered: one drop each (0.9: the window's edges)
+                        dropped = c.get(counter, 0) - before
+                        assert dropped >= 0.9 * updates * WINDOW_S, (counter, dropped, updates * WINDOW_S)
                     if evil_replayed:
                         assert rates["EVIL"] >= MIN_RATE_HZ, rates
                     else:
