@@ -15,6 +15,8 @@ import math
 from typing import Any
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from odvd import Envelope, TimeStamp, default_message_set, encode_frame, frame_payload
 from odvd.varint import uvarint
@@ -355,3 +357,57 @@ def test_a_flood_of_relays_through_the_core_is_counted_and_the_other_vehicles_re
     c = link.core.counters(link.t)
     assert c["dropped_relay_flood"] == 200 - evil and c["relays_replayed"] == evil + fh16, c
     assert c["handler_errors"] == 0
+
+
+_U32, _U64 = st.integers(0, 2**32 - 1), st.integers(0, 2**64 - 1)
+_I64, _U8 = st.integers(-(2**63), 2**63 - 1), st.integers(0, 255)
+_NAMES = st.sampled_from(["XC90", "FH16", "EVIL", "", "x" * 300])
+_ANY_STATUS = st.fixed_dictionaries(
+    dict(
+        whoami=_NAMES,
+        latitude=st.floats(),
+        longitude=st.floats(),
+        speedLongitudinal=st.floats(width=32),
+        length=st.floats(width=32),
+        connectionStatus=_U8,
+        localTimestamp=_I64,
+        localSequence=_U32,
+        sampleTimestamp=_I64,
+        clockOffset=_I64,
+        clockUncertainty=st.floats(width=32),
+        clockStatus=_U8,
+    )
+)
+_ANY_UPDATE = st.fixed_dictionaries(
+    dict(
+        connectedNodes=_U32,
+        globalSequence=_U64,
+        globalTimestamp=_I64,
+        serverEpoch=_U64,
+        vehicleCount=_U32,
+        priorityVehicle=_NAMES,
+        forcedOrder=_NAMES,
+        intersection=_NAMES,
+    )
+)
+#: one server message: a relay-only message or an update, its statuses (nodeId, fields), and the time after the last
+_MESSAGE = st.tuples(st.booleans(), _ANY_UPDATE, st.lists(st.tuples(_U32, _ANY_STATUS), max_size=4), st.floats(0, 2))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(_MESSAGE, min_size=1, max_size=6))
+def test_whatever_valid_frames_hermes_sends_the_core_returns_only_what_can_be_sent(messages: list[Any]) -> None:
+    """Any value in any field of the updates and statuses (the whole range of each type, the own whoami
+    included, so the clock and RTT paths see them too): nothing escapes the core, it never counts a
+    handler error, and every Envelope it hands to the LAN encodes as a frame."""
+    link = Link()
+    for relay_only, tu, statuses, dt in messages:
+        link.t += dt
+        message = b"" if relay_only else ms.frame(ms.new("cic.TrafficUpdate", **tu), sender_stamp=0)
+        message += b"".join(
+            frame_payload(ID_STATUS, ms.encode(ms.new("cic.VehicleStatus", **fields)), sender_stamp=node)
+            for node, fields in statuses
+        )
+        sendable(link.core.on_message(0, message, link.t, link.ts()).lan)
+        sendable(link.core.poll(link.t, link.ts()).lan)
+    assert link.core.counters(link.t)["handler_errors"] == 0
