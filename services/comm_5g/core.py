@@ -33,6 +33,14 @@ Rules (the paper's, and what a vehicle with two modems needs):
 * one neighbour whose state cannot be put on the LAN (too big for a frame, a time a TimeStamp cannot carry)
   is one counted drop (``dropped_unencodable_replay``, logged once per node); the other neighbours, the
   TrafficUpdate and the LinkStatus of that update still go out;
+* the other drops a hostile or broken peer can cause, each counted and none stopping the rest: a frame that
+  does not decode (a string that is not UTF-8 included) is ``dropped_malformed`` -- a bad status is lost
+  alone, a bad TrafficUpdate takes its statuses with it (see ``parse_server_message``); a TrafficUpdate
+  summary that cannot be sent is ``dropped_unreplayable_update`` (its neighbours still go out, and
+  LinkStatus goes to 0 as above); relays of one vehicle beyond ``RELAY_RATE_HZ`` (bursts of
+  ``RELAY_BURST``, see :mod:`services.comm_5g.replay`) are ``dropped_relay_flood``; an Envelope the OD4
+  session still refuses is ``dropped_unsendable_lan`` in the service (a bug of these checks).
+  ``lan_active`` is what LinkStatus.status says now (a gauge in the metrics);
 * a link refused as a duplicate whoami (4409) while another link is up stays a standby that retries at least
   every second.
 """
