@@ -10,17 +10,22 @@ One WebSocket per vehicle link on :data:`PATH_VEHICLES`, binary messages holding
   ``cic.VehicleStatus`` of every vehicle in its intersection group (senderStamp = that vehicle's nodeId);
   in relay mode "immediate" it also forwards each accepted status at once, as a message of one frame.
 
-Names (whoami, intersection) follow :func:`normalise_name`.  This module is I/O-free: constants, the name
-rule, the frames a client sends, and the parser of what a server sends.
+Names (whoami, intersection) follow :func:`normalise_name`; every field of a status or a Subscribe has a
+declared range (:data:`STATUS_RANGES`, :data:`SUBSCRIBE_RANGES`), checked by :func:`status_range_error` and
+:func:`subscribe_range_error`.  This module is I/O-free: constants, the name rule, the ranges, the frames a
+client sends, and the parser of what a server sends.
 """
 
 from __future__ import annotations
 
 import functools
 import unicodedata
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
 
-from odvd.codec import TimeStamp, iter_frames
+from odvd.codec import Envelope, TimeStamp, iter_frames
 from odvd.errors import FrameError
 from odvd.messages import MessageSet
 from odvd.types.cic import SubscribeAck, TrafficUpdate, VehicleStatus
@@ -35,6 +40,10 @@ __all__ = [
     "CLOSE_TOO_BIG",
     "MAX_LINKS",
     "MAX_NAME_LENGTH",
+    "MAX_TOKEN_LENGTH",
+    "STATUS_RANGES",
+    "SUBSCRIBE_RANGES",
+    "TIMESTAMP_RANGE_US",
     "PATH_MONITOR",
     "PATH_VEHICLES",
     "MessageIds",
@@ -43,9 +52,12 @@ __all__ = [
     "ServerUpdate",
     "ack_frame",
     "message_ids",
+    "envelope_time_error",
     "normalise_name",
     "parse_server_message",
+    "status_range_error",
     "subscribe_frame",
+    "subscribe_range_error",
 ]
 
 PATH_VEHICLES = "/v1/vehicles"
@@ -62,7 +74,7 @@ CLOSE_AUTH = 4401
 CLOSE_DUPLICATE = 4409
 #: Sustained rate-limit abuse of data frames.
 CLOSE_RATE = 4429
-#: A per-connection budget of control frames (ping, pong) or fragments was exceeded.
+#: A per-connection budget of WebSocket frames (data, continuation, fragments, ping, pong) was exceeded.
 CLOSE_BUDGET = 4430
 #: A message over the size limit (RFC 6455's "message too big").
 CLOSE_TOO_BIG = 1009
@@ -85,6 +97,126 @@ MAX_NAME_LENGTH = 64
 MAX_VEHICLE_MESSAGE = 65536
 #: Largest message Hermes sends a vehicle (an update of ~5000 vehicles).
 MAX_SERVER_MESSAGE = 1 << 20
+#: Characters of a Subscribe's token (Hermes' token file holds none longer).
+MAX_TOKEN_LENGTH = 4096
+
+# --- ranges -----------------------------------------------------------------------------------------
+# Every field of a cic.VehicleStatus and a cic.Subscribe that Hermes takes, with the values it accepts (both
+# ends included; NaN is in no range).  A status outside them is dropped and counted (out_of_range), a
+# Subscribe outside them is refused (4400).  They are wide enough for any real vehicle and narrow enough
+# that what one vehicle sends cannot overflow a receiver's arithmetic: every timestamp fits a
+# cluon.data.TimeStamp (int32 seconds), and a timestamp plus a clock offset still fits an int64.
+_TWO_PI = 6.2832  # 2 pi rounded up (a float32 2 pi is 6.2831855): every end here is its own float32 rounding
+#: µs since the Unix epoch a timestamp may carry: 0 (unknown) up to the last second a cluon.data.TimeStamp
+#: holds (2038-01-19)
+TIMESTAMP_RANGE_US = (0, (2**31 - 1) * 1_000_000)
+_EARTH_M = 2.1e7  # m, more than any distance along the Earth's surface (half a meridian is 2.0e7)
+
+#: cic.VehicleStatus field -> (lowest, highest) value accepted.  whoami is a string: (shortest, longest) in
+#: characters before NFC normalisation; it must also name the subscribed vehicle once normalised.
+STATUS_RANGES: Mapping[str, tuple[float, float]] = MappingProxyType(
+    {
+        "whoami": (1, 4 * MAX_NAME_LENGTH),
+        "vehicleType": (0, 4),  # unknown, car, truck, bus, emergency
+        "automation": (0, 2),  # unknown, autonomous, human-driven
+        "latitude": (-90.0, 90.0),  # degrees (WGS84)
+        "longitude": (-180.0, 180.0),  # degrees (WGS84)
+        "heading": (-_TWO_PI, _TWO_PI),  # rad clockwise from north: [0, 2 pi) and (-pi, pi] both fit
+        "speedLongitudinal": (-100.0, 100.0),  # m/s (360 km/h; negative when reversing)
+        "speedLateral": (-100.0, 100.0),  # m/s
+        "acceleration": (-50.0, 50.0),  # m/s^2 (about 5 g)
+        "proximity": (0.0, _EARTH_M),  # m to the intersection centre
+        "pathPosition": (-_EARTH_M, _EARTH_M),  # m along the own path
+        "length": (0.0, 60.0),  # m (0: unknown; a road train is 53.5 m)
+        "connectionStatus": (0, 1),
+        "latency": (0.0, 3.6e6),  # ms, the latest state RTT (0: none yet); an hour at most
+        "localTimestamp": TIMESTAMP_RANGE_US,
+        "localSequence": (0, 2**32 - 1),  # any uint32: the sequence rule, not the range, orders statuses
+        "inputsStale": (0, 1),
+        "controlMode": (0, 5),  # see cic.ControllerState.mode
+        "sampleTimestamp": TIMESTAMP_RANGE_US,
+        "clockOffset": (-TIMESTAMP_RANGE_US[1], TIMESTAMP_RANGE_US[1]),  # µs
+        "clockUncertainty": (-1.0, 3.6e6),  # ms; -1 while unknown
+        "clockStatus": (0, 3),  # unknown, ok, uncertain, jumped
+    }
+)
+#: cic.Subscribe field -> (lowest, highest).  Strings: lengths in characters before normalisation (whoami and
+#: intersection must also be valid names, see normalise_name; an empty intersection is "default").
+SUBSCRIBE_RANGES: Mapping[str, tuple[float, float]] = MappingProxyType(
+    {
+        "whoami": (1, 4 * MAX_NAME_LENGTH),
+        "vehicleType": STATUS_RANGES["vehicleType"],
+        "automation": STATUS_RANGES["automation"],
+        "length": STATUS_RANGES["length"],
+        "intersection": (0, 4 * MAX_NAME_LENGTH),
+        "token": (0, MAX_TOKEN_LENGTH),
+        "linkSession": (0, 2**64 - 1),
+    }
+)
+_STRING_FIELDS = frozenset(("whoami", "intersection", "token"))
+
+
+def _compile_check(ranges: Mapping[str, tuple[float, float]], what: str) -> Callable[[Any], bool]:
+    """``ok(msg)`` as one expression: every field in its range (strings: a str of a length in range)."""
+    terms = []
+    for name, (lo, hi) in ranges.items():
+        if name in _STRING_FIELDS:
+            terms.append(f"m.{name}.__class__ is str and {lo!r} <= len(m.{name}) <= {hi!r}")
+        else:
+            terms.append(f"{lo!r} <= m.{name} <= {hi!r}")
+    ns: dict[str, Any] = {}
+    src = "def ok(m):\n    return " + " and ".join(f"({t})" for t in terms) + "\n"
+    exec(compile(src, f"<hermes range check {what}>", "exec"), ns)
+    fn: Callable[[Any], bool] = ns["ok"]
+    return fn
+
+
+def _first_error(ranges: Mapping[str, tuple[float, float]], msg: Any) -> str:
+    for name, (lo, hi) in ranges.items():
+        v = getattr(msg, name)
+        if name in _STRING_FIELDS:
+            if v.__class__ is not str:
+                return f"{name} is not UTF-8 text"
+            if not lo <= len(v) <= hi:
+                return f"{name} has {len(v)} characters, not {lo}..{hi}"
+        elif not lo <= v <= hi:
+            return f"{name} = {v!r} outside [{lo!r}, {hi!r}]"
+    return ""
+
+
+_status_ok = _compile_check(STATUS_RANGES, "cic.VehicleStatus")
+_subscribe_ok = _compile_check(SUBSCRIBE_RANGES, "cic.Subscribe")
+
+
+def status_range_error(msg: VehicleStatus) -> str | None:
+    """None if every field of the status is in :data:`STATUS_RANGES`, else what is wrong with the first."""
+    if _status_ok(msg):
+        return None
+    return _first_error(STATUS_RANGES, msg)
+
+
+def subscribe_range_error(msg: Any) -> str | None:
+    """None if every field of the ``cic.Subscribe`` is in :data:`SUBSCRIBE_RANGES`, else what is wrong."""
+    if _subscribe_ok(msg):
+        return None
+    return _first_error(SUBSCRIBE_RANGES, msg)
+
+
+_US_MAX = 999_999
+_S_MAX = TIMESTAMP_RANGE_US[1] // 1_000_000
+
+
+def envelope_time_error(env: Envelope) -> str | None:
+    """None if the Envelope's sent and sample times (forwarded to others as received) are valid times:
+    seconds in 0..2^31-1, microseconds in 0..999999."""
+    s, us = env.sent
+    if 0 <= s <= _S_MAX and 0 <= us <= _US_MAX:
+        s, us = env.sample
+        if 0 <= s <= _S_MAX and 0 <= us <= _US_MAX:
+            return None
+        return f"sample time {s}.{us:06d} is not a valid time"
+    return f"sent time {s}.{us:06d} is not a valid time"
+
 
 # --- names ------------------------------------------------------------------------------------------
 _FORBIDDEN_CATEGORIES = frozenset(("Cc", "Cf", "Cs", "Zl", "Zp", "Zs"))

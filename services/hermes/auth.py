@@ -20,12 +20,12 @@ from typing import Any
 
 import yaml
 
+from services.common.hermes_protocol import MAX_TOKEN_LENGTH
 from services.common.runtime import ConfigError
 
 __all__ = ["ROLES", "Grant", "TokenTable"]
 
 ROLES = ("vehicle", "monitor", "operator")
-MAX_TOKEN_LENGTH = 4096
 
 
 @dataclass(frozen=True, slots=True)
@@ -102,8 +102,8 @@ class TokenTable:
         the server runs without a token file."""
         if not self.enabled:
             return Grant("open")
-        if not token or len(token) > MAX_TOKEN_LENGTH:
-            return None
+        if not token or token.__class__ is not str or len(token) > MAX_TOKEN_LENGTH:
+            return None  # missing, too long, or not text (a Subscribe's token that is not UTF-8)
         return self._by_digest.get(_digest(token))
 
     def allows_vehicle(self, token: str | None, whoami: str) -> bool:

@@ -9,13 +9,20 @@ Protocol (see the ``cic hermes`` issue; close codes below):
 
 * a vehicle's first frame is ``cic.Subscribe``; Hermes answers ``cic.SubscribeAck``;
 * then ``cic.VehicleStatus`` frames: dropped and counted if their whoami is not the subscribed one
-  (``spoofed``) or their localSequence is not above the last accepted one (``out_of_sequence``, or
-  ``redundant_copy`` when it is the copy of an accepted status that came on the vehicle's other link);
+  (``spoofed``), a field is outside its declared range (``out_of_range``, see
+  :data:`services.common.hermes_protocol.STATUS_RANGES`; logged once per vehicle), or their localSequence
+  is not above the last accepted one (``out_of_sequence``, or ``redundant_copy`` when it is the copy of an
+  accepted status that came on the vehicle's other link);
 * a second link of a connected whoami with the same non-zero linkSession joins its subscription
   (at most :data:`MAX_LINKS` links); each link gets every update;
 * every tick each group's vehicles get one message: a ``cic.TrafficUpdate`` frame and the latest
-  ``cic.VehicleStatus`` of every vehicle in the group (senderStamp = its nodeId, payload as received;
-  a stale one re-encoded with connectionStatus = 0); monitors get the same as one JSON object.
+  ``cic.VehicleStatus`` of every vehicle in the group (senderStamp = its nodeId, the status as Hermes
+  decoded and re-encoded it: unknown fields gone, whoami in its normalised form; a stale one with
+  connectionStatus = 0); monitors get the same as one JSON object.
+
+A vehicle's nodeId is kept while it is connected and, after it leaves, in a map of the last
+:attr:`HubLimits.node_id_memory` vehicles (least recently left forgotten first), so a vehicle that
+reconnects gets its nodeId back and the memory of vehicles that left stays bounded.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import json
 import logging
 import math
 import time
+from collections import OrderedDict
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -40,8 +48,11 @@ from services.common.hermes_protocol import (
     CLOSE_TOO_BIG,
     MAX_LINKS,
     ack_frame,
+    envelope_time_error,
     message_ids,
     normalise_name,
+    status_range_error,
+    subscribe_range_error,
 )
 
 __all__ = [
@@ -84,6 +95,7 @@ class HubLimits:
     abuse_seconds: float = 3.0  # rate-limited for this long without a quiet second: close 4429
     malformed_limit: float = 10.0  # malformed messages above the leak rate before close 4400
     malformed_leak: float = 1.0  # malformed messages/s that are forgiven
+    node_id_memory: int = 10000  # vehicles that left whose nodeId is kept for their return (LRU)
 
 
 @dataclass(slots=True)
@@ -161,6 +173,7 @@ class Vehicle:
         "rx",
         "json_base",
         "subscribed_at",
+        "range_logged",
     )
 
     def __init__(self, whoami: str, node_id: int, group: Group, client: Client, sub: Subscribe, now: float) -> None:
@@ -182,6 +195,7 @@ class Vehicle:
         self.rx = -math.inf  # monotonic time it was accepted
         self.json_base: dict[str, Any] | None = None
         self.subscribed_at = now
+        self.range_logged = False  # an out-of-range status of this subscription was logged
 
     @property
     def client(self) -> Client:
@@ -212,6 +226,7 @@ COUNTER_NAMES = (
     "dropped_out_of_sequence",
     "dropped_redundant_copy",
     "dropped_malformed",
+    "dropped_out_of_range",
     "dropped_rate_limited",
     "dropped_unexpected",
     "dropped_monitor_input",
@@ -225,6 +240,7 @@ COUNTER_NAMES = (
     "closed_rate_limit",
     "closed_oversize",
     "closed_subscribe_timeout",
+    "closed_budget",
     "ticks",
     "ticks_skipped",
     "updates_sent",
@@ -240,6 +256,7 @@ DROP_REASONS = {
     "dropped_out_of_sequence": "out_of_sequence",
     "dropped_redundant_copy": "redundant_copy",
     "dropped_malformed": "malformed",
+    "dropped_out_of_range": "out_of_range",
     "dropped_rate_limited": "rate_limited",
     "dropped_unexpected": "unexpected_type",
     "dropped_monitor_input": "monitor_input",
@@ -303,7 +320,11 @@ class Hub:
         self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
         self.groups: dict[str, Group] = {}
         self.vehicles: dict[str, Vehicle] = {}  # by whoami
-        self.node_ids: dict[str, int] = {}  # whoami -> nodeId, for the whole server run
+        # whoami -> nodeId of vehicles that left, least recently left first (at most limits.node_id_memory)
+        self.node_ids: OrderedDict[str, int] = OrderedDict()
+        self._ids_in_use: set[int] = set()  # nodeIds of connected vehicles and of those in node_ids
+        self._next_node_id = 1
+        self._decoder_bug_logged = False
         self.controls: dict[str, Control] = {}
         self.all_monitors: list[Client] = []
         self.clients: set[Client] = set()
@@ -367,6 +388,7 @@ class Hub:
             return
         if self.vehicles.get(v.whoami) is v:
             del self.vehicles[v.whoami]
+            self._remember_node_id(v.whoami, v.node_id)
         if v in g.members:
             g.members.remove(v)
         self._maybe_drop_group(g)
@@ -379,6 +401,14 @@ class Hub:
             code=code,
             reason=reason,
         )
+
+    def budget_exceeded(self, client: Client, kind: str) -> None:
+        """The transport failed the client's connection (4430): it sent more ``kind`` frames than its budget."""
+        if client.state == CLOSING:
+            return
+        client.state = CLOSING
+        self.counters["closed_budget"] += 1
+        self._event("budget_exceeded", peer=client.peer, whoami=client.name, kind=kind)
 
     def close(self, client: Client, code: int, reason: str, counter: str | None = None) -> None:
         if client.state == CLOSING:
@@ -462,6 +492,12 @@ class Hub:
         except FrameError as exc:
             self._malformed(client, str(exc))
             return
+        except Exception as exc:  # the decoder should raise only FrameError: still the peer's bytes, malformed
+            if not self._decoder_bug_logged:
+                self._decoder_bug_logged = True
+                log.warning("the frame decoder raised %s (counted as malformed): %s", type(exc).__name__, exc)
+            self._malformed(client, f"{type(exc).__name__}: {exc}")
+            return
         if client.state == ACTIVE:
             v = client.vehicle
             assert v is not None
@@ -526,6 +562,10 @@ class Hub:
             name = self.ms.name_of(dt) if dt in self.ms else f"id {dt}"
             self._reject(client, CLOSE_PROTOCOL, f"first frame must be cic.Subscribe, got {name}", "rejected_protocol")
             return
+        bad = subscribe_range_error(sub)
+        if bad is not None:
+            self._reject(client, CLOSE_PROTOCOL, f"bad cic.Subscribe: {bad}", "rejected_protocol")
+            return
         whoami = normalise_name(sub.whoami)
         if whoami is None:
             self._reject(
@@ -559,9 +599,9 @@ class Hub:
             else:
                 self._join(client, old)
             return
-        node_id = self.node_ids.get(whoami)
+        node_id = self.node_ids.pop(whoami, None)
         if node_id is None:
-            node_id = self.node_ids[whoami] = len(self.node_ids) + 1
+            node_id = self._new_node_id()
         g = self._group(intersection)
         v = Vehicle(whoami, node_id, g, client, sub, self.mono())
         self.vehicles[whoami] = v
@@ -601,8 +641,22 @@ class Hub:
 
     # -- status -------------------------------------------------------------------------------------
     def _on_status(self, client: Client, v: Vehicle, env: Envelope, msg: VehicleStatus) -> None:
-        if msg.whoami != v.whoami and normalise_name(msg.whoami) != v.whoami:
-            self.counters["dropped_spoofed"] += 1
+        whoami = msg.whoami
+        if whoami != v.whoami:
+            if whoami.__class__ is not str:  # a string field that is not UTF-8
+                self._malformed(client, "whoami is not UTF-8 text")
+                return
+            if normalise_name(whoami) != v.whoami:
+                self.counters["dropped_spoofed"] += 1
+                return
+            msg.whoami = v.whoami  # forwarded in its one form: never longer than a normalised name
+        bad = status_range_error(msg) or envelope_time_error(env)
+        if bad is not None:
+            self.counters["dropped_out_of_range"] += 1
+            if not v.range_logged:
+                v.range_logged = True
+                log.warning("dropping out-of-range statuses from %s (logged once per subscription): %s", v.whoami, bad)
+                self._event("out_of_range", whoami=v.whoami, nodeId=v.node_id, reason=bad)
             return
         seq = msg.localSequence
         if seq <= v.last_seq:
@@ -817,6 +871,25 @@ class Hub:
         return {"intersection": name, **self.controls.get(name, Control()).as_dict()}
 
     # -- helpers ------------------------------------------------------------------------------------
+    def _new_node_id(self) -> int:
+        """A nodeId no connected or remembered vehicle has: the next of a counter, wrapping before 2^32."""
+        used = self._ids_in_use
+        n = self._next_node_id
+        while n in used:  # only after a wrap (4e9 subscriptions)
+            n = n + 1 if n < 0xFFFFFFFF else 1
+        self._next_node_id = n + 1 if n < 0xFFFFFFFF else 1
+        used.add(n)
+        return n
+
+    def _remember_node_id(self, whoami: str, node_id: int) -> None:
+        """A vehicle left: keep its nodeId for its return, forgetting the least recently left beyond the limit."""
+        ids = self.node_ids
+        ids[whoami] = node_id
+        ids.move_to_end(whoami)
+        while len(ids) > self.limits.node_id_memory:
+            _, old = ids.popitem(last=False)
+            self._ids_in_use.discard(old)
+
     def _group(self, name: str) -> Group:
         g = self.groups.get(name)
         if g is None:

@@ -22,6 +22,7 @@ _REJECT_REASONS = {
     "closed_rate_limit": "rate_limit",
     "closed_oversize": "oversize",
     "closed_subscribe_timeout": "subscribe_timeout",
+    "closed_budget": "budget",
 }
 _PLAIN = (
     set(COUNTER_NAMES)
@@ -89,6 +90,9 @@ class HermesCollector(Collector):
         yield rej
         for key in sorted(_PLAIN):
             yield CounterMetricFamily(f"hermes_{key}", key.replace("_", " "), value=c[key])
+        yield GaugeMetricFamily(
+            "hermes_node_ids_remembered", "nodeIds kept for vehicles that left (bounded)", value=len(self.hub.node_ids)
+        )
         yield GaugeMetricFamily("hermes_global_sequence", "Next globalSequence", value=self.hub.global_sequence)
         yield GaugeMetricFamily("hermes_server_epoch_microseconds", "serverEpoch", value=self.hub.server_epoch)
         depth = GaugeMetricFamily(
