@@ -19,6 +19,7 @@ client sends, and the parser of what a server sends.
 from __future__ import annotations
 
 import functools
+import operator
 import unicodedata
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -53,8 +54,10 @@ __all__ = [
     "ack_frame",
     "message_ids",
     "envelope_time_error",
+    "envelope_times_valid",
     "normalise_name",
     "parse_server_message",
+    "status_in_range",
     "status_range_error",
     "subscribe_frame",
     "subscribe_range_error",
@@ -156,16 +159,23 @@ SUBSCRIBE_RANGES: Mapping[str, tuple[float, float]] = MappingProxyType(
 _STRING_FIELDS = frozenset(("whoami", "intersection", "token"))
 
 
-def _compile_check(ranges: Mapping[str, tuple[float, float]], what: str) -> Callable[[Any], bool]:
-    """``ok(msg)`` as one expression: every field in its range (strings: a str of a length in range)."""
+def _compile_check(
+    ranges: Mapping[str, tuple[float, float]], what: str, *, by_type: frozenset[str] = frozenset()
+) -> Callable[[Any], bool]:
+    """``ok(msg)`` as one expression: every field in its range (strings: a str of a length in range).  The
+    fields are read in one C call (``attrgetter``); ``by_type`` names fields whose type already holds them to
+    their range (a bool, a full uint32), which are not compared again."""
+    names = [n for n in ranges if n not in by_type]
     terms = []
-    for name, (lo, hi) in ranges.items():
+    for i, name in enumerate(names):
+        lo, hi = ranges[name]
         if name in _STRING_FIELDS:
-            terms.append(f"m.{name}.__class__ is str and {lo!r} <= len(m.{name}) <= {hi!r}")
+            terms.append(f"_{i}.__class__ is str and {lo!r} <= len(_{i}) <= {hi!r}")
         else:
-            terms.append(f"{lo!r} <= m.{name} <= {hi!r}")
-    ns: dict[str, Any] = {}
-    src = "def ok(m):\n    return " + " and ".join(f"({t})" for t in terms) + "\n"
+            terms.append(f"{lo!r} <= _{i} <= {hi!r}")
+    ns: dict[str, Any] = {"_get": operator.attrgetter(*names)}
+    unpack = ", ".join(f"_{i}" for i in range(len(names)))
+    src = f"def ok(m):\n    {unpack}, = _get(m)\n    return " + " and ".join(f"({t})" for t in terms) + "\n"
     exec(compile(src, f"<hermes range check {what}>", "exec"), ns)
     fn: Callable[[Any], bool] = ns["ok"]
     return fn
@@ -184,8 +194,13 @@ def _first_error(ranges: Mapping[str, tuple[float, float]], msg: Any) -> str:
     return ""
 
 
-_status_ok = _compile_check(STATUS_RANGES, "cic.VehicleStatus")
+_status_ok = _compile_check(STATUS_RANGES, "cic.VehicleStatus", by_type=frozenset(("localSequence", "inputsStale")))
 _subscribe_ok = _compile_check(SUBSCRIBE_RANGES, "cic.Subscribe")
+
+
+#: ``status_in_range(msg)``: True if every field of the cic.VehicleStatus is in :data:`STATUS_RANGES` (the
+#: fast check of every status; :func:`status_range_error` says what is wrong)
+status_in_range: Callable[[VehicleStatus], bool] = _status_ok
 
 
 def status_range_error(msg: VehicleStatus) -> str | None:
@@ -206,16 +221,22 @@ _US_MAX = 999_999
 _S_MAX = TIMESTAMP_RANGE_US[1] // 1_000_000
 
 
-def envelope_time_error(env: Envelope) -> str | None:
-    """None if the Envelope's sent and sample times (forwarded to others as received) are valid times:
+def envelope_times_valid(env: Envelope) -> bool:
+    """True if the Envelope's sent and sample times (forwarded to others as received) are valid times:
     seconds in 0..2^31-1, microseconds in 0..999999."""
     s, us = env.sent
     if 0 <= s <= _S_MAX and 0 <= us <= _US_MAX:
         s, us = env.sample
-        if 0 <= s <= _S_MAX and 0 <= us <= _US_MAX:
-            return None
-        return f"sample time {s}.{us:06d} is not a valid time"
-    return f"sent time {s}.{us:06d} is not a valid time"
+        return 0 <= s <= _S_MAX and 0 <= us <= _US_MAX
+    return False
+
+
+def envelope_time_error(env: Envelope) -> str | None:
+    """None if :func:`envelope_times_valid`, else which time is not valid."""
+    for what, (s, us) in (("sent", env.sent), ("sample", env.sample)):
+        if not (0 <= s <= _S_MAX and 0 <= us <= _US_MAX):
+            return f"{what} time {s}.{us:06d} is not a valid time"
+    return None
 
 
 # --- names ------------------------------------------------------------------------------------------

@@ -49,8 +49,10 @@ from services.common.hermes_protocol import (
     MAX_LINKS,
     ack_frame,
     envelope_time_error,
+    envelope_times_valid,
     message_ids,
     normalise_name,
+    status_in_range,
     status_range_error,
     subscribe_range_error,
 )
@@ -650,11 +652,11 @@ class Hub:
                 self.counters["dropped_spoofed"] += 1
                 return
             msg.whoami = v.whoami  # forwarded in its one form: never longer than a normalised name
-        bad = status_range_error(msg) or envelope_time_error(env)
-        if bad is not None:
+        if not (status_in_range(msg) and envelope_times_valid(env)):
             self.counters["dropped_out_of_range"] += 1
             if not v.range_logged:
                 v.range_logged = True
+                bad = status_range_error(msg) or envelope_time_error(env)
                 log.warning("dropping out-of-range statuses from %s (logged once per subscription): %s", v.whoami, bad)
                 self._event("out_of_range", whoami=v.whoami, nodeId=v.node_id, reason=bad)
             return
