@@ -42,6 +42,7 @@ from odvd.errors import EncodeError
 from odvd.types.cic import Subscribe, TrafficUpdate, VehicleStatus
 from services.common.hermes_protocol import (
     CLOSE_AUTH,
+    CLOSE_BUDGET,
     CLOSE_DUPLICATE,
     CLOSE_PROTOCOL,
     CLOSE_RATE,
@@ -350,7 +351,7 @@ class Hub:
             self.counters["connections_vehicle"] += 1
 
     def disconnect(self, client: Client, code: int | None = None, reason: str = "") -> None:
-        """The connection is gone: a vehicle leaves its group at once."""
+        """The connection is gone: a vehicle leaves its group at once (if it has not when it was closed)."""
         if client not in self.clients:
             return
         self.clients.discard(client)
@@ -358,6 +359,12 @@ class Hub:
             self.counters["closed_oversize"] += 1
         if client.state != CLOSING:
             client.state = CLOSING
+            self._leave(client, code, reason)
+
+    def _leave(self, client: Client, code: int | None, reason: str) -> None:
+        """The client leaves its group, and a vehicle whose last link it was its whoami: when it is closed,
+        not when its TCP connection ends (the closing handshake may take the close timeout), so that a
+        closed vehicle is in no one's update and may subscribe again at once."""
         if client.kind == "monitor":
             if client.intersection is None:
                 _remove(self.all_monitors, client)
@@ -411,6 +418,7 @@ class Hub:
         client.state = CLOSING
         self.counters["closed_budget"] += 1
         self._event("budget_exceeded", peer=client.peer, whoami=client.name, kind=kind)
+        self._leave(client, CLOSE_BUDGET, f"{kind} frame budget exceeded")
 
     def close(self, client: Client, code: int, reason: str, counter: str | None = None) -> None:
         if client.state == CLOSING:
@@ -419,6 +427,7 @@ class Hub:
         if counter:
             self.counters[counter] += 1
         log.debug("closing %r: %d %s", client, code, reason)
+        self._leave(client, code, reason)
         self.transport.close(client, code, reason)
 
     # -- incoming -----------------------------------------------------------------------------------

@@ -224,3 +224,33 @@ def test_links_joining_and_leaving_keep_the_groups_consistent(ops: list[tuple[st
     hub.tick()
     per_link = [c for c, m in tr.sent if isinstance(m, bytes) and next(iter_frames(m)).data_type != ID_ACK]
     assert sorted(map(id, per_link)) == sorted(map(id, open_links))  # one update per open link
+
+
+def test_a_closed_vehicle_leaves_at_once_not_when_its_tcp_connection_ends() -> None:
+    """The closing handshake may take the close timeout: meanwhile the closed vehicle is in no one's update,
+    and its whoami may subscribe again (a reconnect is not refused as a duplicate)."""
+    hub, tr, _ = make_hub(limits=HubLimits(malformed_limit=2, malformed_leak=0.0))
+    other = subscribed(hub, "S90", "g")
+    bad = subscribed(hub, "XC90", "g")
+    hub.on_message(other, status_frame("S90", 1))
+    hub.on_message(bad, status_frame("XC90", 1))
+    for _ in range(3):
+        hub.on_message(bad, b"junk")  # persistent malformed frames: 4400
+    assert [code for _c, code, _r in tr.closed] == [CLOSE_PROTOCOL]
+    assert "XC90" not in hub.vehicles and bad in hub.clients  # left, though its connection is still there
+    tr.sent.clear()
+    hub.tick()
+    ((client, update),) = [(c, m) for c, m in tr.sent if c is other]
+    assert isinstance(update, bytes)
+    assert [MS.unpack(e).whoami for e in list(iter_frames(update))[1:]] == ["S90"]
+    again = subscribed(hub, "XC90", "g")  # accepted: it is not connected any more
+    hub.disconnect(bad, CLOSE_PROTOCOL)  # the old connection's end changes nothing
+    assert hub.vehicles["XC90"].client is again and len(hub.clients) == 2
+
+
+def test_a_budget_close_is_counted_once_and_the_vehicle_leaves() -> None:
+    hub, _tr, _ = make_hub()
+    c = subscribed(hub, "XC90")
+    hub.budget_exceeded(c, "ping")
+    hub.budget_exceeded(c, "ping")
+    assert hub.counters["closed_budget"] == 1 and "XC90" not in hub.vehicles
