@@ -7,8 +7,9 @@ hands every non-GET request to :func:`parse_request` here.
 
 Every problem with a request is an answer, never a dropped connection or a 500: a malformed request line
 or header, a header given twice where it must be unique (Content-Length, Authorization, Host), a
-Content-Length that is not plain digits, or a body that is not JSON (deeply nested included) is 400; a head
-over 16 KiB is 431 and a body over 64 KiB is 413, whatever the reads that brought them.
+Content-Length that is not plain digits, a GET with a body, or a body that is not JSON (deeply nested
+included) is 400; a head over 16 KiB is 431 and a body over 64 KiB is 413, whatever the reads that brought
+them.  GET heads go through the same parser (:func:`check_get_head`) before websockets reads them.
 """
 
 from __future__ import annotations
@@ -152,6 +153,15 @@ def parse_request(
     if len(body) < length:
         return None
     return HttpRequest(method, target, headers, bytes(body[:length]))
+
+
+def check_get_head(head: bytes | bytearray) -> None:
+    """Check a GET request's head (through its blank line) as strictly as :func:`parse_request` checks a
+    POST's, before websockets parses it (websockets drops a request it cannot parse without an answer).
+    A GET has no body: a Content-Length other than 0 is 400 (413 over the body limit, 411 for a transfer
+    coding, as for a POST)."""
+    if parse_request(head) is None:  # parse_request waits for more only when the head announces a body
+        raise HttpError(400, "a GET request has no body")
 
 
 class HermesHttp:

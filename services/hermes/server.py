@@ -15,6 +15,14 @@ extension is negotiated, so the bytes are the same for every receiver) and writt
 transport.  A client whose transport buffer is above its high-water mark gets its updates in a bounded
 queue instead, oldest dropped first (counted), flushed when the transport drains: a stalled client never
 delays anyone else.
+
+Every connection's frames are charged to its budgets (:mod:`services.hermes.budget`) as they are parsed,
+:data:`FEED_SLICE` bytes of a read at a time, on Hermes' parser and on websockets' alike: a slice that goes
+over one is not processed, nor is the rest of the read, and the connection is failed with 4430.  A failed
+connection whose peer has not closed its end :data:`FAIL_LINGER` s later is aborted.  Frames a client
+pipelines with its request are held until the response is out (websockets would answer its pings before
+the 101), then charged like the rest.  A GET request's head is checked by Hermes' strict parser before
+websockets sees it, so that a malformed one is answered 400 (or 431) rather than dropped.
 """
 
 from __future__ import annotations
@@ -40,7 +48,9 @@ from websockets.protocol import OPEN
 
 from services.common.hermes_protocol import (
     CLOSE_AUTH,
+    CLOSE_BUDGET,
     CLOSE_PROTOCOL,
+    CLOSE_TOO_BIG,
     MAX_VEHICLE_MESSAGE,
     PATH_MONITOR,
     PATH_VEHICLES,
@@ -48,27 +58,31 @@ from services.common.hermes_protocol import (
 )
 from services.common.runtime import ConfigError
 from services.common.wsframe import (
+    MAX_FRAGMENTS,
     OP_BINARY,
     OP_TEXT,
     ControlFrame,
     DataMessage,
     Event,
+    FrameCounters,
     FrameParser,
     WebSocketProtocolError,
     close_reason,
     encode_frame,
 )
 from services.hermes.auth import TokenTable
+from services.hermes.budget import MONITOR, PRE_SUBSCRIBE, VEHICLE, FrameBudgets, FrameMeter
 from services.hermes.http import (
     MAX_HTTP_BODY,
     MAX_HTTP_HEAD,
     HermesHttp,
     HttpError,
     bearer_token,
+    check_get_head,
     json_response,
     parse_request,
 )
-from services.hermes.hub import Client, Hub, HubLimits
+from services.hermes.hub import ACTIVE, AWAIT_SUBSCRIBE, Client, Hub, HubLimits
 from services.hermes.metrics import HermesCollector, new_registry, render_metrics
 
 __all__ = ["HermesConfig", "HermesServer"]
@@ -79,6 +93,14 @@ WEBSOCKETS_LOG = logging.getLogger(f"{__name__}.websockets")
 #: upper bounds (s) of the tick-duration histogram: how long after globalTimestamp the last client's write is
 TICK_BUCKETS = (0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 _OP_BINARY, _OP_TEXT, _OP_CONT = Opcode.BINARY, Opcode.TEXT, Opcode.CONT
+_OP_PING, _OP_PONG = Opcode.PING, Opcode.PONG
+#: bytes a client may send after its request head before the response is out; beyond, reading pauses
+MAX_HELD = 16 * 1024
+#: s a failed connection's peer has to close its end after Hermes' close frame and FIN, then it is aborted
+FAIL_LINGER = 1.0
+#: a read is parsed and charged to the budgets this many bytes at a time, so that a flood is stopped after
+#: a few hundred frames rather than after a whole read (up to 256 KiB: tens of thousands of pings)
+FEED_SLICE = 4096
 
 
 @dataclass
@@ -100,10 +122,15 @@ class HermesConfig:
     write_limit: int = 64 * 1024  # transport buffer high-water mark per client (bytes)
     send_buffer: int | None = 256 * 1024  # SO_SNDBUF per client socket (None: kernel default)
     max_clients: int = 10000  # connections beyond this get HTTP 503
-    subscribe_timeout: float = 5.0  # a vehicle link without Subscribe by then is closed with 4400
+    subscribe_timeout: float = 3.0  # a vehicle link without Subscribe by then (after the handshake): 4400
+    handshake_timeout: float = 10.0  # TCP connection to the end of the opening handshake (or HTTP request)
     ping_interval: float | None = 20.0  # WebSocket keepalive
     fast_parser: bool = True  # parse client frames in Hermes (False: websockets' parser, slower)
     limits: HubLimits = field(default_factory=HubLimits)
+    # frame budgets per connection phase (see services.hermes.budget); over one: close 4430
+    pre_subscribe_budgets: FrameBudgets = PRE_SUBSCRIBE
+    vehicle_budgets: FrameBudgets = VEHICLE
+    monitor_budgets: FrameBudgets = MONITOR
 
     def validate(self) -> None:
         if not (0 <= int(self.port) <= 65535):
@@ -120,6 +147,8 @@ class HermesConfig:
             raise ConfigError("max message size must be at least 1024 bytes")
         if self.queue_size < 1:
             raise ConfigError("queue size must be at least 1")
+        if not self.subscribe_timeout > 0 or not self.handshake_timeout > 0:
+            raise ConfigError("the subscribe and handshake timeouts must be positive")
 
 
 class _HermesConnection(ServerConnection):
@@ -141,6 +170,11 @@ class _HermesConnection(ServerConnection):
         self.fast = False  # Hermes parses this connection's frames itself (see data_received)
         self.parser: FrameParser | None = None  # the frame parser once fast is on
         self.early: list[tuple[Any, bool]] | None = []  # messages before the handler runs, replayed in order
+        self.meter: FrameMeter | None = None  # this connection's frame budgets, once it is a WebSocket client
+        self.phase = -1  # the hub state the meter's budgets are for
+        self.slow_counts = FrameCounters()  # frames websockets' parser delivered (before or without fast)
+        self.failed = False  # closed for a budget: nothing more of its input is processed
+        self._held: bytearray | None = None  # bytes after a GET head, held until the response is out
 
     # -- transport callbacks ----------------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
@@ -156,6 +190,12 @@ class _HermesConnection(ServerConnection):
                 pass
 
     def data_received(self, data: bytes) -> None:
+        held = self._held
+        if held is not None:  # frames sent before the 101: parsed only once it is out (see release_held)
+            held += data
+            if len(held) > MAX_HELD:
+                self.transport.pause_reading()
+            return
         if self.fast:
             self._fast_data(data)
             hermes = self.hermes
@@ -164,18 +204,39 @@ class _HermesConnection(ServerConnection):
             return
         sniff = self._sniff
         if sniff is None:
-            if self._http is None:
-                super().data_received(data)
-            else:
+            if self._http is not None:
                 self._http_data(data)
+            elif self.meter is not None and len(data) > FEED_SLICE:  # charged as it goes, as on the fast path
+                for i in range(0, len(data), FEED_SLICE):
+                    super().data_received(data[i : i + FEED_SLICE])
+                    if self.failed:
+                        return
+            else:
+                super().data_received(data)
             return
         sniff += data
         if len(sniff) < 4 and b"GET "[: len(sniff)] == bytes(sniff):
             return  # too early to tell
-        self._sniff = None
         if sniff.startswith(b"GET "):
-            super().data_received(bytes(sniff))
+            # the head is checked here first: websockets drops a request it cannot parse without an answer
+            end = sniff.find(b"\r\n\r\n", 0, MAX_HTTP_HEAD + 4)
+            if end < 0:
+                if len(sniff) > MAX_HTTP_HEAD:
+                    self._sniff = None
+                    self._http_reply(json_response(431, {"error": "request head too large"}))
+                return  # the rest of the head is still to come
+            self._sniff = None
+            try:
+                check_get_head(sniff[: end + 4])
+            except HttpError as exc:
+                self._http_reply(json_response(exc.status, {"error": exc.message}))
+                return
+            # websockets would parse (and answer) frames pipelined with the request before its 101 is out,
+            # and before the connection has its budgets: they wait until the response is written
+            self._held = bytearray(sniff[end + 4 :])
+            super().data_received(bytes(sniff[: end + 4]))
         else:  # POST, or any other method (websockets would drop a request with a body unanswered)
+            self._sniff = None
             self._http = bytearray()
             self._http_data(bytes(sniff))
 
@@ -210,10 +271,27 @@ class _HermesConnection(ServerConnection):
 
     # -- incoming frames --------------------------------------------------------------------------
     def process_event(self, event: Any) -> None:
-        if self.request is None or not isinstance(event, Frame):
+        if self.request is None or not isinstance(event, Frame) or self.fast:
+            # (fast: a control frame Hermes' parser handed over, counted there already)
             super().process_event(event)
             return
+        if self.failed:
+            return
         op = event.opcode
+        counts = self.slow_counts
+        if op is _OP_BINARY or op is _OP_TEXT:
+            counts.data += 1
+            if not event.fin:
+                counts.fragments += 1
+        elif op is _OP_CONT:
+            counts.continuation += 1
+            counts.fragments += 1
+        elif op is _OP_PING:
+            counts.ping += 1
+        elif op is _OP_PONG:
+            counts.pong += 1
+        if self.meter is not None and self._over_budget(counts):
+            return
         if op is _OP_BINARY or op is _OP_TEXT or op is _OP_CONT:
             if op is not _OP_CONT:
                 if event.fin:
@@ -225,12 +303,71 @@ class _HermesConnection(ServerConnection):
             frag = self._frag
             if frag is None:  # the protocol layer already refuses this; be safe
                 return
-            frag.append(bytes(event.data))
+            if event.data:
+                frag.append(bytes(event.data))
+            if len(frag) > MAX_FRAGMENTS:  # unreachable within the budgets; a bound of its own all the same
+                self._fail(CLOSE_TOO_BIG, f"message in more than {MAX_FRAGMENTS} frames")
+                return
             if event.fin:
                 self._frag = None
                 self._deliver(b"".join(frag), self._frag_text)
             return
         super().process_event(event)
+
+    # -- budgets ----------------------------------------------------------------------------------
+    def _over_budget(self, counts: FrameCounters) -> bool:
+        """Charge the frames counted so far to the budgets; fail the connection (4430) if they exceed one."""
+        meter = self.meter
+        assert meter is not None
+        client = self.hermes_client
+        if client is not None and client.state != self.phase:
+            self._switch_phase(client)
+        kind = meter.charge(counts, self.loop.time())
+        if kind is None:
+            return False
+        self.failed = True
+        if client is not None:
+            self.hermes.hub.budget_exceeded(client, kind)
+        self._fail(CLOSE_BUDGET, f"{kind} frame budget exceeded")
+        return True
+
+    def _switch_phase(self, client: Client) -> None:
+        cfg = self.hermes.config
+        meter = self.meter
+        assert meter is not None
+        self.phase = client.state
+        if client.kind == "monitor":
+            budgets = cfg.monitor_budgets
+        elif client.state == AWAIT_SUBSCRIBE:
+            budgets = cfg.pre_subscribe_budgets
+        elif client.state == ACTIVE:
+            budgets = cfg.vehicle_budgets
+        else:
+            return  # closing: the budgets stay
+        meter.switch(budgets)
+        size = cfg.max_message_size
+        if budgets.max_message is not None:
+            size = min(size, budgets.max_message)
+        if self.parser is not None:
+            self.parser.max_message_size = size
+        self.protocol.max_message_size = size
+
+    def release_held(self) -> None:
+        """The 101 is out: parse what the client sent before it, charged to the connection's budgets."""
+        held = self._held
+        if held is None:
+            return
+        self._held = None
+        if len(held) > MAX_HELD:
+            self.transport.resume_reading()
+        if held:
+            self.data_received(bytes(held))
+
+    def drop_held(self) -> None:
+        held = self._held
+        self._held = None
+        if held is not None and len(held) > MAX_HELD:
+            self.transport.resume_reading()
 
     # -- incoming frames, fast path ------------------------------------------------------------------
     # Once the handshake is answered, Hermes parses client frames itself (services.common.wsframe): websockets'
@@ -239,17 +376,31 @@ class _HermesConnection(ServerConnection):
     # keeps answering pings, tracking pongs and running the closing handshake.
     def start_fast(self, max_message_size: int) -> None:
         self.parser = FrameParser(require_mask=True, max_message_size=max_message_size)
+        self.parser.counters = self.slow_counts  # frames before the switch (none, by the switch rule) count too
         self.fast = True
 
     def _fast_data(self, data: bytes) -> None:
+        if len(data) > FEED_SLICE:
+            for i in range(0, len(data), FEED_SLICE):
+                self._fast_feed(data[i : i + FEED_SLICE])
+                if not self.fast:  # failed, or closed: the rest of this read is not for the hub
+                    return
+            return
+        self._fast_feed(data)
+
+    def _fast_feed(self, data: bytes) -> None:
         parser = self.parser
         assert parser is not None
         try:
             events = parser.feed(data)
         except WebSocketProtocolError as exc:
+            if self._over_budget(parser.counters):
+                return
             self._handle_events(exc.events)
             if self.fast:
                 self._fail(exc.code, exc.reason)
+            return
+        if self._over_budget(parser.counters):
             return
         self._handle_events(events)
 
@@ -266,11 +417,19 @@ class _HermesConnection(ServerConnection):
                 return
 
     def _fail(self, code: int, reason: str) -> None:
-        """Fail the connection as websockets would (close frame, then TCP close)."""
+        """Fail the connection as websockets would (close frame, then TCP close), and abort it if the peer
+        has not closed its end within :data:`FAIL_LINGER` s: websockets enforces its close timeout only while
+        a coroutine awaits the close, and none does here, so a peer that never closed would hold the
+        connection (and its place among max_clients) for ever."""
         self.fast = False
         log.debug("failing %r: %d %s", self.hermes_client, code, reason)
         self.protocol.fail(code, reason)
         self.send_data()
+        self.loop.call_later(FAIL_LINGER, self._abort_if_open)
+
+    def _abort_if_open(self) -> None:
+        if not self.connection_lost_waiter.done():
+            self.transport.abort()
 
     def _deliver(self, data: Any, text: bool) -> None:
         early = self.early
@@ -455,7 +614,7 @@ class HermesServer:
             ping_interval=cfg.ping_interval,
             ping_timeout=cfg.ping_interval,
             close_timeout=5,
-            open_timeout=10,
+            open_timeout=cfg.handshake_timeout,
             ssl=self.ssl_context,
             create_connection=self._conn_cls,
             logger=WEBSOCKETS_LOG,
@@ -583,6 +742,8 @@ class HermesServer:
                         return None
                     client.intersection = inter
             ws.hermes_client = client
+            ws.meter = FrameMeter(self.config.pre_subscribe_budgets, ws.loop.time())
+            ws._switch_phase(client)
             self.hub.connect(client)
             return None
         return self.http.get(path, request.headers, query)
@@ -591,10 +752,14 @@ class HermesServer:
         ws = cast(_HermesConnection, conn)
         # Switch to Hermes' own frame parser right before the 101 goes out, while the protocol's parser
         # is at a frame boundary (a client sends no frame before it has the 101).
-        ok = ws.hermes_client is not None and ws.hermes_reject is None and self.config.fast_parser
+        ok = ws.hermes_client is not None and ws.hermes_reject is None
         if response.status_code == 101 and ok:
-            if not ws.protocol.reader.buffer:
-                ws.start_fast(self.config.max_message_size)
+            if self.config.fast_parser and not ws.protocol.reader.buffer:
+                ws.start_fast(ws.protocol.max_message_size or self.config.max_message_size)
+            # the 101 is written right after this returns, without yielding: then the held frames
+            ws.loop.call_soon(ws.release_held)
+        else:  # an HTTP answer, or a refusal (closed at once): what the client sent early is not read
+            ws.drop_held()
         return None
 
     async def _handler(self, conn: ServerConnection) -> None:

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import gc
 import logging
 
 from services.common.runtime import ConfigError, Health, port_number, positive_float, run_service, service_parser
+from services.hermes.hub import HubLimits
 from services.hermes.server import WEBSOCKETS_LOG, HermesConfig, HermesServer
 
 __all__ = ["build_parser", "config_from_args", "main", "run"]
@@ -49,6 +51,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-message-size", type=int, default=65536, help="largest incoming message in bytes")
     p.add_argument("--queue-size", type=int, default=64, help="updates queued per backed-up client")
     p.add_argument("--max-clients", type=int, default=10000, help="most connections at once")
+    p.add_argument(
+        "--subscribe-timeout",
+        type=positive_float,
+        default=3.0,
+        help="s after the handshake by which a vehicle link must have subscribed (else 4400; default 3)",
+    )
+    p.add_argument(
+        "--handshake-timeout",
+        type=positive_float,
+        default=10.0,
+        help="s from the TCP connection to the end of the WebSocket handshake or HTTP request (default 10)",
+    )
+    p.add_argument(
+        "--write-limit", type=int, default=64 * 1024, help="bytes buffered per client before its queue is used"
+    )
+    p.add_argument("--send-buffer", type=int, default=256 * 1024, help="SO_SNDBUF per client (0: kernel default)")
+    p.add_argument(
+        "--node-id-memory",
+        type=int,
+        default=HubLimits().node_id_memory,
+        help="vehicles that left whose nodeId is kept for their return (default 10000)",
+    )
     return p
 
 
@@ -67,6 +91,11 @@ def config_from_args(args: argparse.Namespace) -> HermesConfig:
         max_message_size=args.max_message_size,
         queue_size=args.queue_size,
         max_clients=args.max_clients,
+        subscribe_timeout=args.subscribe_timeout,
+        handshake_timeout=args.handshake_timeout,
+        write_limit=args.write_limit,
+        send_buffer=args.send_buffer or None,
+        limits=dataclasses.replace(HubLimits(), node_id_memory=max(0, args.node_id_memory)),
     )
 
 
