@@ -5,6 +5,7 @@
   const params = new URLSearchParams(location.search);
   const token = params.get("token") || "";
   let selected = params.get("intersection") || "";
+  let guessed = false;  // selected is only the first group an update came for: a configured one wins
   const TYPES = ["unknown", "car", "truck", "bus", "emergency"];
   const AUTOMATION = ["unknown", "autonomous", "human"];
   const MODES = ["idle", "cooperative", "fallback", "fallback-continue", "passive", "crossed"];
@@ -23,7 +24,7 @@
     .then((r) => (r.ok ? r.json() : { intersections: [] }))
     .then((doc) => {
       for (const i of doc.intersections || []) geometry.set(i.name, i);
-      if (!selected && geometry.size) selected = geometry.keys().next().value;
+      if ((!selected || guessed) && geometry.size) { selected = geometry.keys().next().value; guessed = false; }
       refreshSelect();
     })
     .catch(() => {});
@@ -39,7 +40,7 @@
     }
     if (selected) select.value = selected;
   }
-  select.addEventListener("change", () => { selected = select.value; arrivals.length = 0; rtt.clear(); draw(); });
+  select.addEventListener("change", () => { selected = select.value; guessed = false; arrivals.length = 0; rtt.clear(); draw(); });
 
   function connect() {
     const q = new URLSearchParams();
@@ -57,7 +58,7 @@
       if (typeof doc !== "object" || doc === null || typeof doc.intersection !== "string") return;
       const isNew = !groups.has(doc.intersection);
       groups.set(doc.intersection, doc);
-      if (!selected) selected = doc.intersection;
+      if (!selected) { selected = doc.intersection; guessed = true; }
       if (isNew) refreshSelect();
       if (doc.intersection === selected) onUpdate(doc);
     };
