@@ -504,6 +504,18 @@ def test_a_failed_connection_whose_peer_never_closes_is_aborted(hermes_proc: Her
     assert code == 4430 and gone == 5 and took < 2.5, out.result
 
 
+def test_a_monitor_that_floods_is_closed_with_4430(hermes_proc: Hermes) -> None:
+    """A monitor only reads: what it sends is dropped, and a flood of it is over the monitor budget."""
+
+    async def one() -> tuple[int | None, float]:
+        raw = await Raw.open(hermes_proc.port, path=f"/v1/monitor?token={MON}")
+        return await raw.flood(PINGS + TINY_MESSAGES)
+
+    out = attack(hermes_proc, lambda: repeatedly(1.0, one))
+    assert {code for code, _ in out.result} == {4430}
+    assert out.count("hermes_closed_total", reason="budget") == len(out.result)
+
+
 def test_pong_flood_closes_with_4430(hermes_proc: Hermes) -> None:
     async def one() -> tuple[int | None, float]:
         raw = await Raw.subscribed(hermes_proc.port, "ATK")
