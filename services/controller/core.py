@@ -65,6 +65,7 @@ from services.controller.safety import (
     SafetySupervisor,
     conflict_area_guard,
     rear_clearance,
+    required_decel,
 )
 
 __all__ = [
@@ -94,6 +95,9 @@ MAX_SPEED_MPS = 100.0
 MAX_ABS_ACCEL = 50.0
 MAX_LENGTH_M = 100.0
 MAX_STEP_DT_S = 0.1  # longest time step used for jerk limiting and dead reckoning
+#: a rear clearance that needs more than this share of a_max is out of reach (actuator lag, jerk limit): the
+#: vehicle lets the human-driven follower pass first instead, if it can still stop before the entry line
+YIELD_FRACTION = 0.8
 MAX_ORDER_PREDICTION_S = 1.0  # the platoon order sees a neighbour at most this far ahead of its state
 WRONG_WAY_COST_M = 1000.0  # path matching: penalty for a path that runs against the heading
 HEADING_COST_M_PER_RAD = 10.0  # path matching: cost of a heading difference
@@ -294,6 +298,8 @@ class ControllerCore:
         self._link_delay_ms = 0.0  # the link's median state RTT (LinkStatus.stateRttP50), 0 until measured
         self._link_delay_p99_ms = 0.0  # and its 99th percentile (stateRttP99)
         self._guarding: str | None = None  # the predecessor the conflict-area guard waits for
+        self._yielding: str | None = None  # the human-driven follower let pass first (see _start_yield)
+        self._resume_v: float | None = None  # the speed to regain after the guard held the vehicle back
         self._u_prev: float | None = None
         self._t_prev: float | None = None
         self._graph_key: tuple[int, bytes] | None = None
@@ -323,6 +329,7 @@ class ControllerCore:
             "guard_engaged": 0,  # times the conflict-area guard started to wait for a predecessor
             "guard_steps": 0,  # steps it lowered the law's command
             "rear_clearance_steps": 0,  # steps a human-driven follower's arrival raised it
+            "yielded": 0,  # times it let a human-driven follower it could not stay ahead of pass first
         }
 
     # -- times ----------------------------------------------------------------------------------------
@@ -572,10 +579,15 @@ class ControllerCore:
         return self._p_est, v, gnss_age, speed_age
 
     def _hold_or_cruise(self, v: float, dt: float) -> float:
-        if self.cfg.cruise_speed is None:
-            u = 0.0
-        else:
-            u = self.cfg.cruise_gain * (self.cfg.cruise_speed - v)
+        """Track ``cruise_speed``; without one, hold the speed, or first regain the one the conflict-area
+        guard found the vehicle at (see :meth:`_note_guard`)."""
+        target = self.cfg.cruise_speed
+        if target is None and self._resume_v is not None and self._guarding is None:
+            if v >= self._resume_v - 0.05:
+                self._resume_v = None  # regained: hold from now on
+            else:
+                target = self._resume_v
+        u = 0.0 if target is None else self.cfg.cruise_gain * (target - v)
         return self._limit(u, dt)
 
     def _limit(self, u: float, dt: float) -> float:
@@ -657,6 +669,8 @@ class ControllerCore:
             )
         )
         mode = decision.mode
+        if mode in (Mode.IDLE, Mode.CROSSED):
+            self._yielding = None
         if decision.event is not None:
             self.counters["mode_changes"] += 1
             self.reason = decision.event.reason
@@ -672,13 +686,26 @@ class ControllerCore:
         request = not cfg.human
         if mode == Mode.COOPERATIVE and rank_opt is not None:
             u = self._consensus(rank_opt, v, members, graph, now, dt)
-            floor = self._rear(order, rank_opt, p, v, path.ca_exit, now)
+            ahead = order[rank_opt - 1] if rank_opt > 0 else None
+            cap = self._guard(ahead, p, v, path.ca_entry, now)
+            floor = None if self._yielding is not None else self._rear(order, rank_opt, p, v, path.ca_exit, now)
+            if floor is not None and (floor > YIELD_FRACTION * cfg.a_max or (cap is not None and cap < floor)):
+                self._start_yield(order[rank_opt + 1], p, v, path.ca_entry)
+            if self._yielding is not None:
+                # let the human-driven follower pass first: it is the one to wait for
+                cap_h = self._guard(self._yielding, p, v, path.ca_entry, now)
+                if cap_h is None and self._cleared(self._yielding, now):
+                    log.info("%s has crossed: no longer yielding", self._yielding)
+                    self._yielding = None
+                else:
+                    floor = None
+                    if cap_h is not None and (cap is None or cap_h < cap):
+                        cap, ahead = cap_h, self._yielding
             if floor is not None and floor > u:
                 u = min(floor, cfg.a_max)
                 self.counters["rear_clearance_steps"] += 1
-            cap = self._guard(order, rank_opt, p, v, path.ca_entry, now)
             binding = cap is not None and cap < u
-            self._note_guard(order[rank_opt - 1] if binding else None)
+            self._note_guard(ahead if binding else None, v)
             if cap is not None and binding:
                 u = max(cap, -cfg.b_max)
                 self.counters["guard_steps"] += 1
@@ -712,20 +739,42 @@ class ControllerCore:
         self.last = res
         return res
 
-    def _guard(
-        self, order: tuple[str, ...], rank: int, p: float, v: float, ca_entry: float, now: float
-    ) -> float | None:
+    def _clears_in(self, whoami: str, now: float) -> float | None:
+        """Seconds until ``whoami``'s rear passes its conflict-area exit, predicted to now (0 once it has; inf
+        if it is stopping first); None if it is not a neighbour."""
+        nb = self.neighbours.get(whoami)
+        if nb is None:
+            return None
+        age = min(max(now - nb.t_valid, 0.0), 1.0)
+        return max(_time_to_travel(nb.ca_exit + nb.length - nb.p, nb.v, nb.a) - age, 0.0)
+
+    def _cleared(self, whoami: str, now: float) -> bool:
+        clears_in = self._clears_in(whoami, now)
+        return clears_in is None or clears_in <= 0.0
+
+    def _guard(self, ahead: str | None, p: float, v: float, ca_entry: float, now: float) -> float | None:
         """The conflict-area guard's limit on the command (:func:`~services.controller.safety.conflict_area_guard`):
-        the predecessor in the platoon, predicted to now, must have left the conflict area before the own
-        arrival."""
-        if rank == 0 or self.cfg.human:
+        the vehicle ``ahead`` (the predecessor in the platoon, or a human-driven follower let pass first),
+        predicted to now, must have left the conflict area before the own arrival."""
+        if ahead is None or self.cfg.human:
             return None
-        ahead = self.neighbours.get(order[rank - 1])
-        if ahead is None:
+        clears_in = self._clears_in(ahead, now)
+        if clears_in is None:
             return None
-        age = min(max(now - ahead.t_valid, 0.0), 1.0)
-        clears_in = _time_to_travel(ahead.ca_exit + ahead.length - ahead.p, ahead.v, ahead.a) - age
-        return conflict_area_guard(p, v, ca_entry, max(clears_in, 0.0), self.supervisor.cfg)
+        return conflict_area_guard(p, v, ca_entry, clears_in, self.supervisor.cfg)
+
+    def _start_yield(self, human: str, p: float, v: float, ca_entry: float) -> None:
+        """The human-driven follower arrives before this vehicle can leave the conflict area (the rear
+        clearance needs more than ``YIELD_FRACTION`` of ``a_max``, or more than the guard behind its own
+        predecessor allows): if it can still stop before the entry line, it lets the human pass first and
+        waits for it as for a predecessor, until the human has crossed; if it can no longer stop, it does
+        the most it can to clear (the rear clearance at ``a_max``)."""
+        cfg = self.supervisor.cfg
+        if required_decel(v, ca_entry - p - cfg.stop_margin_m) > cfg.b_max:
+            return
+        self._yielding = human
+        self.counters["yielded"] += 1
+        log.info("cannot leave the conflict area before %s (human-driven) arrives: letting it pass first", human)
 
     def _rear(self, order: tuple[str, ...], rank: int, p: float, v: float, ca_exit: float, now: float) -> float | None:
         """The rear clearance's floor on the command (:func:`~services.controller.safety.rear_clearance`)
@@ -748,11 +797,15 @@ class ControllerCore:
         except (KeyError, ValueError):
             return None
 
-    def _note_guard(self, waiting_for: str | None) -> None:
-        """Log (and count) when the guard starts to hold the vehicle back, and when it lets go."""
+    def _note_guard(self, waiting_for: str | None, v: float) -> None:
+        """Log (and count) when the guard starts to hold the vehicle back, and when it lets go.  The speed
+        it had then is the one to resume (:meth:`_hold_or_cruise`) once nobody is left to agree with: a
+        vehicle the guard stopped must not stay stopped when its platoon has crossed."""
         if waiting_for == self._guarding:
             return
         if waiting_for is not None:
+            if self._resume_v is None:
+                self._resume_v = v
             self.counters["guard_engaged"] += 1
             log.info("conflict-area guard: waiting for %s to leave the conflict area", waiting_for)
         else:

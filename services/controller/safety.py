@@ -159,10 +159,12 @@ def conflict_area_guard(
     before its predecessor in the platoon has left it; None when there is no such limit.
 
     ``predecessor_clears_in_s``: until the predecessor's rear passes its exit (0 once it has, inf if it is
-    stopping first).  Within ``guard_horizon_s`` of the own arrival (at the current speed), an arrival
-    before ``T = clears_in + guard_margin_s`` is put back to ``T``: the constant acceleration that reaches
-    the entry line at ``T``, ``2 (d - v T) / T^2`` (gentle when the arrival is only a little early, a creep
-    forward from a standstill), or, where that would stop the vehicle first, the stop before the line.  A
+    stopping first).  Within ``guard_horizon_s`` of the own arrival (at the current speed), the
+    acceleration may be at most the constant one that reaches the stop line (``stop_margin_m`` before the
+    entry) at ``T = clears_in + guard_margin_s``, ``2 (d - v T) / T^2``: positive when the current speed
+    arrives later (a creeping vehicle let go would speed up and overshoot into the area), gentle when it
+    is a little early, a creep forward from a standstill; where that would stop the vehicle first, the
+    stop at the line; past the stop line, the stop (or the wait) before the entry line.  A
     predecessor that is not going to clear keeps the vehicle able to stop before the line: a speed envelope
     ``sqrt(2 guard_decel d)``, braking along the stop profile once on it.  No limit when stopping before the
     line would need more than ``b_max`` (too late: it would stop inside).
@@ -179,11 +181,16 @@ def conflict_area_guard(
             return -b
         return GUARD_GAIN * (math.sqrt(2.0 * cfg.guard_decel * max(d, 0.0)) - v)
     t_clear = predecessor_clears_in_s + cfg.guard_margin_s
-    if v > 0.1 and (to_entry / v >= t_clear or to_entry / v > cfg.guard_horizon_s):
+    if v > 0.1 and to_entry / v > cfg.guard_horizon_s:
         return None
-    cap = 2.0 * (to_entry - v * t_clear) / (t_clear * t_clear)
-    if v + cap * t_clear < 0.0:  # that deceleration stops the vehicle before t_clear: stop before the line
-        cap = -_stop_decel(v, d, to_entry)
+    # also when the current speed arrives after t_clear: the cap then bounds the law's acceleration (a
+    # vehicle creeping towards the line would otherwise be let go, speed up and overshoot into the area)
+    if d > 0.0:
+        cap = 2.0 * (d - v * t_clear) / (t_clear * t_clear)
+        if v + cap * t_clear < 0.0:  # that deceleration stops the vehicle before t_clear: stop at the line
+            cap = -required_decel(v, d)
+    else:  # past the stop line with the predecessor still to clear: stop (or stay) before the entry line
+        cap = -required_decel(v, to_entry)
     return None if cap < -cfg.b_max else cap
 
 

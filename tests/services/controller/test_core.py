@@ -352,3 +352,25 @@ def test_a_vehicle_with_a_human_driven_follower_close_behind_clears_the_conflict
     assert res.mode == Mode.COOPERATIVE and res.order == ("XC90", "FH16")
     assert res.u == pytest.approx(2.0)  # a_max
     assert core.counters["rear_clearance_steps"] == 1
+
+
+def test_a_vehicle_that_cannot_stay_ahead_of_a_human_driven_follower_lets_it_pass_first() -> None:
+    """The truck (human-driven, behind XC90 in the platoon) reaches the conflict area in about 3 s at
+    12 m/s; XC90, 40 m before its entry at 8 m/s, would need more than a_max to be out by then, and it can
+    still stop: it lets the truck pass, waiting for it as for a predecessor, then goes on once it is out."""
+    core = ControllerCore(ControllerConfig(whoami="XC90", path="west_east"), INTER)
+    truck = ("south_north", -45.0, 12.0)
+    feed(core, T0, ("west_east", -40.0, 8.0), {"FH16": truck}, 1)
+    core.on_neighbour(neighbour_msg("FH16", *truck, T0, node=10, seq=2, length=7.8, automation=2), 10, T0, T0)
+    res = core.step(T0)
+    assert res.mode == Mode.COOPERATIVE and res.order == ("XC90", "FH16")
+    assert core.counters["yielded"] == 1 and core.counters["rear_clearance_steps"] == 0
+    assert res.u < 0.0  # held back for the truck, not pushed ahead of it
+    assert core.counters["guard_engaged"] == 1
+    # the truck has left the conflict area: no longer yielding, the guard lets go
+    t = T0 + 0.02
+    gone = ("south_north", 40.0, 12.0)
+    feed(core, t, ("west_east", -39.84, 8.0), {"FH16": gone}, 3)
+    core.on_neighbour(neighbour_msg("FH16", *gone, t, node=10, seq=3, length=7.8, automation=2), 10, t, t)
+    res = core.step(t)
+    assert core.counters["yielded"] == 1 and res.u > -0.5

@@ -227,14 +227,21 @@ def test_the_conflict_area_guard_stops_a_vehicle_whose_predecessor_is_still_insi
     assert conflict_area_guard(-60.0, 10.0, ENTRY, 0.0, cfg) is None  # cleared
     assert conflict_area_guard(-9.0, 10.0, ENTRY, 6.0, cfg) is None  # too late to stop before the line
     assert conflict_area_guard(-200.0, 10.0, ENTRY, 30.0, cfg) is None  # 19 s away: the law's job yet
-    # a little early (arrives in 4.7 s, it clears in 5): arrive at 5.1 s with a gentle, constant deceleration
+    # a little early (arrives in 4.7 s, it clears in 5): at the stop line at 5.1 s, a gentle constant deceleration
     gentle = conflict_area_guard(-55.0, 10.0, ENTRY, 5.0, cfg)
-    assert gentle == pytest.approx(2 * ((55.0 + ENTRY) - 10.0 * 5.1) / 5.1**2) and -0.3 < gentle < 0
+    assert gentle == pytest.approx(2 * ((55.0 + ENTRY - 1) - 10.0 * 5.1) / 5.1**2) and -0.4 < gentle < 0
+    # a little late at the current speed (at the stop line in 4.2 s, it clears in 4): the law may not speed up
+    # beyond arriving there at 4.1 s (a creeping vehicle let go would overshoot into the area)
+    late = conflict_area_guard(-51.0, 10.0, ENTRY, 4.0, cfg)
+    assert late == pytest.approx(2 * ((51.0 + ENTRY - 1) - 10.0 * 4.1) / 4.1**2) and 0 < late < 0.3
     # far too early (it clears in 30 s): that deceleration would stop it first, so the stop before the line
     assert conflict_area_guard(-30.0, 10.0, ENTRY, 30.0, cfg) == pytest.approx(-required_decel(10.0, 30.0 + ENTRY - 1))
     # waiting at the line: creep forward to arrive as it clears
     creep = conflict_area_guard(-9.0, 0.0, ENTRY, 3.0, cfg)
-    assert creep == pytest.approx(2 * (9.0 + ENTRY) / 3.1**2)
+    assert creep == pytest.approx(2 * (9.0 + ENTRY - 1) / 3.1**2)
+    # past the stop line, the predecessor still inside: wait (or stop) before the entry line
+    assert conflict_area_guard(ENTRY - 0.5, 0.0, ENTRY, 3.0, cfg) == 0.0
+    assert conflict_area_guard(ENTRY - 0.5, 0.5, ENTRY, 3.0, cfg) == pytest.approx(-required_decel(0.5, 0.5))
     # a predecessor that stops before clearing: keep able to stop (an envelope), the stop profile once on it
     envelope = conflict_area_guard(-200.0, 10.0, ENTRY, math.inf, cfg)
     assert envelope is not None and envelope > 10.0
