@@ -51,16 +51,21 @@ def _row(label: str, s: dict[str, Any], wall: float) -> str:
         f" | settled before CA {s['settled_before_ca_rate'] * 100:5.1f} %"
         f" | settling p50 {st['p50']} s p95 {st['p95']} s | jerk RMS {s['steady_jerk_rms_mean']:.3f} m/s^3"
         f" | min gap at entry {s['min_gap_at_ca_entry_m']} m | fallback {s.get('fallback_outcomes')}"
+        f" | not all crossed {s['runs_not_all_crossed']} | reordered {s['runs_crossed_out_of_platoon_order']}"
         f" | state RTT p50 {s.get('state_rtt_p50_ms_median')} ms | {wall:6.1f} s ({per_1000:5.0f} s/1000)"
     )
 
 
-def bench_cells(sc: Scenario, runs: int, workers: int | None, seed: int) -> dict[str, Any]:
+def bench_cells(
+    sc: Scenario, runs: int, workers: int | None, seed: int, only: list[tuple[float, float]] | None = None
+) -> dict[str, Any]:
     print(f"\n== 1. Monte Carlo cells, {runs} deployed-code runs each ==", flush=True)
     law = _law(sc)
     out: dict[str, Any] = {}
     for rtt in RTTS:
         for loss in LOSSES:
+            if only and (rtt, loss) not in only:
+                continue
             mc = DeployedMonteCarlo(network=NetworkModel.state_rtt(rtt, jitter_ms=JITTER_MS, loss=loss))
             t0 = time.perf_counter()
             per = deployed_monte_carlo(sc, runs, mc, seed=seed, law_cfg=law, workers=workers)
@@ -107,6 +112,9 @@ def main() -> int:
     ap.add_argument("--exponents", action="store_true", help="the exponent comparison")
     ap.add_argument("--workers", type=int, default=None, help="processes (default: CPUs)")
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument(
+        "--cell", action="append", default=None, metavar="RTT_MS,LOSS", help="only this cell (repeatable), e.g. 70,0.05"
+    )
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
     args = ap.parse_args()
     if not (args.cells or args.exponents):
@@ -117,7 +125,8 @@ def main() -> int:
     if args.exponents:
         out["exponents"] = bench_exponents(sc, args.exponent_runs, args.workers, args.seed)
     if args.cells:
-        out["cells"] = bench_cells(sc, args.runs, args.workers, args.seed)
+        only = [(float(c.split(",")[0]), float(c.split(",")[1])) for c in args.cell] if args.cell else None
+        out["cells"] = bench_cells(sc, args.runs, args.workers, args.seed, only)
     if args.json:
         args.json.write_text(json.dumps(out, indent=2, default=str))
     return 0

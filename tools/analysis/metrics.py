@@ -262,6 +262,14 @@ def summarise_monte_carlo(metrics: Sequence[Mapping[str, Any]]) -> dict[str, Any
         return _json_num(percentile(sorted(st.tolist()), q)) if st.size else None
 
     with_conflict = sum(m["ca_conflicts"] > 0 for m in metrics)
+    # liveness: a run in which some vehicle never left the conflict area's far side (stopped, or waiting)
+    not_crossed = sum(any(o["exit_s"] is None for o in m.get("ca_occupancy") or ()) for m in metrics)
+    # a crossing order other than the platoon's (a vehicle let a human-driven follower pass first)
+    reordered = sum(
+        list(m.get("crossing_order") or []) != list(m.get("virtual_platoon_order") or [])
+        for m in metrics
+        if m.get("crossing_order") and not any(o["exit_s"] is None for o in m.get("ca_occupancy") or ())
+    )
     extra: dict[str, Any] = {}
     if metrics and "fallback" in metrics[0]:
         outcomes = Counter(str(m["fallback"]) for m in metrics)
@@ -278,6 +286,8 @@ def summarise_monte_carlo(metrics: Sequence[Mapping[str, Any]]) -> dict[str, Any
         "conflict_rate": runs and with_conflict / runs,
         "conflict_probability_upper_95": binomial_upper_bound(with_conflict, runs),
         "settled_before_ca_rate": runs and settled / runs,
+        "runs_not_all_crossed": not_crossed,
+        "runs_crossed_out_of_platoon_order": reordered,
         "settling_time_s": {
             "p50": pct(50),
             "p95": pct(95),

@@ -169,6 +169,16 @@ def test_deployed_monte_carlo_in_parallel_is_the_same_as_in_series(scenario: Sce
     assert 70.0 <= s["state_rtt_p50_ms_median"] <= 130.0
 
 
+def test_the_summary_counts_runs_not_all_crossed_and_crossings_out_of_platoon_order() -> None:
+    base = {"settling_time_s": None, "settled_before_ca": False, "min_gap_m": 20.0, "ca_conflicts": 0}
+    both = [{"exit_s": 3.0}, {"exit_s": 6.0}]
+    ok = {**base, "ca_occupancy": both, "crossing_order": ["A", "B"], "virtual_platoon_order": ["A", "B"]}
+    swapped = {**ok, "crossing_order": ["B", "A"]}  # B let pass first
+    stuck = {**ok, "ca_occupancy": [{"exit_s": 3.0}, {"exit_s": None}], "crossing_order": ["A"]}
+    s = summarise_monte_carlo([ok, swapped, stuck])
+    assert (s["runs_not_all_crossed"], s["runs_crossed_out_of_platoon_order"]) == (1, 1)
+
+
 def test_cli_runs_the_deployed_code_by_default(tmp_path: Path) -> None:
     out = tmp_path / "out"
     rc = sim_cli.main(
