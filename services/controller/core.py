@@ -701,6 +701,11 @@ class ControllerCore:
                     floor = None
                     if cap_h is not None and (cap is None or cap_h < cap):
                         cap, ahead = cap_h, self._yielding
+            occupant = self._occupant(order, ahead)
+            if occupant is not None:  # a member out of the platoon's order is inside: wait for it as well
+                cap_o = self._guard(occupant, p, v, path.ca_entry, now)
+                if cap_o is not None and (cap is None or cap_o < cap):
+                    cap, ahead, floor = cap_o, occupant, None
             if floor is not None and floor > u:
                 u = min(floor, cfg.a_max)
                 self.counters["rear_clearance_steps"] += 1
@@ -762,6 +767,19 @@ class ControllerCore:
         if clears_in is None:
             return None
         return conflict_area_guard(p, v, ca_entry, clears_in, self.supervisor.cfg)
+
+    def _occupant(self, order: tuple[str, ...], ahead: str | None) -> str | None:
+        """A platoon member other than ``ahead`` whose last state puts it inside the conflict area (front
+        past its entry, rear not past its exit): a human-driven vehicle that went first, or a vehicle that
+        took this one's slot.  The guard waits for it too, whatever the order says."""
+        for w in order:
+            if w == self.cfg.whoami or w == ahead:
+                continue
+            nb = self.neighbours.get(w)
+            path = self._follower_path(nb) if nb is not None else None
+            if nb is not None and path is not None and nb.p >= path.ca_entry and nb.p - nb.length < nb.ca_exit:
+                return w
+        return None
 
     def _start_yield(self, human: str, p: float, v: float, ca_entry: float) -> None:
         """The human-driven follower arrives before this vehicle can leave the conflict area (the rear

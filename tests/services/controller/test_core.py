@@ -374,3 +374,24 @@ def test_a_vehicle_that_cannot_stay_ahead_of_a_human_driven_follower_lets_it_pas
     core.on_neighbour(neighbour_msg("FH16", *gone, t, node=10, seq=3, length=7.8, automation=2), 10, t, t)
     res = core.step(t)
     assert core.counters["yielded"] == 1 and res.u > -0.5
+
+
+def test_a_member_inside_the_conflict_area_out_of_the_platoon_order_holds_the_vehicle_back() -> None:
+    """XC90 is first in its platoon, but S90, behind it in that order, is already in the conflict area (its
+    own order put it first): XC90, 30 m before its line, brakes for it as for a predecessor."""
+    core = ControllerCore(ControllerConfig(whoami="XC90", path="west_east"), INTER)
+    far = ("north_south", -60.0, 10.0)
+    feed(core, T0, ("west_east", -30.0, 10.0), {"S90": far}, 1)
+    core.on_neighbour(neighbour_msg("S90", *far, T0, node=10, seq=2), 10, T0, T0)
+    res = core.step(T0)
+    assert res.order == ("XC90", "S90") and core.counters["guard_engaged"] == 0
+    # the order is frozen while the membership is; S90's next state puts it inside
+    t = T0 + 0.02
+    inside = ("north_south", -2.0, 3.0)
+    feed(core, t, ("west_east", -29.8, 10.0), {"S90": inside}, 3)
+    core.on_neighbour(neighbour_msg("S90", *inside, t, node=10, seq=4), 10, t, t)
+    res = core.step(t)
+    assert res.mode == Mode.COOPERATIVE and res.order == ("XC90", "S90")
+    entry = INTER.path("west_east").ca_entry
+    assert res.u == pytest.approx(-required_decel(10.0, entry + 29.8 - 1.0), abs=1e-6)
+    assert core.counters["guard_engaged"] == 1
