@@ -30,7 +30,9 @@ One step
 4. Command: cooperative -> the consensus law (:func:`~services.controller.law.step_one`: prediction and
    boundary layer as configured, saturation to ``[-b_max, a_max]``, jerk limit ``law.j_max``), no higher
    than the conflict-area guard allows (:func:`~services.controller.safety.conflict_area_guard`: not into
-   the conflict area before the predecessor in the platoon has left it); fallback
+   the conflict area before the predecessor in the platoon, or any member found inside it, has left it)
+   and no lower than a human-driven follower needs to find the area clear (the rear clearance), unless
+   that is out of reach and the vehicle can still stop: then it lets the human pass first; fallback
    -> the supervisor's braking (saturated, never jerk-limited: its stopping distance assumes it starts at
    once); fallback-continue, idle (outside the zone) and crossed -> hold speed (or track ``cruise_speed``),
    saturated and jerk-limited; passive (human-driven) -> no request at all.
