@@ -137,7 +137,8 @@ class Healthy(SimVehicle):
             self.stats.errors.append(f"{self.whoami}: {exc}")
             return
         if env.data_type != ID_TU or tu is None or self.state != "active":
-            super().on_message(m)  # the SubscribeAck
+            if not self.accepted.done():
+                super().on_message(m)  # the SubscribeAck
             return
         gseq = tu.globalSequence
         last = self.last_gseq
@@ -188,10 +189,16 @@ async def healthy_worker(cfg: dict[str, Any], conn: Any) -> None:
         for attempt in range(5):
             try:
                 _t, p = await loop.create_connection(lambda: Healthy(stats, host, port, f"S{i:06d}", group), host, port)
-                await asyncio.wait_for(p.accepted, 15)
-                return p
-            except (ConnectionError, OSError, TimeoutError):
+            except OSError:
                 await asyncio.sleep(0.5 + attempt)
+                continue
+            # not wait_for: a late SubscribeAck must find its future still there (a busy machine is slow)
+            await asyncio.wait((p.accepted,), timeout=60)
+            if p.accepted.done() and p.accepted.exception() is None:
+                return p
+            if p.transport is not None:
+                p.transport.close()  # frees the whoami for the next attempt
+            await asyncio.sleep(0.5 + attempt)
         stats.errors.append(f"S{i:06d}: could not subscribe")
         return None
 
