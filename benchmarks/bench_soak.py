@@ -12,10 +12,12 @@ attack               what the client sends                                      
 ping_flood           ping frames as fast as it can, after Subscribe               4430 (frame budget)
 empty_continuations  a binary frame without FIN, then empty continuations         4430 (frame budget)
 fragment_flood       1-byte fragments of one message, never FIN                   4430 (frame budget)
-data_flood           statuses at ~5000/s                                          4429 (rate limit)
+data_flood           statuses at ~5000/s (over the data frame budget)             4430 (frame budget)
+rate_abuse           statuses at ~400/s (under the budget, over the rate limit)   4429 (rate limit)
 oversize             one 70,000-byte message                                      1009
 malformed            garbage frames at 50/s                                       4400
-out_of_range         statuses padded to 60 KB, NaN position, 1e9 m/s, at 20 Hz    stays open, dropped
+out_of_range         NaN position, 1e9 m/s, a time before 1970, 6 KB of padding    stays open, dropped
+padded_status        statuses padded to 60 KB (under the 64 KiB message limit)    stays open
 non_utf8_whoami      a Subscribe whose whoami is not UTF-8                        4400
 no_subscribe         the WebSocket handshake, then nothing                        4400 (5 s)
 slowloris            an HTTP request head, one byte a second                      closed (10 s, no code)
@@ -39,6 +41,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import base64
+import contextlib
 import json
 import math
 import multiprocessing as mp
@@ -75,10 +78,12 @@ EXPECTED: dict[str, str] = {
     "ping_flood": "4430",
     "empty_continuations": "4430",
     "fragment_flood": "4430",
-    "data_flood": "4429",
+    "data_flood": "4430",
+    "rate_abuse": "4429",
     "oversize": "1009",
     "malformed": "4400",
     "out_of_range": "open",
+    "padded_status": "open",
     "non_utf8_whoami": "4400",
     "no_subscribe": "4400",
     "slowloris": "closed",
@@ -269,6 +274,7 @@ class Hostile:
         self.writer: asyncio.StreamWriter | None = None
         self.code: str | None = None  # "4430", "eof", "reset", ...
         self.ended = asyncio.Event()
+        self.acked = asyncio.Event()  # a data message came (the SubscribeAck)
         self._task: asyncio.Task[None] | None = None
 
     async def open_tcp(self) -> None:
@@ -305,7 +311,9 @@ class Hostile:
                     self.code = f"bad frame {exc.code}"
                     return
                 for ev in events:
-                    if getattr(ev, "opcode", None) == OP_CLOSE:
+                    if isinstance(ev, DataMessage):
+                        self.acked.set()
+                    elif ev.opcode == OP_CLOSE:
                         self.code = str(ev.close_code)
                         return
         except (ConnectionError, OSError):
@@ -316,6 +324,8 @@ class Hostile:
     async def subscribe(self, whoami: str, group: str) -> None:
         sub = MS.new("cic.Subscribe", whoami=whoami, vehicleType=1, automation=1, length=4.6, intersection=group)
         await self.send(client_frame(MS.frame(sub)))
+        with contextlib.suppress(TimeoutError):  # the attack is on a subscribed link: its budgets, not the first
+            await asyncio.wait_for(self.acked.wait(), 10)
 
     async def send(self, data: bytes) -> bool:
         """Write and drain; False once the connection is gone."""
@@ -415,7 +425,6 @@ async def attack(name: str, h: Hostile, whoami: str, group: str, limit: float) -
         await h.send(client_frame(frame))
         return await h.wait(limit)
     await h.subscribe(whoami, group)
-    await asyncio.sleep(0.1)
     if name == "ping_flood":
         batch = client_frame(b"p", OP_PING) * 500
         while time.monotonic() < t_end and await h.send(batch):
@@ -438,6 +447,14 @@ async def attack(name: str, h: Hostile, whoami: str, group: str, limit: float) -
             if not await h.send(batch):
                 break
             await asyncio.sleep(0.01)
+    elif name == "rate_abuse":
+        seq = 0
+        while time.monotonic() < t_end:
+            batch = b"".join(client_frame(_status(whoami, seq + i)) for i in range(20))
+            seq += 20
+            if not await h.send(batch):
+                break
+            await asyncio.sleep(0.05)
     elif name == "oversize":
         await h.send(client_frame(bytes(70_000)))
     elif name == "malformed":
@@ -446,17 +463,18 @@ async def attack(name: str, h: Hostile, whoami: str, group: str, limit: float) -
             if not await h.send(client_frame(b"\x0d\xa4\x08\x00\x00" + rng.randbytes(8))):
                 break
             await asyncio.sleep(0.02)
-    elif name == "out_of_range":
+    elif name in ("out_of_range", "padded_status"):
         seq = 0
         kinds = (
-            lambda s: _padded(_status(whoami, s), 60_000),
+            lambda s: _padded(_status(whoami, s), 6_000 if name == "out_of_range" else 60_000),
             lambda s: _status(whoami, s, latitude=math.nan),
             lambda s: _status(whoami, s, speedLongitudinal=1e9),
             lambda s: _status(whoami, s, localTimestamp=-(2**62)),
         )
         t_stop = min(t_end, time.monotonic() + 6.0)  # stays open if all is well: six seconds of it will do
         while time.monotonic() < t_stop:
-            if not await h.send(client_frame(kinds[seq % len(kinds)](seq))):
+            kind = kinds[0] if name == "padded_status" else kinds[seq % len(kinds)]
+            if not await h.send(client_frame(kind(seq))):
                 break
             seq += 1
             await asyncio.sleep(1.0 / RATE)
