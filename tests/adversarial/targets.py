@@ -43,7 +43,7 @@ from services.common.wsframe import (
 from services.common.wsframe import encode_frame as ws_frame
 from services.gnss_proxy.core import NmeaDecoder, Position, Speed
 from services.hermes.hub import CLOSING, Client, Hub, HubLimits
-from tests.adversarial.mutate import Mutator, Sample, walk_frames
+from tests.adversarial.mutate import Field, Mutator, Sample, walk_frames, walk_message
 
 __all__ = ["TARGETS", "FuzzResult", "Target", "run_target"]
 
@@ -323,9 +323,7 @@ class PayloadTarget(Target):
 
     @staticmethod
     def _walk(payload: bytes) -> Sample:
-        from tests.adversarial.mutate import walk_message
-
-        fields: list[Any] = []
+        fields: list[Field] = []
         walk_message(payload, 0, len(payload), (), fields)
         return Sample(payload, tuple(fields))
 
@@ -421,6 +419,13 @@ class NmeaTarget(Target):
     def valid(self) -> str | None:
         self.epoch += 1
         t = self.t0 + dt.timedelta(seconds=self.epoch)
+        current = self.decoder._epoch
+        tod = t.time()
+        if current is not None and current.key == (tod.hour * 3600 + tod.minute * 60 + tod.second) * 10**6 + 370000:
+            # a hostile sentence opened the epoch of this very time of day (the valid times go round the
+            # clock every 86400 epochs): a receiver's next epoch is another second
+            self.epoch += 1
+            t += dt.timedelta(seconds=1)
         lat = 57.7 + (self.epoch % 1000) * 1e-5
         out: list[Any] = []
         for s in receiver_sentences(self._fix(t, lat=lat)):
