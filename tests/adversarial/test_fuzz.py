@@ -26,16 +26,6 @@ SLOW_S = 0.050
 
 _results: dict[str, FuzzResult] = {}
 
-#: what fails on main today, and the branch whose fix makes it pass (strict: once fixed, the mark must go)
-_COMM_FIX = "comm_5g: a neighbour's unknown clockStatus raises ValueError out of on_message (fixed on comm-hardening)"
-_LAN_FIX = "comm_5g puts Envelopes on the LAN that no OD4 frame holds (issue 12 item 1; fixed on comm-hardening)"
-_STR_FIX = "odvd decodes a string that is not UTF-8 as bytes (issue 12 item 5; fixed on comm-hardening)"
-
-
-def _known(name: str, reasons: dict[str, str]) -> object:
-    reason = reasons.get(name)
-    return pytest.param(name, marks=pytest.mark.xfail(strict=True, reason=reason)) if reason else name
-
 
 def result(name: str) -> FuzzResult:
     """The run of one target (once per session: the tests below read different properties of it)."""
@@ -52,7 +42,7 @@ def _report(r: FuzzResult) -> str:
     )
 
 
-@pytest.mark.parametrize("name", [_known(n, {"comm_5g": _COMM_FIX, "comm_5g_neighbour": _COMM_FIX}) for n in TARGETS])
+@pytest.mark.parametrize("name", list(TARGETS))
 def test_only_documented_exceptions_and_no_slow_input(name: str) -> None:
     r = result(name)
     print(_report(r))
@@ -62,17 +52,14 @@ def test_only_documented_exceptions_and_no_slow_input(name: str) -> None:
     assert r.stats.get("handler_errors", 0) == 0
 
 
-@pytest.mark.parametrize("name", [_known(n, {"comm_5g_neighbour": _LAN_FIX}) for n in TARGETS])
+@pytest.mark.parametrize("name", list(TARGETS))
 def test_valid_traffic_is_never_lost(name: str) -> None:
     r = result(name)
     assert r.valid >= INPUTS // 10
     assert not r.lost, f"{len(r.lost)} of {r.valid} valid inputs lost:\n" + "\n".join(r.lost)
 
 
-@pytest.mark.parametrize(
-    "name",
-    [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=_STR_FIX)) for n in ("message_frame", "payloads")],
-)
+@pytest.mark.parametrize("name", ["message_frame", "payloads"])
 def test_decoded_string_fields_are_text(name: str) -> None:
     """A string field that is not UTF-8 is a FrameError, never ``bytes`` where ``str`` is declared (issue 12,
     item 5: the hub then raised TypeError and hung 5 s before 4400)."""
@@ -80,10 +67,7 @@ def test_decoded_string_fields_are_text(name: str) -> None:
     assert r.stats["string_fields_not_text"] == 0
 
 
-@pytest.mark.parametrize(
-    "name",
-    [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=_LAN_FIX)) for n in ("comm_5g", "comm_5g_neighbour")],
-)
+@pytest.mark.parametrize("name", ["comm_5g", "comm_5g_neighbour"])
 def test_comm_5g_puts_only_sendable_envelopes_on_the_lan(name: str) -> None:
     """Whatever Hermes sends, every Envelope comm_5g puts on the LAN fits an OD4 frame (issue 12, item 1: one
     that did not aborted the replay of the whole update)."""
