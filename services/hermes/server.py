@@ -208,10 +208,12 @@ class _HermesConnection(ServerConnection):
                 self._http_data(data)
             elif self.meter is not None and len(data) > FEED_SLICE:  # charged as it goes, as on the fast path
                 for i in range(0, len(data), FEED_SLICE):
+                    self._sync_phase()
                     super().data_received(data[i : i + FEED_SLICE])
                     if self.failed:
                         return
             else:
+                self._sync_phase()
                 super().data_received(data)
             return
         sniff += data
@@ -331,6 +333,14 @@ class _HermesConnection(ServerConnection):
         self._fail(CLOSE_BUDGET, f"{kind} frame budget exceeded")
         return True
 
+    def _sync_phase(self) -> None:
+        """The budgets and the message size limit of the client's current phase, before a read is parsed:
+        a frame header is checked against the limit as soon as it is read, so the Subscribe that the last
+        read delivered must already have raised it."""
+        client = self.hermes_client
+        if client is not None and self.meter is not None and client.state != self.phase:
+            self._switch_phase(client)
+
     def _switch_phase(self, client: Client) -> None:
         cfg = self.hermes.config
         meter = self.meter
@@ -391,6 +401,7 @@ class _HermesConnection(ServerConnection):
     def _fast_feed(self, data: bytes) -> None:
         parser = self.parser
         assert parser is not None
+        self._sync_phase()
         try:
             events = parser.feed(data)
         except WebSocketProtocolError as exc:

@@ -587,13 +587,17 @@ def test_oversize_messages_close_with_1009_before_and_after_subscribe(hermes_pro
         codes = []
         raw = await Raw.open(hermes_proc.port, first=masked(b"\x0d\xa4" + b"\x00" * 9000))  # > 8 KiB unsubscribed
         codes.append(await raw.until_closed())
+        # subscribed, the limit is 64 KiB: a 9000-byte message (over the unsubscribed 8 KiB) is only malformed
+        raw = await Raw.subscribed(hermes_proc.port, "ATK2")
+        raw.w.write(masked(b"\x0d\xa4" + b"\x00" * 9000))
+        codes.append(await raw.until_closed(timeout=0.5))
         raw = await Raw.subscribed(hermes_proc.port, "ATK")
         raw.w.write(masked(b"\x0d\xa4" + b"\x00" * 70000))
         codes.append(await raw.until_closed())
         return codes
 
     out = attack(hermes_proc, main)
-    assert out.result == [1009, 1009]
+    assert out.result == [1009, None, 1009]
     assert out.count("hermes_closed_total", reason="oversize") == 2
 
 
