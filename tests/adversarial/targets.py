@@ -155,16 +155,31 @@ def run_target(target: Target, n: int, *, slow_s: float = 0.050, keep: int = 5) 
     """``n`` hostile inputs through ``target`` (its valid inputs interleaved every ``valid_every``).
 
     The time of an input is the CPU time this thread spent on it (a machine busy with other work does not
-    make an input slow), garbage collections of its own garbage included; the wall-clock maximum is kept
-    beside it."""
-    r = FuzzResult(target.name)
+    make an input slow); the cyclic garbage collector runs between inputs, every ``GC_EVERY`` of them, not
+    inside one (a pass over everything a target holds is not the cost of the input it happens to land on);
+    the wall-clock maximum is kept beside it."""
     gc.collect()
     gc.freeze()  # what the process holds for good (message sets, protobuf classes, the DBC) is not rescanned
+    gc.disable()
+    try:
+        return _run(target, n, slow_s, keep)
+    finally:
+        gc.enable()
+        gc.collect()
+
+
+GC_EVERY = 1000
+
+
+def _run(target: Target, n: int, slow_s: float, keep: int) -> FuzzResult:
+    r = FuzzResult(target.name)
     allowed = target.allowed
     total = 0.0
     cpu = time.thread_time
     wall = time.perf_counter
     for i in range(n):
+        if i % GC_EVERY == 0:
+            gc.collect(2 if i % (50 * GC_EVERY) == 0 else 1)
         kind, data = target.next_input()
         r.kinds[kind] += 1
         w0 = wall()
