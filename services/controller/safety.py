@@ -86,6 +86,11 @@ class SafetyConfig:
     guard_decel: float = 1.5  # m/s^2: the guard brakes once a stop before the line needs this much
     guard_margin_s: float = 0.1  # the predecessor must have cleared this long before the own arrival
     guard_horizon_s: float = 5.0  # the guard acts this close to the arrival (before that: the law's job)
+    # a vehicle ahead of a human-driven follower leaves the conflict area this long before the human's
+    # predicted arrival (a driver's speed is not the one predicted: +-1 m/s over seconds), acting from
+    # rear_horizon_s before it
+    rear_margin_s: float = 0.8
+    rear_horizon_s: float = 8.0
 
     def __post_init__(self) -> None:
         if self.stale_ms <= 0 or self.comfort_decel <= 0 or self.b_max <= 0 or not self.max_link_delay_ms > 0:
@@ -94,8 +99,8 @@ class SafetyConfig:
             raise ValueError("stop_factor must be >= 1 and min_decel in (0, b_max]")
         if not 0.0 < self.guard_decel <= self.b_max or not self.guard_margin_s >= 0.0:
             raise ValueError("guard_decel must be in (0, b_max] and guard_margin_s >= 0")
-        if not self.guard_horizon_s > 0.0:
-            raise ValueError("guard_horizon_s must be > 0")
+        if not self.guard_horizon_s > 0.0 or not self.rear_horizon_s > 0.0 or not self.rear_margin_s >= 0.0:
+            raise ValueError("guard_horizon_s and rear_horizon_s must be > 0, rear_margin_s >= 0")
         if self.stop_margin_m < 0 or self.recover_after_ms < 0:
             raise ValueError("stop_margin_m and recover_after_ms must be >= 0")
 
@@ -196,13 +201,13 @@ def conflict_area_guard(
 
 def rear_clearance(to_clear: float, v: float, follower_arrives_in_s: float, cfg: SafetyConfig) -> float | None:
     """The least a cooperative vehicle must accelerate (m/s^2) to have left the conflict area
-    (``to_clear``: metres until its rear passes the exit) ``guard_margin_s`` before a human-driven
+    (``to_clear``: metres until its rear passes the exit) ``rear_margin_s`` before a human-driven
     follower, who cannot be held back, arrives at it (``follower_arrives_in_s``); None when its current
-    speed does that, when the follower's arrival is further than ``guard_horizon_s`` away, or when it has
+    speed does that, when the follower's arrival is further than ``rear_horizon_s`` away, or when it has
     cleared.  The caller caps it at ``a_max``: a floor it cannot reach still gives the most it can do."""
-    if to_clear <= 0.0 or not follower_arrives_in_s <= cfg.guard_horizon_s:
+    if to_clear <= 0.0 or not follower_arrives_in_s <= cfg.rear_horizon_s:
         return None
-    t = follower_arrives_in_s - cfg.guard_margin_s
+    t = follower_arrives_in_s - cfg.rear_margin_s
     if t <= 0.0:
         return math.inf  # the follower is about to arrive: as fast as it can
     need = 2.0 * (to_clear - v * t) / (t * t)

@@ -264,11 +264,13 @@ def test_the_conflict_area_guard_stops_a_vehicle_whose_predecessor_is_still_insi
 
 def test_rear_clearance_keeps_a_vehicle_ahead_of_a_human_driven_follower() -> None:
     cfg = CFG
-    # 25 m to clear (the conflict area and its own length) at 10 m/s: 2.5 s; the human arrives in 3 s
-    assert rear_clearance(25.0, 10.0, 3.0, cfg) is None  # clears in time as it goes
-    # ... in 2 s: it must average 12.5 m/s over 1.9 s: accelerate
-    need = rear_clearance(25.0, 10.0, 2.0, cfg)
-    assert need == pytest.approx(2 * (25.0 - 10.0 * 1.9) / 1.9**2)
-    assert rear_clearance(25.0, 10.0, 0.05, cfg) == math.inf  # about to arrive: all it has
+    # 25 m to clear (the conflict area and its own length) at 10 m/s: 2.5 s; the human arrives in 3.5 s,
+    # and it must be out rear_margin_s (0.8 s) before
+    assert rear_clearance(25.0, 10.0, 3.5, cfg) is None  # clears in time as it goes
+    # ... in 3 s: it must average 25/2.2 m/s over 2.2 s: accelerate
+    need = rear_clearance(25.0, 10.0, 3.0, cfg)
+    assert need == pytest.approx(2 * (25.0 - 10.0 * 2.2) / 2.2**2)
+    assert rear_clearance(25.0, 10.0, 0.5, cfg) == math.inf  # about to arrive: all it has
+    assert rear_clearance(25.0, 1.0, 7.9, cfg) is not None  # acting from rear_horizon_s (8 s) before
     assert rear_clearance(-1.0, 10.0, 1.0, cfg) is None  # cleared
     assert rear_clearance(25.0, 1.0, 30.0, cfg) is None  # the human is far away: the law's job
