@@ -48,6 +48,28 @@ from tests.adversarial.mutate import Field, Mutator, Sample, walk_frames, walk_m
 __all__ = ["TARGETS", "FuzzResult", "Target", "run_target"]
 
 MS = default_message_set()
+
+
+def _plausible_status(whoami: str, seq: int, ts: int, *, age_us: int, **kw: Any) -> Any:
+    """A cic.VehicleStatus every range check accepts: a car near the test intersection at 8 m/s, built at
+    ``ts`` (µs) from inputs ``age_us`` older."""
+    fields: dict[str, Any] = dict(
+        whoami=whoami,
+        vehicleType=1,
+        automation=1,
+        latitude=57.78,
+        longitude=12.78,
+        speedLongitudinal=8.0,
+        length=4.6,
+        connectionStatus=1,
+        localTimestamp=ts,
+        localSequence=seq,
+        sampleTimestamp=ts - age_us,
+    )
+    fields.update(kw)
+    return MS.new("cic.VehicleStatus", **fields)
+
+
 ID_STATUS = MS.id_of("cic.VehicleStatus")
 ID_TU = MS.id_of("cic.TrafficUpdate")
 ID_NEIGHBOUR = MS.id_of("cic.NeighbourState")
@@ -691,20 +713,7 @@ class HubTarget(Target):
         return dict(whoami=whoami, vehicle_type=1, automation=1, length=4.6, intersection="", **kw)
 
     def _status(self, whoami: str, seq: int) -> bytes:
-        msg = MS.new(
-            "cic.VehicleStatus",
-            whoami=whoami,
-            vehicleType=1,
-            automation=1,
-            latitude=57.78,
-            longitude=12.78,
-            speedLongitudinal=8.5,
-            length=4.6,
-            connectionStatus=1,
-            localTimestamp=int(self.t * 1e6),
-            localSequence=seq,
-            sampleTimestamp=int(self.t * 1e6) - 3000,
-        )
+        msg = _plausible_status(whoami, seq, int(self.t * 1e6), age_us=3000, speedLongitudinal=8.5)
         return MS.frame(msg, sent=TimeStamp.from_float(self.t), sender_stamp=0)
 
     def _new_hostile(self) -> Client:
@@ -837,23 +846,7 @@ class Comm5GTarget(Target):
         return TimeStamp.from_float(1.8e9 + self.now)
 
     def _status_frame(self, node: int, whoami: str, seq: int, ts: int = 1_700_000_000_000_000) -> bytes:
-        st = MS.new(
-            "cic.VehicleStatus",
-            whoami=whoami,
-            vehicleType=1,
-            automation=1,
-            latitude=57.78,
-            longitude=12.78,
-            speedLongitudinal=8.0,
-            length=4.6,
-            connectionStatus=1,
-            localTimestamp=ts,
-            localSequence=seq,
-            sampleTimestamp=ts - 2000,
-            clockStatus=1,
-            clockOffset=-1500,
-            clockUncertainty=0.4,
-        )
+        st = _plausible_status(whoami, seq, ts, age_us=2000, clockStatus=1, clockOffset=-1500, clockUncertainty=0.4)
         return MS.frame(st, sender_stamp=node, sent=TimeStamp.from_micros(ts), sample=TimeStamp.from_micros(ts))
 
     def _tu_frame(self, epoch: int, seq: int, count: int, gts: int = 1_700_000_000_000_000) -> bytes:
