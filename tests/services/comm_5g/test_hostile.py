@@ -21,19 +21,15 @@ from hypothesis import strategies as st
 from odvd import Envelope, TimeStamp, default_message_set, encode_frame, frame_payload
 from odvd.varint import uvarint
 from services.comm_5g.clock import ClockEstimate, ClockStatus
-from services.comm_5g.config import Comm5GConfig
 from services.comm_5g.core import Comm5GCore, Output
 from services.comm_5g.node import Comm5G
 from services.comm_5g.replay import RELAY_BURST, RELAY_RATE_HZ, Replayer
-from services.common.geometry import Intersection
 from services.common.hermes_protocol import RemoteStatus, ServerUpdate, ack_frame
 from tests.support.hermes import vehicle_status
-from tests.support.require import REPO
 
 from .helpers import Lan, comm_config, wait_until
 
 ms = default_message_set()
-INTERSECTION = Intersection.load(REPO / "scenarios" / "astazero-intersection.yaml")
 ID_NS = ms.id_of("cic.NeighbourState")
 ID_TU = ms.id_of("cic.TrafficUpdate")
 ID_LINK = ms.id_of("cic.LinkStatus")
@@ -174,27 +170,12 @@ def test_a_flood_of_relays_is_cut_and_the_periodic_update_still_brings_the_lates
 
 
 # --- the core -----------------------------------------------------------------------------------------
-def config(**kw: Any) -> Comm5GConfig:
-    base: dict[str, Any] = dict(
-        cid=120,
-        sender_stamp=9,
-        hermes_urls=("ws://hermes/v1/vehicles",),
-        whoami="XC90",
-        vehicle_type="car",
-        automation="autonomous",
-        length=4.6,
-        intersection=INTERSECTION,
-        path_name="south_north",
-    )
-    base.update(kw)
-    return Comm5GConfig(**base)
-
-
 class Link:
     """A comm_5g core with one subscribed link, fed server messages built by hand."""
 
     def __init__(self) -> None:
-        self.core = Comm5GCore(config(), message_set=ms, link_session=5)
+        cfg = comm_config(120, "XC90", ("ws://hermes/v1/vehicles",), path_name="south_north")
+        self.core = Comm5GCore(cfg, message_set=ms, link_session=5)
         self.t = 1000.0
         self.core.start(self.t, self.ts())
         self.core.link_connecting(0, self.t)
