@@ -778,7 +778,7 @@ class ControllerCore:
             if w == self.cfg.whoami or w == ahead:
                 continue
             nb = self.neighbours.get(w)
-            path = self._follower_path(nb) if nb is not None else None
+            path = self._neighbour_path(nb) if nb is not None else None
             if nb is not None and path is not None and nb.p >= path.ca_entry and nb.p - nb.length < nb.ca_exit:
                 return w
         return None
@@ -804,14 +804,14 @@ class ControllerCore:
         behind = self.neighbours.get(order[rank + 1])
         if behind is None or not behind.human:
             return None
-        path = self._follower_path(behind)
+        path = self._neighbour_path(behind)
         if path is None:
             return None
         age = min(max(now - behind.t_valid, 0.0), 1.0)
         arrives_in = _time_to_travel(path.ca_entry - behind.p, behind.v, max(behind.a, 0.0)) - age
         return rear_clearance(ca_exit + self.cfg.length - p, v, max(arrives_in, 0.0), self.supervisor.cfg)
 
-    def _follower_path(self, nb: Neighbour) -> Path | None:
+    def _neighbour_path(self, nb: Neighbour) -> Path | None:
         try:
             return self.inter.path(nb.path) if nb.path else None
         except (KeyError, ValueError):
