@@ -122,8 +122,12 @@ class VehicleLink:
                 return parse_update(data)
 
     async def update_after(self, t: float | None = None, timeout: float = 5.0) -> Update:
-        """The first update whose tick came after wall time ``t`` (default: now), skipping older ones."""
-        t = time.time() if t is None else t
+        """The first update whose tick came after wall time ``t``, skipping older ones.
+
+        The default is now plus 20 ms. A frame this link has just sent sits in the socket until the server's
+        loop reads it, and a tick that fires in between is stamped after "now" but does not reflect the frame.
+        """
+        t = time.time() + 0.02 if t is None else t
         while True:
             upd = await self.recv_update(timeout)
             if upd.tu.globalTimestamp / 1e6 > t:
