@@ -283,7 +283,7 @@ def main(argv: list[str] | None = None) -> int:
             f"{'MET' if ok else 'NOT MET'} (min {r['rate_min']:.2f} Hz, p99 {r['tick_p99_ms']:.2f} ms)"
         )
     if args.costs:
-        from hermes_costs import all_costs
+        from benchmarks.hermes_costs import all_costs
 
         c = all_costs()
         print("\nunit costs (CPU us, best of repeats): " + ", ".join(f"{k} {v:.2f}" for k, v in c.items()))

@@ -55,7 +55,7 @@ from typing import Any
 
 from benchmarks.bench_hermes import start_hermes
 from benchmarks.hermes_load import ID_TU, MS, SimVehicle, Stats, client_frame
-from benchmarks.support import calibrate, hermes_metrics, pct, proc_cpu, proc_rss_mb
+from benchmarks.support import calibrate, hermes_metrics, pct, proc_cpu, proc_rss_mb, status_frame
 from odvd import FrameError, TimeStamp, frame_payload, split_frames
 from services.common.wsframe import (
     OP_BINARY,
@@ -354,25 +354,6 @@ class Hostile:
             self._task.cancel()
 
 
-def _status(whoami: str, seq: int, **kw: Any) -> bytes:
-    us = int(time.time() * 1e6)
-    fields: dict[str, Any] = dict(
-        whoami=whoami,
-        vehicleType=1,
-        automation=1,
-        latitude=57.78,
-        longitude=12.78,
-        speedLongitudinal=8.0,
-        length=4.6,
-        connectionStatus=1,
-        localTimestamp=us,
-        localSequence=seq,
-        sampleTimestamp=us,
-    )
-    fields.update(kw)
-    return MS.frame(MS.new("cic.VehicleStatus", **fields), sent=TimeStamp.from_micros(us))
-
-
 def _padded(frame: bytes, size: int) -> bytes:
     """The status frame with an unknown field of ``size`` bytes appended to its payload."""
     env_payload = MS.decode_frame(frame)[0].payload
@@ -442,7 +423,7 @@ async def attack(name: str, h: Hostile, whoami: str, group: str, limit: float) -
     elif name == "data_flood":
         seq = 0
         while time.monotonic() < t_end:
-            batch = b"".join(client_frame(_status(whoami, seq + i)) for i in range(50))
+            batch = b"".join(client_frame(status_frame(whoami, seq + i)) for i in range(50))
             seq += 50
             if not await h.send(batch):
                 break
@@ -450,7 +431,7 @@ async def attack(name: str, h: Hostile, whoami: str, group: str, limit: float) -
     elif name == "rate_abuse":
         seq = 0
         while time.monotonic() < t_end:
-            batch = b"".join(client_frame(_status(whoami, seq + i)) for i in range(20))
+            batch = b"".join(client_frame(status_frame(whoami, seq + i)) for i in range(20))
             seq += 20
             if not await h.send(batch):
                 break
@@ -466,10 +447,10 @@ async def attack(name: str, h: Hostile, whoami: str, group: str, limit: float) -
     elif name in ("out_of_range", "padded_status"):
         seq = 0
         kinds = (
-            lambda s: _padded(_status(whoami, s), 6_000 if name == "out_of_range" else 60_000),
-            lambda s: _status(whoami, s, latitude=math.nan),
-            lambda s: _status(whoami, s, speedLongitudinal=1e9),
-            lambda s: _status(whoami, s, localTimestamp=-(2**62)),
+            lambda s: _padded(status_frame(whoami, s), 6_000 if name == "out_of_range" else 60_000),
+            lambda s: status_frame(whoami, s, latitude=math.nan),
+            lambda s: status_frame(whoami, s, speedLongitudinal=1e9),
+            lambda s: status_frame(whoami, s, localTimestamp=-(2**62)),
         )
         t_stop = min(t_end, time.monotonic() + 6.0)  # stays open if all is well: six seconds of it will do
         while time.monotonic() < t_stop:

@@ -23,13 +23,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import time
 from collections.abc import Callable, Generator
 
 from websockets.frames import Frame
 from websockets.protocol import Protocol, Side
 from websockets.streams import StreamReader
 
+from benchmarks.support import best_of
 from services.common.wsframe import OP_BINARY, FrameParser, encode_frame
 
 BATCHES = (1, 20)
@@ -75,16 +75,13 @@ def run_websockets_protocol(data: list[bytes]) -> int:
 
 
 def best_rate(fn: Callable[[list[bytes]], int], data: list[bytes], n_frames: int, repeat: int) -> float:
+    """Frames per second of the fastest of ``repeat`` runs over ``data``, after a warm-up; every run must
+    parse all ``n_frames``."""
     fn(data[: max(1, len(data) // 10)])  # warm-up
-    best = 0.0
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        got = fn(data)
-        dt = time.perf_counter() - t0
-        if got != n_frames:
-            raise SystemExit(f"{fn.__name__} parsed {got} of {n_frames} frames")
-        best = max(best, n_frames / dt)
-    return best
+    dt, got = best_of(lambda: fn(data), repeat)
+    if got != n_frames:
+        raise SystemExit(f"{fn.__name__} parsed {got} of {n_frames} frames")
+    return n_frames / dt
 
 
 def main() -> None:

@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from benchmarks.support import best_of, status_frame
 from odvd import default_message_set
 from services.hermes.hub import Client, Hub, HubLimits
 
@@ -31,28 +32,9 @@ class _NullTransport:
         pass
 
 
-def _status(whoami: str, seq: int) -> bytes:
-    return MS.frame(
-        MS.new(
-            "cic.VehicleStatus",
-            whoami=whoami,
-            localSequence=seq,
-            localTimestamp=time.time_ns() // 1000,
-            latitude=57.783,
-            longitude=12.78,
-            speedLongitudinal=10.0,
-            connectionStatus=1,
-        )
-    )
-
-
-def _best(fn: Callable[[], None], n: int, repeats: int = 7) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.process_time()
-        fn()
-        best = min(best, time.process_time() - t)
-    return best / n * 1e6
+def _cpu_us(fn: Callable[[], None], n: int, repeats: int = 7) -> float:
+    """This process's CPU time per item (µs), the best of ``repeats`` calls of ``fn`` doing ``n`` items."""
+    return best_of(fn, repeats, clock=time.process_time)[0] / n * 1e6
 
 
 def hub_costs(group_sizes: tuple[int, ...] = (5, 10, 20, 50)) -> dict[str, float]:
@@ -61,7 +43,7 @@ def hub_costs(group_sizes: tuple[int, ...] = (5, 10, 20, 50)) -> dict[str, float
     c = Client("vehicle")
     hub.connect(c)
     hub.on_message(c, MS.frame(MS.new("cic.Subscribe", whoami="XC90")))
-    frames = [_status("XC90", i) for i in range(1, 20001)]
+    frames = [status_frame("XC90", i) for i in range(1, 20001)]
 
     def run_status() -> None:
         for f in frames:
@@ -69,20 +51,20 @@ def hub_costs(group_sizes: tuple[int, ...] = (5, 10, 20, 50)) -> dict[str, float
         assert c.vehicle is not None
         c.vehicle.last_seq = -1  # accept the same frames again next repeat
 
-    out["status"] = _best(run_status, len(frames))
+    out["status"] = _cpu_us(run_status, len(frames))
     for g in group_sizes:
         h = Hub(_NullTransport())
         for i in range(g):
             cl = Client("vehicle")
             h.connect(cl)
             h.on_message(cl, MS.frame(MS.new("cic.Subscribe", whoami=f"V{i}", intersection="x")))
-            h.on_message(cl, _status(f"V{i}", 0))
+            h.on_message(cl, status_frame(f"V{i}", 0))
 
         def run_tick(h: Hub = h, reps: int = 2000) -> None:
             for _ in range(reps):
                 h.tick()
 
-        out[f"tick_group[{g}]"] = _best(run_tick, 2000)  # (the empty "default" group costs next to nothing)
+        out[f"tick_group[{g}]"] = _cpu_us(run_tick, 2000)  # (the empty "default" group costs next to nothing)
     return out
 
 
@@ -98,7 +80,7 @@ def parse_costs() -> dict[str, float]:
         b"Sec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n"
     )
     p.send_response(p.accept(p.events_received()[0]))  # type: ignore[arg-type]
-    frames = [Frame(Opcode.BINARY, _status("XC90", i)).serialize(mask=True) for i in range(5000)]
+    frames = [Frame(Opcode.BINARY, status_frame("XC90", i)).serialize(mask=True) for i in range(5000)]
 
     def ws() -> None:
         for f in frames:
@@ -112,7 +94,7 @@ def parse_costs() -> dict[str, float]:
         for f in frames:
             feed(f)
 
-    return {"ws_parse_websockets": _best(ws, len(frames)), "ws_parse_hermes": _best(own, len(frames))}
+    return {"ws_parse_websockets": _cpu_us(ws, len(frames)), "ws_parse_hermes": _cpu_us(own, len(frames))}
 
 
 def send_costs(sizes: tuple[int, ...] = (400, 1400, 6500), clients: int = 200) -> dict[str, float]:

@@ -13,8 +13,9 @@ import time
 import urllib.request
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
+from odvd import TimeStamp, default_message_set
 from services.common.stats import percentile
 from tools.net import free_port
 
@@ -30,9 +31,11 @@ __all__ = [
     "proc_rss_mb",
     "rate_for",
     "rate_of",
+    "status_frame",
     "wait_port",
 ]
 
+_MS = default_message_set()
 REPO = Path(__file__).resolve().parents[1]
 PY = sys.executable
 _CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -84,14 +87,37 @@ def rate_for(fn: Callable[[], int], seconds: float) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def best_of(fn: Callable[[], T], n: int) -> tuple[float, T]:
-    """(shortest wall time, the result) of ``n`` calls of ``fn``."""
-    best, out = float("inf"), None
-    for _ in range(n):
-        t0 = time.perf_counter()
+def best_of(fn: Callable[[], T], n: int, *, clock: Callable[[], float] = time.perf_counter) -> tuple[float, T]:
+    """(shortest time, the last result) of ``n`` calls of ``fn`` (n >= 1), on ``clock``: wall time by
+    default, ``time.process_time`` for this process's CPU time."""
+    t0 = clock()
+    out = fn()
+    best = clock() - t0
+    for _ in range(n - 1):
+        t0 = clock()
         out = fn()
-        best = min(best, time.perf_counter() - t0)
-    return best, out  # type: ignore[return-value]
+        best = min(best, clock() - t0)
+    return best, out
+
+
+def status_frame(whoami: str, seq: int, **fields: Any) -> bytes:
+    """A plausible ``cic.VehicleStatus`` frame of a moving car, stamped now; ``fields`` override."""
+    us = time.time_ns() // 1000
+    doc: dict[str, Any] = dict(
+        whoami=whoami,
+        vehicleType=1,
+        automation=1,
+        latitude=57.783,
+        longitude=12.78,
+        speedLongitudinal=8.0,
+        length=4.6,
+        connectionStatus=1,
+        localTimestamp=us,
+        localSequence=seq,
+        sampleTimestamp=us,
+    )
+    doc.update(fields)
+    return _MS.frame(_MS.new("cic.VehicleStatus", **doc), sent=TimeStamp.from_micros(us))
 
 
 def calibrate() -> float:

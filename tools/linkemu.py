@@ -30,6 +30,8 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
+from services.common.counters import Counters
+
 __all__ = ["Direction", "LinkCounters", "LinkEmulator"]
 
 log = logging.getLogger(__name__)
@@ -42,7 +44,7 @@ DEFAULT_MAX_BUFFER = 16 * 1024 * 1024
 
 
 @dataclass
-class LinkCounters:
+class LinkCounters(Counters):
     connections: int = 0
     active: int = 0
     refused: int = 0
@@ -53,9 +55,6 @@ class LinkCounters:
     bytes_down: int = 0
     chunks_up: int = 0
     chunks_down: int = 0
-
-    def as_dict(self) -> dict[str, int]:
-        return dict(self.__dict__)
 
 
 @dataclass

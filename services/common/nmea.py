@@ -13,6 +13,8 @@ import datetime as _dt
 import math
 from dataclasses import dataclass
 
+from services.common.counters import Counters
+
 __all__ = [
     "KNOTS_PER_MPS",
     "MAX_LINE",
@@ -52,7 +54,7 @@ def sentence(body: str) -> str:
 
 
 @dataclass
-class FramerCounters:
+class FramerCounters(Counters):
     lines: int = 0
     too_long: int = 0
     bytes: int = 0

@@ -273,17 +273,18 @@ def run_service(
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, stop.set)
         health_task = asyncio.create_task(health.run())
-        logging.getLogger(f"services.{name}").info("starting")
+        svc_log = logging.getLogger(main.__module__)  # the service module's own logger (its __name__)
+        svc_log.info("starting")
         try:
             rc = await main(args, stop, health)
         except ConfigError as exc:
-            logging.getLogger(f"services.{name}").error("configuration error: %s", exc)
+            svc_log.error("configuration error: %s", exc)
             return 2
         finally:
             health_task.cancel()
             health.set(False, "stopped")
             health.write()
-        logging.getLogger(f"services.{name}").info("stopped")
+        svc_log.info("stopped")
         return int(rc or 0)
 
     try:

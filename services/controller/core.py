@@ -55,6 +55,7 @@ from typing import Literal, NamedTuple
 import numpy as np
 
 from odvd.types.cic import LinkStatus, NeighbourState, TrafficUpdate
+from services.common.counters import counter_dict
 from services.common.geometry import Intersection, Path
 from services.controller import law
 from services.controller.law import LawConfig, LawError
@@ -265,6 +266,31 @@ class _Reading:
     t_recv: float = 0.0
 
 
+#: The controller's counters (health record and metrics), each starting at 0.
+COUNTER_NAMES = (
+    "steps",
+    "neighbour_states",
+    "dropped_out_of_sequence",
+    "dropped_invalid",
+    "dropped_own",
+    "traffic_updates",
+    "traffic_dropped_out_of_sequence",
+    "traffic_other_intersection",
+    "link_status",
+    "gnss_readings",
+    "speed_readings",
+    "dropped_invalid_own",
+    "law_errors",
+    "mode_changes",
+    "forgotten",
+    "waiting_for_path",
+    "guard_engaged",  # times the conflict-area guard started to wait for a predecessor
+    "guard_steps",  # steps it lowered the law's command
+    "rear_clearance_steps",  # steps a human-driven follower's arrival raised it
+    "yielded",  # times it let a human-driven follower it could not stay ahead of pass first
+)
+
+
 class ControllerCore:
     """The controller of one vehicle, without I/O (see the module doc)."""
 
@@ -311,28 +337,7 @@ class ControllerCore:
         self._motion_heading: float | None = None
         self.reason = "starting"
         self.last: StepResult | None = None
-        self.counters: dict[str, int] = {
-            "steps": 0,
-            "neighbour_states": 0,
-            "dropped_out_of_sequence": 0,
-            "dropped_invalid": 0,
-            "dropped_own": 0,
-            "traffic_updates": 0,
-            "traffic_dropped_out_of_sequence": 0,
-            "traffic_other_intersection": 0,
-            "link_status": 0,
-            "gnss_readings": 0,
-            "speed_readings": 0,
-            "dropped_invalid_own": 0,
-            "law_errors": 0,
-            "mode_changes": 0,
-            "forgotten": 0,
-            "waiting_for_path": 0,
-            "guard_engaged": 0,  # times the conflict-area guard started to wait for a predecessor
-            "guard_steps": 0,  # steps it lowered the law's command
-            "rear_clearance_steps": 0,  # steps a human-driven follower's arrival raised it
-            "yielded": 0,  # times it let a human-driven follower it could not stay ahead of pass first
-        }
+        self.counters: dict[str, int] = counter_dict(COUNTER_NAMES)
 
     # -- times ----------------------------------------------------------------------------------------
     def _valid_time(self, t_sample: float | None, t_recv: float) -> float:

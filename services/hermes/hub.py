@@ -40,6 +40,7 @@ from odvd import Envelope, FrameError, MessageSet, PayloadError, TimeStamp, defa
 from odvd.codec import HEADER_SIZE, frame_extent, frame_payload, split_frames
 from odvd.errors import EncodeError
 from odvd.types.cic import Subscribe, TrafficUpdate, VehicleStatus
+from services.common.counters import counter_dict
 from services.common.hermes_protocol import (
     CLOSE_AUTH,
     CLOSE_BUDGET,
@@ -57,6 +58,7 @@ from services.common.hermes_protocol import (
     status_range_error,
     subscribe_range_error,
 )
+from services.common.logs import LogOnce
 
 __all__ = [
     "Client",
@@ -320,14 +322,14 @@ class Hub:
         self._rate_limit = self.limits.rate_limit
         self._rate_burst = self.limits.rate_burst
         self.global_sequence = 0
-        self.counters: dict[str, int] = dict.fromkeys(COUNTER_NAMES, 0)
+        self.counters: dict[str, int] = counter_dict(COUNTER_NAMES)
         self.groups: dict[str, Group] = {}
         self.vehicles: dict[str, Vehicle] = {}  # by whoami
         # whoami -> nodeId of vehicles that left, least recently left first (at most limits.node_id_memory)
         self.node_ids: OrderedDict[str, int] = OrderedDict()
         self._ids_in_use: set[int] = set()  # nodeIds of connected vehicles and of those in node_ids
         self._next_node_id = 1
-        self._decoder_bug_logged = False
+        self._log_once = LogOnce(log)
         self.controls: dict[str, Control] = {}
         self.all_monitors: list[Client] = []
         self.clients: set[Client] = set()
@@ -504,9 +506,13 @@ class Hub:
             self._malformed(client, str(exc))
             return
         except Exception as exc:  # the decoder should raise only FrameError: still the peer's bytes, malformed
-            if not self._decoder_bug_logged:
-                self._decoder_bug_logged = True
-                log.warning("the frame decoder raised %s (counted as malformed): %s", type(exc).__name__, exc)
+            self._log_once(
+                "decoder-bug",
+                logging.WARNING,
+                "the frame decoder raised %s (counted as malformed): %s",
+                type(exc).__name__,
+                exc,
+            )
             self._malformed(client, f"{type(exc).__name__}: {exc}")
             return
         if client.state == ACTIVE:

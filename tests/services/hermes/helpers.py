@@ -11,6 +11,7 @@ from typing import Any
 from websockets.asyncio.client import ClientConnection, connect
 
 from odvd import Envelope, default_message_set, iter_frames
+from services.common import hermes_protocol
 
 MS = default_message_set()
 ID_TU = MS.id_of("cic.TrafficUpdate")
@@ -32,17 +33,16 @@ def subscribe_frame(
     length: float = 4.6,
     link_session: int = 0,
 ) -> bytes:
-    return MS.frame(
-        MS.new(
-            "cic.Subscribe",
-            whoami=whoami,
-            vehicleType=vehicle_type,
-            automation=automation,
-            length=length,
-            intersection=intersection,
-            token=token,
-            linkSession=link_session,
-        )
+    """The protocol module's Subscribe frame, with a car's defaults."""
+    return hermes_protocol.subscribe_frame(
+        MS,
+        whoami=whoami,
+        vehicle_type=vehicle_type,
+        automation=automation,
+        length=length,
+        intersection=intersection,
+        token=token,
+        link_session=link_session,
     )
 
 
