@@ -350,7 +350,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _law_flags(which: str) -> list[str]:
     from services.controller.law import ROBUST_LAW
-    from tools.demo.main import law_flags
+    from tools.demo.plan import law_flags
 
     return list(law_flags(ROBUST_LAW)) if which == "robust" else []
 

@@ -43,31 +43,29 @@ import re
 import signal
 import sys
 import time
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from odvd.flags import normalise_flags
 from services.common import lan
 from services.controller.law import ROBUST_LAW
+from tools.demo.plan import SIM_START_DELAY_S, DemoPlan, LinkShape, child_commands, plan_demo
 from tools.demo.procs import ProcessGroup
+from tools.demo.report import analyse, verdict
 from tools.demo.timewarp import ENV as WARP_ENV
 from tools.demo.timewarp import PREIMPORT_ENV, START_ENV, START_FILE_ENV, WarpSpec
 from tools.demo.timewarp import release as release_start
 from tools.linkemu import LinkEmulator
-from tools.net import free_port, port_free
+from tools.net import port_free
 
-__all__ = ["DemoPlan", "VehiclePlan", "build_parser", "main", "plan_demo"]
+__all__ = ["Demo", "build_parser", "main"]
 
 log = logging.getLogger(__name__)
 
 REPO_SCENARIO = Path("scenarios") / "astazero.yaml"
-CAN_GROUP = "239.74.163.2"
-CAN_PORT_BASE = 43100  # + CID: each vehicle its own CAN bus
 STARTUP_TIMEOUT_S = 60.0  # real seconds for every child to come up
 SIM_RELEASE_S = 0.3  # real seconds from the simulators' readiness (imports done) to their release
-SIM_START_DELAY_S = 3.0  # real seconds from then to the vehicles' start (gnss_proxy connects meanwhile)
 CROSSED_MARGIN_S = 3.0  # scenario seconds recorded after the last vehicle has crossed
 MONITOR_DEFAULT_PORT = 8080
 # what vehicle-sim imports only when it runs: imported before the start barrier
@@ -106,223 +104,6 @@ def build_parser() -> argparse.ArgumentParser:
     net.add_argument("--rto-ms", type=float, default=200.0, help="TCP retransmission timeout (default 200)")
     p.add_argument("--verbose", action="store_true", help="debug logging in the children")
     return p
-
-
-@dataclass(frozen=True)
-class LinkShape:
-    """The emulated 5G link of every vehicle (scenario ms)."""
-
-    uplink_ms: float = 0.0
-    downlink_ms: float = 0.0
-    jitter_ms: float = 0.0
-    loss: float = 0.0
-    rto_ms: float = 200.0
-
-    def __post_init__(self) -> None:
-        for name in ("uplink_ms", "downlink_ms", "jitter_ms"):
-            v = getattr(self, name)
-            if not (v == v and 0.0 <= v <= 10_000.0):
-                raise ValueError(f"--{name.replace('_', '-')} must be in 0..10000, got {v}")
-        if not 0.0 <= self.loss < 1.0 or not 0.0 < self.rto_ms <= 10_000.0:
-            raise ValueError(f"--loss must be in [0, 1) and --rto-ms in (0, 10000], got {self.loss}, {self.rto_ms}")
-
-    @property
-    def emulated(self) -> bool:
-        return bool(self.uplink_ms or self.downlink_ms or self.jitter_ms or self.loss)
-
-    @classmethod
-    def from_args(cls, args: argparse.Namespace) -> LinkShape:
-        half = (args.delay_ms or 0.0) / 2.0
-        return cls(
-            uplink_ms=half if args.uplink_delay_ms is None else args.uplink_delay_ms,
-            downlink_ms=half if args.downlink_delay_ms is None else args.downlink_delay_ms,
-            jitter_ms=args.jitter_ms,
-            loss=args.loss,
-            rto_ms=args.rto_ms,
-        )
-
-
-@dataclass
-class VehiclePlan:
-    whoami: str
-    cid: int
-    vehicle_type: str
-    automation: str
-    length: float
-    path: str
-    can_port: int
-    nmea_port: int
-
-    @property
-    def human(self) -> bool:
-        return self.automation == "human"
-
-
-@dataclass
-class DemoPlan:
-    scenario_file: Path
-    intersection_file: Path
-    out: Path
-    vehicles: list[VehiclePlan]
-    time_scale: float
-    hermes_port: int
-    law_flags: tuple[str, ...] = ()
-    link: LinkShape = LinkShape()
-
-    def health_file(self, name: str) -> Path:
-        return self.out / "health" / f"{name}.json"
-
-    def rec_file(self, v: VehiclePlan) -> Path:
-        return self.out / f"{v.whoami}.rec"
-
-
-def _intersection_file(scenario_file: Path) -> Path:
-    import yaml
-
-    with open(scenario_file, encoding="utf-8") as fh:
-        doc = yaml.safe_load(fh)
-    ref = doc.get("intersection") if isinstance(doc, dict) else None
-    if not isinstance(ref, str):
-        raise ValueError(f"{scenario_file}: the demo needs 'intersection' to name a file")
-    return (scenario_file.parent / ref).resolve()
-
-
-_FLAG_OF_LAW_KEY = {"j_max": "jerk-max"}  # LawConfig fields whose cic controller flag has another name
-
-
-def law_flags(overrides: Mapping[str, Any]) -> tuple[str, ...]:
-    """``cic controller`` flags of law overrides (``{"eps_p": 1.0}`` -> ``--eps-p 1``)."""
-    out: list[str] = []
-    for key, value in overrides.items():
-        flag = "--" + _FLAG_OF_LAW_KEY.get(key, key.replace("_", "-"))
-        if isinstance(value, bool):
-            out.append(flag if value else "--no-" + flag[2:])
-        else:
-            out += [flag, f"{value:g}" if isinstance(value, float) else str(value)]
-    return tuple(out)
-
-
-def plan_demo(
-    scenario: Any,
-    scenario_file: Path,
-    out: Path,
-    *,
-    cid_base: int,
-    time_scale: float,
-    port: int,
-    law_overrides: dict[str, Any] | None = None,
-    link: LinkShape | None = None,
-) -> DemoPlan:
-    vehicles = []
-    for i, vs in enumerate(scenario.vehicles):
-        cid = cid_base + i
-        if not 1 <= cid <= 254:
-            raise ValueError(f"--cid-base {cid_base}: CID {cid} of {vs.whoami} is outside 1..254")
-        vtype = vs.type if vs.type in ("car", "truck", "bus", "emergency") else "car"
-        vehicles.append(
-            VehiclePlan(vs.whoami, cid, vtype, vs.automation, vs.length, vs.path, CAN_PORT_BASE + cid, free_port())
-        )
-    inter = _intersection_file(scenario_file)
-    flags = law_flags(law_overrides or {})
-    return DemoPlan(
-        scenario_file.resolve(), inter, out.resolve(), vehicles, time_scale, port, flags, link or LinkShape()
-    )
-
-
-def child_commands(
-    plan: DemoPlan, hermes_url: str | Mapping[str, str], *, verbose: bool = False
-) -> list[tuple[str, list[str]]]:
-    """(name, cic argv) of every vehicle's children, in start order (the simulators come last).
-    ``hermes_url``: Hermes' base URL, or each vehicle's (through its link emulator)."""
-    sc, inter = str(plan.scenario_file), str(plan.intersection_file)
-    common = ["--mcast-if", "127.0.0.1"] + (["--verbose"] if verbose else [])
-    out: list[tuple[str, list[str]]] = []
-    sims: list[tuple[str, list[str]]] = []
-    for v in plan.vehicles:
-        w, cid = v.whoami, str(v.cid)
-        can = [
-            "--can-interface",
-            "udp_loopback",
-            "--can-channel",
-            CAN_GROUP,
-            "--can-option",
-            f"port={v.can_port}",
-        ]
-
-        def service(name: str, sub: str, sender: int, *flags: str, w: str = w, cid: str = cid) -> tuple[str, list[str]]:
-            hf = ["--health-file", str(plan.health_file(f"{w}-{name}"))]
-            return f"{w}-{name}", [sub, "--cid", cid, "--id", str(sender), *common, *flags, *hf]
-
-        rec = ["od4", "record", "--cid", cid, "--mcast-if", "127.0.0.1", "-o", str(plan.rec_file(v))]
-        out.append((f"{w}-recorder", rec))
-        out.append(service("gnss_proxy", "gnss-proxy", lan.GNSS, "--nmea-tcp", f"127.0.0.1:{v.nmea_port}"))
-        out.append(service("can_proxy", "can-proxy", lan.CAN, *can))
-        # a human-driven vehicle: the actuation only logs (--dry-run), nothing may command it
-        dry = ["--dry-run"] if v.human else []
-        out.append(
-            service("actuation", "actuation", lan.ACTUATION, *can, "--request-sender", str(lan.CONTROLLER), *dry)
-        )
-        ids = ["--gnss-id", str(lan.GNSS), "--can-id", str(lan.CAN)]
-        out.append(
-            service(
-                "controller",
-                "controller",
-                lan.CONTROLLER,
-                "--scenario",
-                sc,
-                "--intersection",
-                inter,
-                "--whoami",
-                w,
-                *ids,
-                *plan.law_flags,
-            )
-        )
-        vehicle = [
-            "--whoami",
-            w,
-            "--vehicle-type",
-            v.vehicle_type,
-            "--automation",
-            v.automation,
-            "--length",
-            f"{v.length:g}",
-            "--path",
-            v.path,
-        ]
-        base = hermes_url if isinstance(hermes_url, str) else hermes_url[w]
-        link = [
-            "--hermes",
-            f"{base}/v1/vehicles",
-            "--intersection",
-            inter,
-            "--gnss-id",
-            str(lan.GNSS),
-            "--controller-id",
-            str(lan.CONTROLLER),
-        ]
-        out.append(service("comm_5g", "comm-5g", lan.COMM_5G, *vehicle, *link))
-        delay = f"{SIM_START_DELAY_S * plan.time_scale:g}"  # warped seconds
-        sim = [
-            "vehicle-sim",
-            "--scenario",
-            sc,
-            "--vehicle",
-            w,
-            "--intersection",
-            inter,
-            "--nmea-host",
-            "127.0.0.1",
-            "--nmea-tcp-port",
-            str(v.nmea_port),
-            *can,
-            "--start-delay",
-            delay,
-            "--health-file",
-            str(plan.health_file(f"{w}-vehicle_sim")),
-        ]
-        sims.append((f"{w}-vehicle_sim", sim + (["--verbose"] if verbose else [])))
-    return out + sims
 
 
 def _read_health(path: Path) -> dict[str, Any] | None:
@@ -593,158 +374,6 @@ def _host_port(url: str) -> tuple[str, int]:
     if parts.hostname is None or parts.port is None:
         raise DemoFailed(f"cannot tell Hermes' address from {url!r}")
     return parts.hostname, parts.port
-
-
-def _expected_order(scenario: Any) -> list[str]:
-    from services.controller.platoon import MemberInfo, virtual_platoon_order
-
-    infos = [
-        MemberInfo(v.whoami, v.p0, v.length, float(scenario.intersection.path(v.path).ca_exit))
-        for v in scenario.vehicles
-    ]
-    return list(virtual_platoon_order(infos))
-
-
-def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True) -> dict[str, Any]:
-    """metrics.json and the figures from the recordings; returns the metrics."""
-    from services.controller.law import LawConfig
-    from tools.analysis.recordings import crossing_metrics, load_track
-
-    tracks = []
-    for v in plan.vehicles:
-        rec = plan.rec_file(v)
-        if not rec.exists():
-            raise DemoFailed(f"no recording {rec}")
-        path_name = v.path
-        tracks.append(
-            load_track(
-                rec,
-                v.whoami,
-                lambda la, lo, pn=path_name: scenario.intersection.path_position(pn, la, lo),
-                gnss_id=lan.GNSS,
-                can_id=lan.CAN,
-                controller_id=lan.CONTROLLER,
-            )
-        )
-    crossing = crossing_metrics(scenario, tracks)
-    law = LawConfig.from_mapping(scenario.law, source=scenario.source)
-    rates = {tr.whoami: _rate_hz(tr.update_t) for tr in tracks}
-    rtts = {tr.whoami: _rtt_summary(tr.rtt_ms) for tr in tracks}
-    measured_rates = sorted(r for r in rates.values() if r is not None)
-    measured_rtts = sorted(float(r["p50"]) for r in rtts.values() if r["p50"] is not None)
-    metrics: dict[str, Any] = {
-        "scenario": scenario.name,
-        "law": {k: getattr(law, k) for k in law.__dataclass_fields__},
-        "comm": {
-            "hermes": "cic hermes (local)",
-            "link": {**dataclasses.asdict(plan.link), "emulated": plan.link.emulated},
-            # what the vehicles saw: traffic updates on their LAN, and comm_5g's state RTT (scenario time)
-            "update_rate_hz_measured": measured_rates[len(measured_rates) // 2] if measured_rates else None,
-            "state_rtt_ms_measured": measured_rtts[len(measured_rtts) // 2] if measured_rtts else None,
-        },
-        "source": "recordings",
-        **crossing.metrics,
-        "wall_time_s": round(wall_s, 3),
-        "time_scale": plan.time_scale,
-        "expected_order": _expected_order(scenario),
-        "vehicles": {
-            tr.whoami: {
-                "cid": v.cid,
-                "recording": plan.rec_file(v).name,
-                "envelopes": tr.envelopes,
-                "positions": len(tr.pos_t),
-                "state_rtt_ms": rtts[tr.whoami],
-                "update_rate_hz": rates[tr.whoami],
-                "modes": [{"t": round(t - crossing.t0, 3), "mode": m} for t, m in tr.modes][:50],
-            }
-            for tr, v in zip(tracks, plan.vehicles, strict=True)
-        },
-        "hermes_log": "hermes.log",
-    }
-    if plots:
-        from tools.analysis.plots import plot_crossing
-
-        names = [vs.whoami for vs in scenario.vehicles]
-        files = plot_crossing(
-            crossing.t,
-            crossing.p,
-            crossing.v,
-            crossing.a,
-            names,
-            [vs.length for vs in scenario.vehicles],
-            [float(scenario.intersection.path(vs.path).ca_entry) for vs in scenario.vehicles],
-            [float(scenario.intersection.path(vs.path).ca_exit) for vs in scenario.vehicles],
-            plan.out,
-            order=crossing.order,
-            law_cfg=law,
-            title=f"recorded: virtual platoon {' > '.join(names[i] for i in crossing.order)}",
-        )
-        metrics["plots"] = [f.name for f in files]
-    with open(plan.out / "metrics.json", "w", encoding="utf-8") as fh:
-        json.dump(metrics, fh, indent=2)
-    return metrics
-
-
-def _rate_hz(times: Sequence[float]) -> float | None:
-    """Messages per (scenario) second over the recording."""
-    if len(times) < 2:
-        return None
-    span = max(times) - min(times)
-    return round((len(times) - 1) / span, 3) if span > 0 else None
-
-
-def _rtt_summary(values: Sequence[float]) -> dict[str, float | int | None]:
-    if not values:
-        return {"count": 0, "p50": None, "p99": None, "max": None}
-    from services.common.stats import percentile
-
-    srt = sorted(values)
-    return {
-        "count": len(srt),
-        "p50": round(percentile(srt, 50), 3),
-        "p99": round(percentile(srt, 99), 3),
-        "max": round(srt[-1], 3),
-    }
-
-
-def verdict(metrics: dict[str, Any]) -> tuple[bool, str]:
-    """Pass only if the paper's claim held: every vehicle crossed, in the expected order, one at a time;
-    settled before the first entry into the conflict area; every follower at least r behind its
-    predecessor when it entered.  Returns (ok, what held or every part that failed)."""
-    order, expected = metrics.get("crossing_order") or [], metrics.get("expected_order") or []
-    conflicts = metrics.get("ca_conflicts")
-    r = float((metrics.get("law") or {}).get("r", 0.0))
-    failed: list[str] = []
-    stuck = [
-        o["vehicle"] for o in metrics.get("ca_occupancy") or [] if o.get("enter_s") is None or o.get("exit_s") is None
-    ]
-    if stuck:
-        failed.append(f"not crossed: {', '.join(stuck)}")
-    if order != expected:
-        failed.append(f"crossing order {' > '.join(order) or '-'}, expected {' > '.join(expected)}")
-    if conflicts != 0:
-        failed.append(f"{conflicts} conflict-area overlap(s)")
-    entry = metrics.get("first_ca_entry_s")
-    if not metrics.get("settled_before_ca"):
-        e = metrics.get("spacing_error_at_ca_entry_m") or []
-        dv = metrics.get("speed_difference_at_ca_entry_mps") or []
-        at = (
-            f" (at the first entry, {entry:.1f} s: spacing errors {', '.join(f'{x:+.2f}' for x in e)} m, "
-            f"speed differences {', '.join(f'{x:+.2f}' for x in dv)} m/s)"
-            if entry is not None
-            else ""
-        )
-        failed.append("not settled before the conflict area: |e| < 0.5 m and |dv| < 0.1 m/s did not hold" + at)
-    gap = metrics.get("min_gap_at_ca_entry_m")
-    if gap is None or gap < r:
-        failed.append(f"min gap at conflict-area entry {'-' if gap is None else f'{gap:.2f}'} m < r = {r:g} m")
-    if failed:
-        return False, "; ".join(failed)
-    return True, (
-        f"all {len(order)} crossed in order {' > '.join(order)}, no conflict-area overlap, settled before the "
-        f"conflict area (at {metrics['settling_time_s']:.1f} s, first entry {entry:.1f} s), min gap at entry "
-        f"{gap:.2f} m >= r = {r:g} m"
-    )
 
 
 def main(argv: Sequence[str]) -> int:

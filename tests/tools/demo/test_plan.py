@@ -1,0 +1,78 @@
+"""The demo's plan: CIDs, ports and the command line of every child, from the paper scenario (no process started)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+
+from services.common import lan
+from services.common.scenario import Scenario
+from tools.demo.plan import CAN_GROUP, LinkShape, child_commands, law_flags, plan_demo
+
+REPO = Path(__file__).resolve().parents[3]
+SCENARIO_FILE = REPO / "scenarios" / "astazero.yaml"
+
+
+def _flag(argv: list[str], name: str) -> str:
+    return argv[argv.index(name) + 1]
+
+
+def test_every_vehicle_gets_its_own_cid_can_bus_and_nmea_port_and_the_six_children(tmp_path: Path) -> None:
+    sc = Scenario.load(SCENARIO_FILE)
+    plan = plan_demo(sc, SCENARIO_FILE, tmp_path, cid_base=111, time_scale=2.0, port=0)
+    assert [v.whoami for v in plan.vehicles] == ["FH16", "XC90", "S90"]
+    assert [v.cid for v in plan.vehicles] == [111, 112, 113]
+    assert len({v.can_port for v in plan.vehicles}) == len({v.nmea_port for v in plan.vehicles}) == 3
+    assert plan.intersection_file == (SCENARIO_FILE.parent / "astazero-intersection.yaml").resolve()
+    urls = {"FH16": "ws://127.0.0.1:1", "XC90": "ws://127.0.0.1:2", "S90": "ws://127.0.0.1:3"}
+    cmds = dict(child_commands(plan, urls))
+    kinds = ("recorder", "gnss_proxy", "can_proxy", "actuation", "controller", "comm_5g", "vehicle_sim")
+    assert set(cmds) == {f"{v.whoami}-{k}" for v in plan.vehicles for k in kinds}
+    names = [n for n, _ in child_commands(plan, urls)]
+    assert all(n.endswith("vehicle_sim") for n in names[-3:])  # the simulators start last
+    for v in plan.vehicles:
+        w = v.whoami
+        for k in kinds[1:6]:
+            argv = cmds[f"{w}-{k}"]
+            assert _flag(argv, "--cid") == str(v.cid) and _flag(argv, "--mcast-if") == "127.0.0.1"
+        assert _flag(cmds[f"{w}-gnss_proxy"], "--id") == str(lan.GNSS)
+        assert _flag(cmds[f"{w}-gnss_proxy"], "--nmea-tcp") == f"127.0.0.1:{v.nmea_port}"
+        for k in ("can_proxy", "actuation", "vehicle_sim"):
+            argv = cmds[f"{w}-{k}"]
+            assert _flag(argv, "--can-channel") == CAN_GROUP and _flag(argv, "--can-option") == f"port={v.can_port}"
+        assert _flag(cmds[f"{w}-comm_5g"], "--hermes") == f"{urls[w]}/v1/vehicles"  # through its own link
+        assert ("--dry-run" in cmds[f"{w}-actuation"]) == (w == "FH16")  # nothing may command the human's truck
+        assert _flag(cmds[f"{w}-vehicle_sim"], "--start-delay") == "6"  # 3 real seconds, warped by 2
+        assert _flag(cmds[f"{w}-recorder"], "-o") == str(tmp_path.resolve() / f"{w}.rec")
+
+
+def test_a_cid_outside_1_to_254_is_a_configuration_error(tmp_path: Path) -> None:
+    sc = Scenario.load(SCENARIO_FILE)
+    with pytest.raises(ValueError, match="CID 255 of S90"):
+        plan_demo(sc, SCENARIO_FILE, tmp_path, cid_base=253, time_scale=1.0, port=0)
+
+
+def test_law_overrides_become_controller_flags() -> None:
+    assert law_flags({"eps_p": 1.0, "predict": True, "j_max": 10.0, "topology": "chain"}) == (
+        "--eps-p",
+        "1",
+        "--predict",
+        "--jerk-max",
+        "10",
+        "--topology",
+        "chain",
+    )
+    assert law_flags({"predict": False}) == ("--no-predict",)
+
+
+def test_link_shape_from_the_flags_and_its_bounds() -> None:
+    ns = argparse.Namespace(delay_ms=70.0, uplink_delay_ms=None, downlink_delay_ms=None, jitter_ms=10.0, loss=0.0)
+    shape = LinkShape.from_args(argparse.Namespace(**vars(ns), rto_ms=200.0))
+    assert (shape.uplink_ms, shape.downlink_ms, shape.jitter_ms, shape.emulated) == (35.0, 35.0, 10.0, True)
+    assert not LinkShape().emulated
+    with pytest.raises(ValueError, match="--jitter-ms"):
+        LinkShape(jitter_ms=-1.0)
+    with pytest.raises(ValueError, match="--loss"):
+        LinkShape(loss=1.0)
