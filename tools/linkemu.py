@@ -94,12 +94,11 @@ class _Pipe:
 
     async def read_loop(self) -> None:
         loop = asyncio.get_running_loop()
-        shape = self.emu._shape[self.name]
         try:
             while True:
                 await self.space.wait()
                 chunk = await self.reader.read(CHUNK_SIZE)
-                due = shape.due(loop.time(), self.emu._rng)
+                due = self.emu.due(self.name, loop.time())
                 release = max(due, self.last_release)
                 self.last_release = release
                 if not chunk:
@@ -126,20 +125,12 @@ class _Pipe:
             c.chunks_down += 1
 
     async def write_loop(self) -> None:
-        loop = asyncio.get_running_loop()
         while True:
             while not self.queue:
                 self.wakeup.clear()
                 await self.wakeup.wait()
             release, chunk = self.queue[0]
-            hold = max(release, self.emu._stalled_until) - loop.time()
-            if hold > 0:
-                # wake early if the stall ends or is extended
-                self.emu._stall_changed.clear()
-                with contextlib.suppress(TimeoutError):
-                    async with asyncio.timeout(hold):
-                        await self.emu._stall_changed.wait()
-                continue
+            await self.emu.wait_until(release)
             self.queue.popleft()
             if chunk is None:
                 with contextlib.suppress(OSError, RuntimeError):
@@ -294,6 +285,20 @@ class LinkEmulator:
 
     def delay_ms(self, direction: Literal["up", "down"] = "up") -> float:
         return self._shape[direction].delay * 1e3
+
+    def due(self, direction: Literal["up", "down"], now: float) -> float:
+        """When a chunk read at ``now`` (loop time) in ``direction`` is due: its delay, jitter and loss."""
+        return self._shape[direction].due(now, self._rng)
+
+    async def wait_until(self, release: float) -> None:
+        """Return at loop time ``release``, or later while a stall holds the link (one started or extended
+        meanwhile holds it too)."""
+        loop = asyncio.get_running_loop()
+        while (hold := max(release, self._stalled_until) - loop.time()) > 0:
+            self._stall_changed.clear()  # wake early if the stall ends or changes
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(hold):
+                    await self._stall_changed.wait()
 
     def stall(self, seconds: float | None = None) -> None:
         """Hold every byte, both directions, for ``seconds`` (None: until :meth:`resume`).  TCP stays open."""

@@ -17,7 +17,10 @@ import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from odvd import typed
 from odvd.session import OD4Session
+from odvd.types.cic import ActuationStatus
+from odvd.types.opendlv_system import LogMessage
 from services.actuation.core import ActuationCore, ActuationLimits, ActuationOutput, ActuationState
 from services.common import lan
 from services.common.canbus.flags import add_can_args, can_config_from_args, mapping_from_args
@@ -156,17 +159,18 @@ class Actuation(Component):
         od4 = self._od4
         if od4 is not None and od4.running:
             ms = od4.messages
-            od4.send(
-                ms.new(
-                    "cic.ActuationStatus",
-                    state=int(out.state),
-                    commandedAcceleration=out.commanded,
-                    requestedAcceleration=out.requested,
-                    fault=out.fault,
-                )
+            status = typed.new(
+                ms,
+                ActuationStatus,
+                state=int(out.state),
+                commandedAcceleration=out.commanded,
+                requestedAcceleration=out.requested,
+                fault=out.fault,
             )
+            od4.send(typed.as_message(status))
             for ev in out.events:
-                od4.send(ms.new("opendlv.system.LogMessage", level=ev.level, description=f"actuation: {ev.text}"))
+                note = typed.new(ms, LogMessage, level=ev.level, description=f"actuation: {ev.text}")
+                od4.send(typed.as_message(note))
         for ev in out.events:
             log.log(logging.WARNING if ev.level <= 4 else logging.INFO, "%s", ev.text)
         return out

@@ -18,8 +18,9 @@ import logging
 import time
 from typing import Any
 
-from odvd import TimeStamp
+from odvd import TimeStamp, typed
 from odvd.session import OD4Session
+from odvd.types.opendlv_proxy import GeodeticHeadingReading, GeodeticWgs84Reading, GroundSpeedReading
 from services.common.nmea import MAX_LINE, LineFramer
 from services.common.runtime import ConfigError, Health, add_od4_args, run_service, service_parser
 from services.gnss_proxy.core import Heading, NmeaDecoder, Position, Reading, Speed
@@ -92,16 +93,17 @@ class GnssProxy:
         if od4 is None or not od4.running:
             return
         ms = od4.messages
+        msg: GeodeticWgs84Reading | GeodeticHeadingReading | GroundSpeedReading
         if isinstance(r, Position):
-            msg = ms.new("opendlv.proxy.GeodeticWgs84Reading", latitude=r.lat, longitude=r.lon)
+            msg = typed.new(ms, GeodeticWgs84Reading, latitude=r.lat, longitude=r.lon)
         elif isinstance(r, Heading):
-            msg = ms.new("opendlv.proxy.GeodeticHeadingReading", northHeading=r.heading)
+            msg = typed.new(ms, GeodeticHeadingReading, northHeading=r.heading)
         elif isinstance(r, Speed):
-            msg = ms.new("opendlv.proxy.GroundSpeedReading", groundSpeed=r.speed)
+            msg = typed.new(ms, GroundSpeedReading, groundSpeed=r.speed)
         else:  # pragma: no cover
             return
         try:
-            od4.send(msg, sender_stamp=self.sender_stamp, sample=TimeStamp.from_float(r.time))
+            od4.send(typed.as_message(msg), sender_stamp=self.sender_stamp, sample=TimeStamp.from_float(r.time))
         except (ValueError, OverflowError) as exc:  # a fix time outside int32 seconds
             self.publish_errors += 1
             log.debug("cannot publish %r: %s", r, exc)
