@@ -33,13 +33,20 @@ from benchmarks.support import REPO, calibrate, hermes_metrics, pct, proc_cpu, p
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
-def start_hermes(relay: str, rate: float, profile: str | None) -> tuple[subprocess.Popen[str], int, list[str]]:
+def start_hermes(
+    relay: str, rate: float, profile: str | None, tree: Path | None = None
+) -> tuple[subprocess.Popen[str], int, list[str]]:
+    """``cic hermes`` of this checkout, or of the checkout ``tree`` (an older commit, for a before/after run
+    under one load generator: its command line module is ``tools.cli``, or ``services.cli`` before the tools
+    left ``services/``)."""
+    root = REPO if tree is None else tree.resolve()
+    cli = "tools.cli" if (root / "tools" / "cli.py").exists() else "services.cli"
     cmd = [sys.executable]
     if profile:
         cmd += ["-m", "cProfile", "-o", profile]
     cmd += [
         "-m",
-        "tools.cli",
+        cli,
         "hermes",
         "--host",
         "127.0.0.1",
@@ -52,7 +59,8 @@ def start_hermes(relay: str, rate: float, profile: str | None) -> tuple[subproce
         "--max-clients",
         "20000",
     ]
-    p = subprocess.Popen(cmd, cwd=REPO, stderr=subprocess.PIPE, text=True)
+    env = None if tree is None else {**os.environ, "PYTHONPATH": str(root)}
+    p = subprocess.Popen(cmd, cwd=root, stderr=subprocess.PIPE, text=True, env=env)
     assert p.stderr is not None
     lines: list[str] = []
     deadline = time.monotonic() + 30
@@ -102,8 +110,9 @@ def run_one(
     warmup: float,
     window: float,
     profile: str | None = None,
+    hermes_from: Path | None = None,
 ) -> dict[str, Any]:
-    hermes, port, log_lines = start_hermes(relay, rate, profile)
+    hermes, port, log_lines = start_hermes(relay, rate, profile, hermes_from)
     ctx = mp.get_context("spawn")
     workers = []
     try:
@@ -234,6 +243,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--window", type=float, default=8.0)
     p.add_argument("--profile", type=int, default=0, metavar="N", help="profile Hermes (cProfile) at N vehicles")
     p.add_argument("--costs", action="store_true", help="also measure Hermes' unit costs and print a cost model")
+    p.add_argument(
+        "--hermes-from",
+        type=Path,
+        metavar="DIR",
+        help="run the Hermes of another checkout (e.g. an older commit) under this load generator",
+    )
     p.add_argument("--json", default=str(REPO / "artifacts" / "bench-hermes.json"))
     args = p.parse_args(argv)
 
@@ -246,11 +261,22 @@ def main(argv: list[str] | None = None) -> int:
         f"machine load average {os.getloadavg()[0]:.1f}, calibration loop {calibrate():.1f} ms "
         "(higher when other processes share the CPUs)"
     )
+    if args.hermes_from:
+        print(f"Hermes from {args.hermes_from.resolve()}")
     print(HEADER)
     runs = [(n, relay, args.group_size) for relay in args.relay for n in args.n]
     runs += [(args.sweep_n, "periodic", g) for g in args.group_sizes]
     for n, relay, g in runs:
-        r = run_one(n, relay, group_size=g, procs=args.procs, rate=args.rate, warmup=args.warmup, window=args.window)
+        r = run_one(
+            n,
+            relay,
+            group_size=g,
+            procs=args.procs,
+            rate=args.rate,
+            warmup=args.warmup,
+            window=args.window,
+            hermes_from=args.hermes_from,
+        )
         r["loadavg_1m"] = os.getloadavg()[0]
         out.append(r)
         print(row(r) + f"  (load {r['loadavg_1m']:.1f})", flush=True)
