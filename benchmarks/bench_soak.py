@@ -473,13 +473,15 @@ async def hostile_worker(cfg: dict[str, Any], conn: Any) -> None:
 
     async def one(k: int, group: str) -> None:
         n = 0
-        while time.time() < t_end - 1.0:
+        while True:
             name = ATTACKS[(k + n) % len(ATTACKS)]
-            h = Hostile(host, port)
-            t0 = time.monotonic()
             # the slowloris waits out Hermes' handshake timeout (10 s)
             longest = max(cfg["attack_seconds"], 15.0) if name == "slowloris" else cfg["attack_seconds"]
-            limit = min(longest, max(1.0, t_end - time.time()))
+            if time.time() + longest > t_end:
+                break  # an attack cut short by the end of the run would show as "open" without Hermes' answer
+            h = Hostile(host, port)
+            t0 = time.monotonic()
+            limit = longest
             try:
                 observed = await attack(name, h, f"H{k}-{n}", group, limit)
             except (ConnectionError, OSError, TimeoutError, asyncio.IncompleteReadError) as exc:

@@ -243,7 +243,7 @@ def envelope_time_error(env: Envelope) -> str | None:
 _FORBIDDEN_CATEGORIES = frozenset(("Cc", "Cf", "Cs", "Zl", "Zp", "Zs"))
 
 
-@functools.lru_cache(maxsize=4096)
+@functools.lru_cache(maxsize=256)  # names are normalised at Subscribe and control requests, not per status
 def normalise_name(name: str) -> str | None:
     """A whoami or intersection name in its one form (NFC), or None if it is not a valid name.
 

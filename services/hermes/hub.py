@@ -31,7 +31,6 @@ import json
 import logging
 import math
 import time
-from collections import OrderedDict
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -326,9 +325,9 @@ class Hub:
         self.groups: dict[str, Group] = {}
         self.vehicles: dict[str, Vehicle] = {}  # by whoami
         # whoami -> nodeId of vehicles that left, least recently left first (at most limits.node_id_memory)
-        self.node_ids: OrderedDict[str, int] = OrderedDict()
-        self._ids_in_use: set[int] = set()  # nodeIds of connected vehicles and of those in node_ids
+        self.node_ids: dict[str, int] = {}
         self._next_node_id = 1
+        self._wrapped = False  # the nodeId counter went past 2^32 - 1 once: from then on, skip the ones in use
         self._log_once = LogOnce(log)
         self.controls: dict[str, Control] = {}
         self.all_monitors: list[Client] = []
@@ -889,23 +888,30 @@ class Hub:
 
     # -- helpers ------------------------------------------------------------------------------------
     def _new_node_id(self) -> int:
-        """A nodeId no connected or remembered vehicle has: the next of a counter, wrapping before 2^32."""
-        used = self._ids_in_use
+        """A nodeId no connected or remembered vehicle has: the next of a counter, wrapping before 2^32.
+
+        Until the counter first wraps (after 4e9 subscriptions) every value it gives is new, so no set of the
+        ids in use is kept (it would cost memory per vehicle that ever subscribed); after a wrap, the ids of
+        the connected and the remembered vehicles are gathered and skipped."""
         n = self._next_node_id
-        while n in used:  # only after a wrap (4e9 subscriptions)
-            n = n + 1 if n < 0xFFFFFFFF else 1
-        self._next_node_id = n + 1 if n < 0xFFFFFFFF else 1
-        used.add(n)
+        if self._wrapped:
+            used = {v.node_id for v in self.vehicles.values()}
+            used.update(self.node_ids.values())
+            while n in used:
+                n = n + 1 if n < 0xFFFFFFFF else 1
+        if n >= 0xFFFFFFFF:
+            self._next_node_id, self._wrapped = 1, True
+        else:
+            self._next_node_id = n + 1
         return n
 
     def _remember_node_id(self, whoami: str, node_id: int) -> None:
         """A vehicle left: keep its nodeId for its return, forgetting the least recently left beyond the limit."""
         ids = self.node_ids
-        ids[whoami] = node_id
-        ids.move_to_end(whoami)
+        ids.pop(whoami, None)
+        ids[whoami] = node_id  # a dict keeps insertion order: the least recently left come first
         while len(ids) > self.limits.node_id_memory:
-            _, old = ids.popitem(last=False)
-            self._ids_in_use.discard(old)
+            del ids[next(iter(ids))]
 
     def _group(self, name: str) -> Group:
         g = self.groups.get(name)

@@ -3,6 +3,7 @@ strings that are not UTF-8, decoder faults, and the bounded memory of nodeIds.""
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import tracemalloc
@@ -286,16 +287,38 @@ def test_node_ids_of_vehicles_that_left_are_bounded_and_stable_while_remembered(
                 again = subscribed(hub, "KEEP")  # within the memory: the same nodeId
                 assert again.vehicle is not None and again.vehicle.node_id == keep_id
                 hub.disconnect(again)
-            if i == 6000:  # normalise_name's cache (4096 names) is full by now
+            if i == 6000:  # normalise_name's cache (256 names) is long full by now
                 base = tracemalloc.get_traced_memory()[0]
         grown = tracemalloc.get_traced_memory()[0] - base
     finally:
         tracemalloc.stop()
-    assert len(hub.node_ids) == 100 and len(hub._ids_in_use) == 100
+    assert len(hub.node_ids) == 100
     assert grown < 32 * 1024, grown  # 4000 more whoamis, no more memory
     late = subscribed(hub, "KEEP")  # forgotten: a new nodeId, unlike any remembered one
     assert late.vehicle is not None and late.vehicle.node_id not in hub.node_ids.values()
     assert late.vehicle.node_id != keep_id
+
+
+def test_a_remembered_whoami_costs_its_name_and_nodeid_and_little_more() -> None:
+    # A vehicle that left keeps only whoami -> nodeId (limits.node_id_memory of them): no set of ids in use, no
+    # large cache of normalised names, so the memory of a long-running Hermes follows what it must remember.
+    hub, tr, _ = make_hub(limits=HubLimits(node_id_memory=100_000))
+    for i in range(1000):  # warm the allocator and the caches
+        hub.disconnect(subscribed(hub, f"warm{i}"))
+    tr.sent.clear()
+    gc.collect()
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        for i in range(10_000):
+            hub.disconnect(subscribed(hub, f"VEHICLE-{i:06d}"))
+            tr.sent.clear()
+        gc.collect()
+        per = (tracemalloc.get_traced_memory()[0] - base) / 10_000
+    finally:
+        tracemalloc.stop()
+    assert len(hub.node_ids) == 11_000
+    assert per < 220, f"{per:.0f} bytes per remembered whoami"  # 285 with a set of ids in use and a larger cache
 
 
 def test_node_ids_wrap_before_2_32_and_skip_the_ones_in_use() -> None:
