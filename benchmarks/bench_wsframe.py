@@ -75,8 +75,8 @@ def run_websockets_protocol(data: list[bytes]) -> int:
 
 
 def best_rate(fn: Callable[[list[bytes]], int], data: list[bytes], n_frames: int, repeat: int) -> float:
-    """Frames per second of the fastest of ``repeat`` runs over ``data``, after a warm-up; every run must
-    parse all ``n_frames``."""
+    """Frames per second of the fastest of ``repeat`` runs over ``data``, after a warm-up; the parse is
+    deterministic, so the last run's count stands for all: it must be ``n_frames``."""
     fn(data[: max(1, len(data) // 10)])  # warm-up
     dt, got = best_of(lambda: fn(data), repeat)
     if got != n_frames:
