@@ -17,6 +17,7 @@ from typing import Any, TypeVar
 
 from odvd import TimeStamp, default_message_set
 from services.common.stats import percentile
+from tests.support.hermes import plausible_status
 from tools.net import free_port
 
 __all__ = [
@@ -101,23 +102,10 @@ def best_of(fn: Callable[[], T], n: int, *, clock: Callable[[], float] = time.pe
 
 
 def status_frame(whoami: str, seq: int, **fields: Any) -> bytes:
-    """A plausible ``cic.VehicleStatus`` frame of a moving car, stamped now; ``fields`` override."""
+    """A plausible ``cic.VehicleStatus`` frame of a moving car (the tests' :func:`plausible_status`), stamped
+    now; ``fields`` override."""
     us = time.time_ns() // 1000
-    doc: dict[str, Any] = dict(
-        whoami=whoami,
-        vehicleType=1,
-        automation=1,
-        latitude=57.783,
-        longitude=12.78,
-        speedLongitudinal=8.0,
-        length=4.6,
-        connectionStatus=1,
-        localTimestamp=us,
-        localSequence=seq,
-        sampleTimestamp=us,
-    )
-    doc.update(fields)
-    return _MS.frame(_MS.new("cic.VehicleStatus", **doc), sent=TimeStamp.from_micros(us))
+    return _MS.frame(plausible_status(whoami, seq, us, **fields), sent=TimeStamp.from_micros(us))
 
 
 def calibrate() -> float:

@@ -44,30 +44,11 @@ from services.common.wsframe import encode_frame as ws_frame
 from services.gnss_proxy.core import NmeaDecoder, Position, Speed
 from services.hermes.hub import CLOSING, Client, Hub, HubLimits
 from tests.adversarial.mutate import Field, Mutator, Sample, walk_frames, walk_message
+from tests.support.hermes import plausible_status
 
 __all__ = ["TARGETS", "FuzzResult", "Target", "run_target"]
 
 MS = default_message_set()
-
-
-def _plausible_status(whoami: str, seq: int, ts: int, *, age_us: int, **kw: Any) -> Any:
-    """A cic.VehicleStatus every range check accepts: a car near the test intersection at 8 m/s, built at
-    ``ts`` (µs) from inputs ``age_us`` older."""
-    fields: dict[str, Any] = dict(
-        whoami=whoami,
-        vehicleType=1,
-        automation=1,
-        latitude=57.78,
-        longitude=12.78,
-        speedLongitudinal=8.0,
-        length=4.6,
-        connectionStatus=1,
-        localTimestamp=ts,
-        localSequence=seq,
-        sampleTimestamp=ts - age_us,
-    )
-    fields.update(kw)
-    return MS.new("cic.VehicleStatus", **fields)
 
 
 ID_STATUS = MS.id_of("cic.VehicleStatus")
@@ -713,7 +694,7 @@ class HubTarget(Target):
         return dict(whoami=whoami, vehicle_type=1, automation=1, length=4.6, intersection="", **kw)
 
     def _status(self, whoami: str, seq: int) -> bytes:
-        msg = _plausible_status(whoami, seq, int(self.t * 1e6), age_us=3000, speedLongitudinal=8.5)
+        msg = plausible_status(whoami, seq, int(self.t * 1e6), age_us=3000, speedLongitudinal=8.5)
         return MS.frame(msg, sent=TimeStamp.from_float(self.t), sender_stamp=0)
 
     def _new_hostile(self) -> Client:
@@ -846,7 +827,7 @@ class Comm5GTarget(Target):
         return TimeStamp.from_float(1.8e9 + self.now)
 
     def _status_frame(self, node: int, whoami: str, seq: int, ts: int = 1_700_000_000_000_000) -> bytes:
-        st = _plausible_status(whoami, seq, ts, age_us=2000, clockStatus=1, clockOffset=-1500, clockUncertainty=0.4)
+        st = plausible_status(whoami, seq, ts, age_us=2000, clockStatus=1, clockOffset=-1500, clockUncertainty=0.4)
         return MS.frame(st, sender_stamp=node, sent=TimeStamp.from_micros(ts), sample=TimeStamp.from_micros(ts))
 
     def _tu_frame(self, epoch: int, seq: int, count: int, gts: int = 1_700_000_000_000_000) -> bytes:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 from odvd import default_message_set
 from services.hermes.hub import Client
@@ -37,6 +38,26 @@ def vehicle_status(whoami: str = "XC90", seq: int = 0, ts: int = 1_000_000, **kw
         connectionStatus=kw.pop("connectionStatus", 1),
         **kw,
     )
+
+
+def plausible_status(whoami: str, seq: int, ts: int, *, age_us: int = 0, **kw: Any) -> Any:
+    """A cic.VehicleStatus every range check accepts: a car near the test intersection at 8 m/s, built at
+    ``ts`` (µs) from inputs ``age_us`` older; ``kw`` overrides fields."""
+    fields: dict[str, Any] = dict(
+        whoami=whoami,
+        vehicleType=1,
+        automation=1,
+        latitude=57.78,
+        longitude=12.78,
+        speedLongitudinal=8.0,
+        length=4.6,
+        connectionStatus=1,
+        localTimestamp=ts,
+        localSequence=seq,
+        sampleTimestamp=ts - age_us,
+    )
+    fields.update(kw)
+    return MS.new("cic.VehicleStatus", **fields)
 
 
 def forwarded_status_frame(node: int, st_msg: object) -> bytes:

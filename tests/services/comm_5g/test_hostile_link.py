@@ -34,6 +34,7 @@ from odvd import default_message_set
 from services.comm_5g.config import automation, vehicle_type
 from services.comm_5g.replay import RELAY_BURST, RELAY_RATE_HZ
 from services.common.hermes_protocol import subscribe_frame
+from tests.support.hermes import plausible_status
 
 from .helpers import (
     ID_UPDATE,
@@ -121,19 +122,7 @@ async def flooder(url: str, whoami: str, rate: float) -> AsyncIterator[dict[str,
         t0 = time.monotonic()
         while True:
             now_us = time.time_ns() // 1000
-            st = ms.new(
-                "cic.VehicleStatus",
-                whoami=whoami,
-                vehicleType=1,
-                automation=1,
-                latitude=57.7,
-                longitude=11.9,
-                length=4.6,
-                connectionStatus=1,
-                localTimestamp=now_us,
-                localSequence=seq,
-                sampleTimestamp=now_us,
-            )
+            st = plausible_status(whoami, seq, now_us, latitude=57.7, longitude=11.9, speedLongitudinal=0.0)
             await ws.send(ms.frame(st, sender_stamp=0))
             stats["sent"] += 1
             seq += 1
