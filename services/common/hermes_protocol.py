@@ -19,7 +19,6 @@ client sends, and the parser of what a server sends.
 from __future__ import annotations
 
 import functools
-import operator
 import unicodedata
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -29,6 +28,7 @@ from typing import Any
 from odvd.codec import Envelope, TimeStamp, iter_frames
 from odvd.errors import FrameError
 from odvd.messages import MessageSet
+from odvd.relay import range_check
 from odvd.types.cic import SubscribeAck, TrafficUpdate, VehicleStatus
 
 __all__ = [
@@ -37,6 +37,7 @@ __all__ = [
     "CLOSE_DUPLICATE",
     "CLOSE_NAMES",
     "CLOSE_PROTOCOL",
+    "ENVELOPE_TIME_RANGES",
     "CLOSE_RATE",
     "CLOSE_TOO_BIG",
     "MAX_LINKS",
@@ -159,28 +160,6 @@ SUBSCRIBE_RANGES: Mapping[str, tuple[float, float]] = MappingProxyType(
 _STRING_FIELDS = frozenset(("whoami", "intersection", "token"))
 
 
-def _compile_check(
-    ranges: Mapping[str, tuple[float, float]], what: str, *, by_type: frozenset[str] = frozenset()
-) -> Callable[[Any], bool]:
-    """``ok(msg)`` as one expression: every field in its range (strings: a str of a length in range).  The
-    fields are read in one C call (``attrgetter``); ``by_type`` names fields whose type already holds them to
-    their range (a bool, a full uint32), which are not compared again."""
-    names = [n for n in ranges if n not in by_type]
-    terms = []
-    for i, name in enumerate(names):
-        lo, hi = ranges[name]
-        if name in _STRING_FIELDS:
-            terms.append(f"_{i}.__class__ is str and {lo!r} <= len(_{i}) <= {hi!r}")
-        else:
-            terms.append(f"{lo!r} <= _{i} <= {hi!r}")
-    ns: dict[str, Any] = {"_get": operator.attrgetter(*names)}
-    unpack = ", ".join(f"_{i}" for i in range(len(names)))
-    src = f"def ok(m):\n    {unpack}, = _get(m)\n    return " + " and ".join(f"({t})" for t in terms) + "\n"
-    exec(compile(src, f"<hermes range check {what}>", "exec"), ns)
-    fn: Callable[[Any], bool] = ns["ok"]
-    return fn
-
-
 def _first_error(ranges: Mapping[str, tuple[float, float]], msg: Any) -> str:
     for name, (lo, hi) in ranges.items():
         v = getattr(msg, name)
@@ -194,8 +173,11 @@ def _first_error(ranges: Mapping[str, tuple[float, float]], msg: Any) -> str:
     return ""
 
 
-_status_ok = _compile_check(STATUS_RANGES, "cic.VehicleStatus", by_type=frozenset(("localSequence", "inputsStale")))
-_subscribe_ok = _compile_check(SUBSCRIBE_RANGES, "cic.Subscribe")
+_BY_TYPE = frozenset(("localSequence", "inputsStale"))  # a full uint32 and a bool: their type holds them
+_status_ok = range_check(
+    {k: v for k, v in STATUS_RANGES.items() if k not in _BY_TYPE}, strings=_STRING_FIELDS, what="cic.VehicleStatus"
+)
+_subscribe_ok = range_check(SUBSCRIBE_RANGES, strings=_STRING_FIELDS, what="cic.Subscribe")
 
 
 #: ``status_in_range(msg)``: True if every field of the cic.VehicleStatus is in :data:`STATUS_RANGES` (the
@@ -221,9 +203,20 @@ _US_MAX = 999_999
 _S_MAX = TIMESTAMP_RANGE_US[1] // 1_000_000
 
 
+#: the Envelope's times forwarded to others, as ranges of its fields (for :class:`odvd.relay.FrameRelay`)
+ENVELOPE_TIME_RANGES: Mapping[str, tuple[float, float]] = MappingProxyType(
+    {
+        "sent.seconds": (0, _S_MAX),
+        "sent.microseconds": (0, _US_MAX),
+        "sampleTimeStamp.seconds": (0, _S_MAX),
+        "sampleTimeStamp.microseconds": (0, _US_MAX),
+    }
+)
+
+
 def envelope_times_valid(env: Envelope) -> bool:
     """True if the Envelope's sent and sample times (forwarded to others as received) are valid times:
-    seconds in 0..2^31-1, microseconds in 0..999999."""
+    seconds in 0..2^31-1, microseconds in 0..999999 (:data:`ENVELOPE_TIME_RANGES`)."""
     s, us = env.sent
     if 0 <= s <= _S_MAX and 0 <= us <= _US_MAX:
         s, us = env.sample

@@ -38,6 +38,7 @@ from typing import Any, Protocol
 from odvd import Envelope, FrameError, MessageSet, PayloadError, TimeStamp, default_message_set
 from odvd.codec import HEADER_SIZE, frame_extent, frame_payload, split_frames
 from odvd.errors import EncodeError
+from odvd.relay import FrameRelay
 from odvd.types.cic import Subscribe, TrafficUpdate, VehicleStatus
 from services.common.counters import counter_dict
 from services.common.hermes_protocol import (
@@ -47,7 +48,9 @@ from services.common.hermes_protocol import (
     CLOSE_PROTOCOL,
     CLOSE_RATE,
     CLOSE_TOO_BIG,
+    ENVELOPE_TIME_RANGES,
     MAX_LINKS,
+    STATUS_RANGES,
     ack_frame,
     envelope_time_error,
     envelope_times_valid,
@@ -172,7 +175,7 @@ class Vehicle:
         "last_seq",
         "msg",
         "frame",
-        "env",
+        "times",
         "stale_frame",
         "rx",
         "json_base",
@@ -194,7 +197,7 @@ class Vehicle:
         self.last_seq = -1  # the first status of a subscription is accepted whatever its localSequence
         self.msg: VehicleStatus | None = None  # latest accepted status (decoded as libcluon decodes it)
         self.frame: bytes | None = None  # its OD4 frame as Hermes forwards it (re-encoded, senderStamp = nodeId)
-        self.env: Envelope | None = None  # the Envelope of that status (its sent and sample times)
+        self.times: Any = (0, 0, 0, 0)  # sent and sample times of its Envelope (s, µs, s, µs), or a FrameRelay handle
         self.stale_frame: bytes | None = None  # the same with connectionStatus = 0, built when first needed
         self.rx = -math.inf  # monotonic time it was accepted
         self.json_base: dict[str, Any] | None = None
@@ -318,6 +321,14 @@ class Hub:
         self.id_tu = ids.traffic_update
         self._cls_status = ms.cls("cic.VehicleStatus")
         self._cls_tu = ms.cls("cic.TrafficUpdate")
+        # statuses as vehicles send them are read and checked in one pass (odvd.relay); the rest by _on_frame
+        self._relay = FrameRelay(
+            ms,
+            "cic.VehicleStatus",
+            ranges=STATUS_RANGES,
+            strings=("whoami",),
+            envelope_ranges=ENVELOPE_TIME_RANGES,
+        )
         self._rate_limit = self.limits.rate_limit
         self._rate_burst = self.limits.rate_burst
         self.global_sequence = 0
@@ -434,6 +445,25 @@ class Hub:
     # -- incoming -----------------------------------------------------------------------------------
     def on_message(self, client: Client, data: bytes | bytearray | memoryview | str) -> None:
         """One whole WebSocket message from a client.  Never raises for anything the peer sends."""
+        n = len(data)
+        if (
+            client.state == ACTIVE
+            and client.vehicle is not None
+            and data.__class__ is bytes
+            and n > HEADER_SIZE
+            and data[0] == 0x0D
+            and data[1] == 0xA4
+            and data[2] | (data[3] << 8) | (data[4] << 16) == n - HEADER_SIZE
+        ):  # one whole OD4 frame from a subscribed vehicle: what every vehicle sends at 20 Hz
+            if self._charge_one(client):
+                try:
+                    parsed = self._relay.parse(data)  # a status, read and checked in one pass: odvd.relay
+                except Exception as exc:  # it should return None for anything it does not take
+                    self._decoder_fault(client, exc)
+                    return
+                if parsed is None or not self._on_parsed_status(client, parsed):
+                    self._on_frame(client, data)  # anything unusual: the general path decides
+            return
         if client.state == CLOSING:
             return
         if client.kind == "monitor":
@@ -443,27 +473,15 @@ class Hub:
         if isinstance(data, str):
             self._malformed(client, "text message on /v1/vehicles")
             return
-        n = len(data)
         if isinstance(data, bytearray | memoryview):
             data = bytes(data)
         try:
             single = frame_extent(data) == n
         except FrameError:
             single = False
-        if single:  # a message holding exactly one frame: what a vehicle sends at 20 Hz
-            # the token bucket of _allow, inlined: this runs for every status of every vehicle
-            now = self.mono()
-            tokens = client.tokens + (now - client.t_tokens) * self._rate_limit
-            if tokens > self._rate_burst:
-                tokens = self._rate_burst
-            client.t_tokens = now
-            if tokens < 1.0 or client.tokens < 0:
-                client.tokens = tokens if client.tokens >= 0 else -1.0
-                if not self._allow(client, 1):
-                    return
-            else:
-                client.tokens = tokens - 1.0
-            self._on_frame(client, data)
+        if single:  # a message holding exactly one frame
+            if self._charge_one(client):
+                self._on_frame(client, data)
             return
         try:
             spans = list(split_frames(data))
@@ -486,6 +504,19 @@ class Hub:
             return
         self._handle_spans(client, data, spans)
 
+    def _charge_one(self, client: Client) -> bool:
+        """:meth:`_allow` for one frame, its common case inlined: this runs for every status of every vehicle."""
+        now = self.mono()
+        tokens = client.tokens + (now - client.t_tokens) * self._rate_limit
+        if tokens > self._rate_burst:
+            tokens = self._rate_burst
+        client.t_tokens = now
+        if tokens < 1.0 or client.tokens < 0:
+            client.tokens = tokens if client.tokens >= 0 else -1.0
+            return self._allow(client, 1)
+        client.tokens = tokens - 1.0
+        return True
+
     def _handle_spans(self, client: Client, data: bytes, spans: list[tuple[int, int]]) -> None:
         for start, end in spans:
             if client.state == CLOSING or not self._allow(client, 1):
@@ -504,15 +535,8 @@ class Hub:
         except FrameError as exc:
             self._malformed(client, str(exc))
             return
-        except Exception as exc:  # the decoder should raise only FrameError: still the peer's bytes, malformed
-            self._log_once(
-                "decoder-bug",
-                logging.WARNING,
-                "the frame decoder raised %s (counted as malformed): %s",
-                type(exc).__name__,
-                exc,
-            )
-            self._malformed(client, f"{type(exc).__name__}: {exc}")
+        except Exception as exc:  # the decoder should raise only FrameError
+            self._decoder_fault(client, exc)
             return
         if client.state == ACTIVE:
             v = client.vehicle
@@ -523,6 +547,17 @@ class Hub:
                 self.counters["dropped_unexpected"] += 1
         elif client.state == AWAIT_SUBSCRIBE:
             self._on_subscribe(client, env, msg)
+
+    def _decoder_fault(self, client: Client, exc: Exception) -> None:
+        """A decoder raised what it should not: a bug, but still the peer's bytes, so counted malformed."""
+        self._log_once(
+            "decoder-bug",
+            logging.WARNING,
+            "the frame decoder raised %s (counted as malformed): %s",
+            type(exc).__name__,
+            exc,
+        )
+        self._malformed(client, f"{type(exc).__name__}: {exc}")
 
     def _allow(self, client: Client, cost: float) -> bool:
         """Token bucket per connection; sustained excess closes it with 4429."""
@@ -656,6 +691,26 @@ class Hub:
         )
 
     # -- status -------------------------------------------------------------------------------------
+    def _on_parsed_status(self, client: Client, parsed: Any) -> bool:
+        """A status that :class:`odvd.relay.FrameRelay` read, every field in range: accepted or dropped exactly
+        as :meth:`_on_status` would.  False hands the frame to the general path: a whoami that is not the
+        subscribed one as it stands, a value that cannot be forwarded (what that path counts and logs)."""
+        v = client.vehicle
+        assert v is not None
+        msg = parsed.serializedData
+        if msg.whoami != v.whoami:
+            return False
+        seq = msg.localSequence
+        if seq <= v.last_seq:
+            self._not_newer(client, v, seq)
+            return True
+        try:
+            frame = FrameRelay.reframe(parsed, v.node_id, self.wall_us())
+        except EncodeError:
+            return False
+        self._accept(client, v, seq, msg, parsed, frame)
+        return True
+
     def _on_status(self, client: Client, v: Vehicle, env: Envelope, msg: VehicleStatus) -> None:
         whoami = msg.whoami
         if whoami != v.whoami:
@@ -676,11 +731,7 @@ class Hub:
             return
         seq = msg.localSequence
         if seq <= v.last_seq:
-            for s, link in v.recent:
-                if s == seq and link is not client:  # the other link's copy of an accepted status
-                    self.counters["dropped_redundant_copy"] += 1
-                    return
-            self.counters["dropped_out_of_sequence"] += 1
+            self._not_newer(client, v, seq)
             return
         # Forwarded as Hermes encodes it, not as received: senderStamp = its nodeId, received = now.
         try:
@@ -688,6 +739,19 @@ class Hub:
         except EncodeError as exc:
             self._malformed(client, f"status cannot be forwarded: {exc}")
             return
+        self._accept(client, v, seq, msg, (*env.sent, *env.sample), frame)
+
+    def _not_newer(self, client: Client, v: Vehicle, seq: int) -> None:
+        """A status whose localSequence is not above the last accepted one: a redundant copy, or late."""
+        for s, link in v.recent:
+            if s == seq and link is not client:  # the other link's copy of an accepted status
+                self.counters["dropped_redundant_copy"] += 1
+                return
+        self.counters["dropped_out_of_sequence"] += 1
+
+    def _accept(self, client: Client, v: Vehicle, seq: int, msg: VehicleStatus, times: Any, frame: bytes) -> None:
+        """``times``: the Envelope's (sent s, µs, sample s, µs), or the FrameRelay handle that holds them (read
+        only if the vehicle goes silent)."""
         v.last_seq = seq
         recent = v.recent
         recent.append((seq, client))
@@ -696,7 +760,7 @@ class Hub:
         v.msg = msg
         v.rx = self.mono()
         v.frame = frame
-        v.env = env
+        v.times = times
         v.stale_frame = None
         v.json_base = None
         self.counters["statuses_accepted"] += 1
@@ -709,8 +773,9 @@ class Hub:
         """The vehicle's last status with connectionStatus = 0 (it went silent), built once per silence."""
         f = v.stale_frame
         if f is None:
-            env = v.env
-            assert env is not None and v.msg is not None  # a vehicle with a frame has its status
+            assert v.msg is not None  # a vehicle with a frame has its status
+            times = v.times
+            sent_s, sent_us, sample_s, sample_us = times if times.__class__ is tuple else FrameRelay.times(times)
             m = self._cls_status()
             m.CopyFrom(v.msg)
             m.connectionStatus = 0
@@ -718,9 +783,9 @@ class Hub:
                 self.id_status,
                 self.ms.encode(m),
                 sender_stamp=v.node_id,
-                sent=env.sent,
+                sent=TimeStamp(sent_s, sent_us),
                 received=TimeStamp.from_micros(self.wall_us()),
-                sample=env.sample,
+                sample=TimeStamp(sample_s, sample_us),
             )
         return f
 

@@ -24,6 +24,7 @@ from odvd import (
 from odvd.codec import MAX_FRAME_OVERHEAD, MAX_FRAME_SIZE, decode_envelope, frame_size
 from odvd.errors import PayloadError, UnknownMessageError
 from odvd.messages import MessageSet
+from odvd.relay import FrameRelay
 from odvd.schema import MessageSpec, parse_odvd
 
 ms = default_message_set()
@@ -347,6 +348,109 @@ def test_decode_frame_applies_first_wins_and_narrow_rules() -> None:
     assert (msg.latitude, msg.longitude) == (1.0, 0.0)
     d2 = bytes.fromhex("0da410000008a010120b08ffffffffffffffffff01")
     assert ms.decode_frame(d2)[1].state == -32768
+
+
+# --- a relay's one-parse path (odvd.relay) must agree with decode_frame + reframe, frame for frame ---------
+
+_NATIVE = [n for n in ms.names if ms._codec(n).native]
+
+
+def _general_reframe(frame: bytes, stamp: int, received_us: int) -> tuple[dict[str, object], bytes] | None:
+    """What the general path makes of a frame: the message and the bytes a relay forwards, or None."""
+    try:
+        env, msg = ms.decode_frame(frame)
+    except FrameError:
+        return None
+    if msg is None:
+        return None
+    return ms.to_dict(msg), ms.reframe(env, msg, sender_stamp=stamp, received=TimeStamp.from_micros(received_us))
+
+
+def _relayed(relay: FrameRelay, frame: bytes, stamp: int, received_us: int) -> tuple[dict[str, object], bytes] | None:
+    parsed = relay.parse(frame)
+    if parsed is None:
+        return None
+    return ms.to_dict(parsed.serializedData), FrameRelay.reframe(parsed, stamp, received_us)
+
+
+@pytest.mark.parametrize("name", _NATIVE)
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data(), stamp=st.integers(0, 2**32 - 1), received_us=st.integers(0, 2**31 * 10**6 - 1))
+def test_relay_takes_every_complete_frame_and_forwards_the_general_paths_bytes(
+    name: str, data: st.DataObject, stamp: int, received_us: int
+) -> None:
+    msg = ms.from_dict(name, data.draw(_message_strategy(ms.spec(name))))
+    frame = ms.frame(msg, sender_stamp=7, sent=TimeStamp(5, 6), sample=TimeStamp(3, 4))
+    relay = FrameRelay(ms, name)
+    got = _relayed(relay, frame, stamp, received_us)
+    assert got is not None, "a frame as libcluon writes it takes the fast path"
+    assert got == _general_reframe(frame, stamp, received_us)
+    parsed = relay.parse(frame)
+    assert FrameRelay.times(parsed) == (5, 6, 3, 4)
+
+
+_STATUS = ms.frame(
+    ms.new("cic.VehicleStatus", whoami="XC90", vehicleType=1, latitude=57.7, localSequence=300, controlMode=2),
+    sender_stamp=9,
+    sent=TimeStamp(1_700_000_000, 5),
+    sample=TimeStamp(1_700_000_000, 1),
+)
+_RELAY = FrameRelay(ms, "cic.VehicleStatus")
+
+
+@settings(max_examples=600, deadline=None)
+@given(pos=st.integers(0, len(_STATUS) - 1), value=st.integers(0, 255), cut=st.integers(0, 8))
+def test_relay_on_mutated_frames_agrees_with_the_general_path_or_declines(pos: int, value: int, cut: int) -> None:
+    data = bytearray(_STATUS)
+    data[pos] = value
+    frame = bytes(data[: len(data) - cut])
+    got = _relayed(_RELAY, frame, 3, 1_800_000_000_000_000)
+    if got is not None:  # taken: exactly what the general path forwards
+        assert got == _general_reframe(frame, 3, 1_800_000_000_000_000)
+
+
+def _with_payload(payload: bytes, data_type: int = 7402) -> bytes:
+    return frame_payload(data_type, payload, sender_stamp=1, sent=TimeStamp(1, 2), sample=TimeStamp(3, 4))
+
+
+def test_relay_declines_what_only_the_general_path_decides() -> None:
+    payload = ms.encode(ms.new("cic.VehicleStatus", whoami="XC90", vehicleType=1, localSequence=5))
+    assert payload[:10] == b"\x0a\x04XC90\x10\x01\x18\x00"  # whoami, vehicleType = 1, automation = 0
+    status_id = ms.id_of("cic.VehicleStatus")
+    assert _RELAY.parse(_with_payload(payload, status_id)) is not None
+    declined = {
+        "another dataType": _with_payload(payload, ms.id_of("cic.TrafficUpdate")),
+        "a field twice (libcluon keeps the first)": _with_payload(payload + b"\x10\x02", status_id),
+        "a field missing": _with_payload(payload[:8] + payload[10:], status_id),
+        "a uint8 over 255 (libcluon truncates it)": _with_payload(
+            payload[:6] + b"\x10\x81\x02" + payload[8:], status_id
+        ),
+        "a string that is not UTF-8": _with_payload(payload.replace(b"XC90", b"XC\xff0"), status_id),
+        "a header that does not match the datagram": _with_payload(payload, status_id) + b"\x00",
+        "a truncated frame": _with_payload(payload, status_id)[:-1],
+    }
+    for why, frame in declined.items():
+        assert _RELAY.parse(frame) is None, why
+    # an unknown field is parsed, and not forwarded (libcluon skips unknown ids)
+    unknown = _with_payload(payload + b"\xf8\x07\x01", status_id)
+    parsed = _RELAY.parse(unknown)
+    assert parsed is not None
+    general = _general_reframe(unknown, 1, 0)
+    assert general is not None
+    assert FrameRelay.reframe(parsed, 1, 0) == general[1]
+    assert b"\xf8\x07" not in general[1]
+
+
+def test_relay_refuses_values_that_do_not_fit_and_types_protobuf_cannot_write() -> None:
+    parsed = _RELAY.parse(_STATUS)
+    with pytest.raises(EncodeError):
+        FrameRelay.reframe(parsed, 2**32, 0)
+    with pytest.raises(EncodeError):
+        FrameRelay.reframe(parsed, 1, 2**31 * 10**6)
+    non_native = [n for n in ms.names if not ms._codec(n).native]
+    if non_native:
+        with pytest.raises(ValueError):
+            FrameRelay(ms, non_native[0])
 
 
 # --- the exported fast paths: frame a payload, pre-encoded sub-messages, frame extents ---------------------

@@ -7,6 +7,7 @@ import gc
 import logging
 import math
 import tracemalloc
+from types import SimpleNamespace
 from typing import Any
 
 import pytest
@@ -261,11 +262,17 @@ def test_a_decoder_fault_other_than_frame_error_is_counted_malformed_and_logged_
     def broken(data: bytes) -> Any:
         raise UnicodeDecodeError("utf-8", b"\xff", 0, 1, "invalid start byte")
 
+    # the general decoder (a frame the one-pass status reader declines), then that reader itself
     monkeypatch.setattr(hub.ms, "decode_frame", broken)
     with caplog.at_level(logging.WARNING, logger="services.hermes.hub"):
-        for _ in range(3):
-            hub.on_message(c, status_frame("XC90", 1))
-    assert hub.counters["dropped_malformed"] == 3
+        for seq in range(3):
+            hub.on_message(c, status_frame("XC90", seq, latitude=91.0))  # out of range: not the fast path's
+        assert hub.counters["dropped_malformed"] == 3
+        monkeypatch.setattr(hub, "_relay", SimpleNamespace(parse=broken))
+        for seq in range(3):
+            hub.on_message(c, status_frame("XC90", seq))
+    assert hub.counters["dropped_malformed"] == 6
+    assert hub.counters["statuses_accepted"] == 0
     assert len([r for r in caplog.records if "decoder raised" in r.getMessage()]) == 1
 
 
