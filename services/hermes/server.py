@@ -82,7 +82,7 @@ from services.hermes.http import (
     json_response,
     parse_request,
 )
-from services.hermes.hub import ACTIVE, AWAIT_SUBSCRIBE, Client, Hub, HubLimits
+from services.hermes.hub import ACTIVE, AWAIT_SUBSCRIBE, CLOSING, Client, Hub, HubLimits
 from services.hermes.metrics import HermesCollector, new_registry, render_metrics
 
 __all__ = ["HermesConfig", "HermesServer"]
@@ -413,19 +413,29 @@ class _HermesConnection(ServerConnection):
             return
         if self._over_budget(parser.counters):
             return
-        self._handle_events(events)
+        client = self.hermes_client
+        if client is None or self.early is not None or len(events) != 1 or events[0].__class__ is not DataMessage:
+            self._handle_events(events)
+            return
+        # the common read: one whole message from a running connection (what a vehicle sends at 20 Hz)
+        text, payload = events[0]
+        try:
+            self.hermes.hub.on_message(client, "" if text else payload)
+        except Exception:  # a bug, not the peer's fault: count it, keep serving
+            self._handler_error(client)
 
     def _handle_events(self, events: list[Event]) -> None:
         for ev in events:
             if ev.__class__ is DataMessage:
                 self._deliver(ev.payload, ev.text)
+                client = self.hermes_client
+                if client is not None and client.state == CLOSING:  # the hub closed it
+                    return
             else:
                 assert isinstance(ev, ControlFrame)
                 super().data_received(ev.raw)
-                if not self.fast:
+                if not self.fast or self.protocol.state is not OPEN:  # failed, or the closing handshake
                     return
-            if self.protocol.state is not OPEN:  # the hub or the protocol closed it
-                return
 
     def _fail(self, code: int, reason: str) -> None:
         """Fail the connection as websockets would (close frame, then TCP close), and abort it if the peer
@@ -456,8 +466,11 @@ class _HermesConnection(ServerConnection):
         try:
             self.hermes.hub.on_message(client, "" if text else data)
         except Exception:  # a bug, not the peer's fault: count it, keep serving
-            self.hermes.hub.counters["handler_errors"] += 1
-            log.exception("error handling a message from %r", client)
+            self._handler_error(client)
+
+    def _handler_error(self, client: Client) -> None:
+        self.hermes.hub.counters["handler_errors"] += 1
+        log.exception("error handling a message from %r", client)
 
     # -- sending ----------------------------------------------------------------------------------
     def enqueue(self, frame: bytes) -> None:
