@@ -330,7 +330,7 @@ class ControllerCore:
         self._resume_v: float | None = None  # the speed to regain after the guard held the vehicle back
         self._u_prev: float | None = None
         self._t_prev: float | None = None
-        self._graph_key: tuple[int, bytes] | None = None
+        self._graph_key: tuple[int, bytes, bytes] | None = None
         self._graph_cache: law.PlatoonGraph | None = None
         self._fix_prox = math.nan
         self._motion_anchor: tuple[float, float] | None = None
@@ -686,7 +686,7 @@ class ControllerCore:
         graph: law.PlatoonGraph | None = None
         if rank_opt is not None and len(order) > 1:
             members = self._member_arrays(order, rank_opt, p, v, now)
-            graph = self._graph(rank_opt, members.length)
+            graph = self._graph(rank_opt, members)
             if rank_opt > 0:  # e_k = q_k - q_{k-1} with the virtual positions q = p - c of the law
                 q = graph.virtual_positions(members.p, members.v)
                 spacing = float(q[rank_opt] - q[rank_opt - 1])
@@ -856,19 +856,22 @@ class ControllerCore:
         aa = np.zeros(m)
         ta = np.empty(m)
         la = np.empty(m)
+        ha = np.zeros(m, dtype=bool)
         for k, w in enumerate(order):
             if k == rank:
-                pa[k], va[k], ta[k], la[k] = p, v, now, self.cfg.length
+                pa[k], va[k], ta[k], la[k], ha[k] = p, v, now, self.cfg.length, self.cfg.human
             else:
                 nb = self.neighbours[w]
-                pa[k], va[k], aa[k], ta[k], la[k] = nb.p, nb.v, nb.a, nb.t_valid, nb.length
-        return law.NeighbourStates(pa, va, aa, ta, la)
+                pa[k], va[k], aa[k], ta[k], la[k], ha[k] = nb.p, nb.v, nb.a, nb.t_valid, nb.length, nb.human
+        return law.NeighbourStates(pa, va, aa, ta, la, ha)
 
-    def _graph(self, rank: int, length: np.ndarray) -> law.PlatoonGraph:
-        """The law's per-membership constants, computed again only when the rank or the lengths change."""
-        key = (rank, length.tobytes())
+    def _graph(self, rank: int, members: law.NeighbourStates) -> law.PlatoonGraph:
+        """The law's per-membership constants, computed again only when the rank, the lengths or who is
+        human-driven change."""
+        human = members.human
+        key = (rank, members.length.tobytes(), b"" if human is None else human.tobytes())
         if self._graph_key != key or self._graph_cache is None:
-            self._graph_cache = law.platoon_graph([rank], length, self.law_cfg)
+            self._graph_cache = law.platoon_graph([rank], members.length, self.law_cfg, human=human)
             self._graph_key = key
         return self._graph_cache
 

@@ -14,10 +14,16 @@ Conventions
 * Arrays are in **virtual platoon order**: index ``k = 0`` is the first vehicle to cross (closest to the
   centre, largest ``p``).
 * The desired gap behind vehicle ``k - 1`` (i.e. the one vehicle ``k`` keeps to its predecessor) is
-  ``gap_k = r + h * v_k + L_{k-1}``: ``v_k`` is the **follower's own speed**, as in the paper's
+  ``gap_k = r + h_k * v_k + L_{k-1}``: ``v_k`` is the **follower's own speed**, as in the paper's
   ``p*_ij = r_ij + h v_i``, and ``L_{k-1}`` the length of the vehicle ahead (switched off with
   ``include_length=False``).  The length term makes conflict-area access exclusive when
-  ``r + h v >= conflict-area length``.
+  ``r + h v >= conflict-area length``.  ``h_k = h``, plus ``human_gap_s`` where member ``k`` is
+  human-driven (the ``human`` mask): a driver cannot be held back at the conflict area, so the vehicle
+  ahead of one leaves it ``rear_margin_s`` before the driver arrives
+  (:func:`services.controller.safety.rear_clearance`), and the formation plans that margin in.  Without
+  the term the paper's formation leaves only ``(r + h v - CA length) / v`` (0.27 s at 10 m/s), and the
+  rear clearance would hold that vehicle away from its formation.  With no human-driven member, or one
+  crossing first (the paper's trial), the formation is the paper's.
 * ``D_ij = c_i - c_j`` with the virtual offsets ``c_0 = 0``, ``c_k = c_{k-1} - gap_k``: the signed sum of
   the consecutive gaps between ``i`` and ``j``, so ``D_ji = -D_ij`` exactly (the gaps are computed once per
   view).  Hence ``p_i - p_j - D_ij = q_i - q_j`` with the virtual position ``q = p - c``.
@@ -68,6 +74,7 @@ __all__ = [
     "spacing_errors",
     "step",
     "step_one",
+    "time_gaps",
     "virtual_offsets",
 ]
 
@@ -115,6 +122,9 @@ class LawConfig:
     # paper form only decays polynomially.  The deployed-code Monte Carlo (README, controller) settles more
     # often and more smoothly with it.
     exponents: Exponents = "homogeneous"
+    # s, added to h in the gap in front of a human-driven member (the rear-clearance margin planned into the
+    # formation: SafetyConfig.rear_margin_s, 0.8 s; 0 gives the paper's formation with humans too)
+    human_gap_s: float = 0.8
 
     def __post_init__(self) -> None:
         if not 0.0 < self.alpha < 1.0:
@@ -123,7 +133,7 @@ class LawConfig:
             raise LawError(f"exponents must be 'paper' or 'homogeneous', got {self.exponents!r}")
         if self.topology not in ("complete", "chain"):
             raise LawError(f"topology must be 'complete' or 'chain', got {self.topology!r}")
-        for name in ("h", "r", "eps_p", "eps_v", "max_prediction_s", "k_p", "k_v"):
+        for name in ("h", "r", "eps_p", "eps_v", "max_prediction_s", "k_p", "k_v", "human_gap_s"):
             if getattr(self, name) < 0:
                 raise LawError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.j_max is not None and self.j_max <= 0:
@@ -194,23 +204,36 @@ def _gap_structure(length: FloatArray, cfg: LawConfig, member: BoolArray | None)
     return has_gap, prev_len
 
 
+def time_gaps(cfg: LawConfig, human: npt.ArrayLike | None) -> FloatArray | float:
+    """``h_k`` of each member: ``h``, plus ``human_gap_s`` where ``human`` (``(..., M)``) is True."""
+    if human is None:
+        return cfg.h
+    return np.asarray(cfg.h + cfg.human_gap_s * np.asarray(human, dtype=np.float64), dtype=np.float64)
+
+
 def virtual_offsets(
-    v: npt.ArrayLike, length: npt.ArrayLike, cfg: LawConfig, member: BoolArray | None = None
+    v: npt.ArrayLike,
+    length: npt.ArrayLike,
+    cfg: LawConfig,
+    member: BoolArray | None = None,
+    human: npt.ArrayLike | None = None,
 ) -> FloatArray:
     """Virtual offsets ``c`` (``c_0 = 0``, ``c_k = c_{k-1} - gap_k``), so that ``D_ij = c_i - c_j``.
 
-    ``v`` has shape ``(..., M)`` in platoon order; ``length`` and ``member`` broadcast against it.
-    Non-members (where ``member`` is False) contribute no gap.
+    ``v`` has shape ``(..., M)`` in platoon order; ``length``, ``member`` and ``human`` broadcast against
+    it.  Non-members (where ``member`` is False) contribute no gap.
     """
     vv = np.asarray(v, dtype=np.float64)
     has_gap, prev_len = _gap_structure(np.asarray(length, dtype=np.float64), cfg, member)
-    gap = (cfg.r + cfg.h * vv) * has_gap + prev_len
+    gap = (cfg.r + time_gaps(cfg, human) * vv) * has_gap + prev_len
     return np.asarray(-np.cumsum(gap, axis=-1), dtype=np.float64)
 
 
-def desired_offset_matrix(v: npt.ArrayLike, length: npt.ArrayLike, cfg: LawConfig) -> FloatArray:
+def desired_offset_matrix(
+    v: npt.ArrayLike, length: npt.ArrayLike, cfg: LawConfig, human: npt.ArrayLike | None = None
+) -> FloatArray:
     """``D`` with ``D[i, j] = c_i - c_j`` (antisymmetric) for one shared view ``v`` of shape ``(M,)``."""
-    c = virtual_offsets(v, length, cfg)
+    c = virtual_offsets(v, length, cfg, human=human)
     return np.asarray(c[:, None] - c[None, :], dtype=np.float64)
 
 
@@ -254,9 +277,14 @@ class PlatoonGraph:
 
 
 def platoon_graph(
-    rows: npt.ArrayLike, length: npt.ArrayLike, cfg: LawConfig, member: npt.ArrayLike | None = None
+    rows: npt.ArrayLike,
+    length: npt.ArrayLike,
+    cfg: LawConfig,
+    member: npt.ArrayLike | None = None,
+    human: npt.ArrayLike | None = None,
 ) -> PlatoonGraph:
-    """Constants for :func:`consensus_rows`: gap structure and adjacency (``member``: ``(..., M)`` mask)."""
+    """Constants for :func:`consensus_rows`: gap structure and adjacency (``member``: ``(..., M)`` mask;
+    ``human``: ``(..., M)``, the human-driven members, whose gap has ``human_gap_s`` more)."""
     rr = np.asarray(rows, dtype=np.intp).reshape(-1)
     lb = np.asarray(length, dtype=np.float64)
     if lb.ndim == 0:
@@ -270,7 +298,8 @@ def platoon_graph(
     has_gap, prev_len = _gap_structure(lb, cfg, mb)
     c0 = np.cumsum(cfg.r * has_gap + prev_len, axis=-1)
     tri = np.triu(np.ones((m, m)))
-    w = cfg.h * has_gap[..., :, None] * tri
+    gap_h = time_gaps(cfg, human) * has_gap
+    w = gap_h[..., :, None] * tri
     _, mrank = _member_structure(mb, m)
     r_rank = np.take(mrank, rr, axis=-1)[..., :, None]  # (..., R, 1)
     j_rank = mrank[..., None, :]  # (..., 1, M)
@@ -286,7 +315,7 @@ def platoon_graph(
         c0=c0[..., None, :],
         w=np.ascontiguousarray(w),
         adj=a.astype(np.float64),
-        gap_h=(cfg.h * has_gap)[..., None, :],
+        gap_h=gap_h[..., None, :],
     )
 
 
@@ -299,15 +328,17 @@ def consensus_rows(
     member: BoolArray | None = None,
     *,
     graph: PlatoonGraph | None = None,
+    human: npt.ArrayLike | None = None,
 ) -> FloatArray:
     """Raw law output ``u`` (no saturation) of the vehicles at platoon slots ``rows``.
 
     ``p`` and ``v`` are views of shape ``(..., R, M)`` (row ``r``: what vehicle ``rows[r]`` knows about all
     ``M`` members, in platoon order); ``length`` is ``(M,)`` or ``(..., M)``; ``member`` an optional
     ``(..., M)`` mask (non-members are ignored and get ``u = 0``).  Returns ``(..., R)``.  ``graph``
-    (from :func:`platoon_graph` with the same rows, lengths and mask) skips recomputing the constants.
+    (from :func:`platoon_graph` with the same rows, lengths and masks) skips recomputing the constants;
+    ``human`` marks the human-driven members (see :func:`platoon_graph`).
     """
-    g = graph if graph is not None else platoon_graph(rows, length, cfg, member)
+    g = graph if graph is not None else platoon_graph(rows, length, cfg, member, human)
     pp = np.asarray(p, dtype=np.float64)
     vv = np.asarray(v, dtype=np.float64)
     if pp.ndim < 2 or pp.shape[-2] != g.rows.shape[0] or pp.shape[-1] != g.adj.shape[-1]:
@@ -331,19 +362,23 @@ def consensus_input(
     length: npt.ArrayLike,
     cfg: LawConfig,
     member: BoolArray | None = None,
+    human: npt.ArrayLike | None = None,
 ) -> FloatArray:
     """Raw law output of every member from one shared (ideal) view ``p``, ``v`` of shape ``(..., M)``."""
     pp, vv = np.broadcast_arrays(np.asarray(p, dtype=np.float64), np.asarray(v, dtype=np.float64))
     m = pp.shape[-1]
     pv = np.broadcast_to(pp[..., None, :], pp.shape[:-1] + (m, m))
     vview = np.broadcast_to(vv[..., None, :], vv.shape[:-1] + (m, m))
-    return consensus_rows(np.arange(m), pv, vview, length, cfg, member)
+    return consensus_rows(np.arange(m), pv, vview, length, cfg, member, human=human)
 
 
-def spacing_errors(p: npt.ArrayLike, v: npt.ArrayLike, length: npt.ArrayLike, cfg: LawConfig) -> FloatArray:
-    """Spacing errors ``e_k = p_k - p_{k-1} + gap_k`` of members ``k = 1..M-1`` (shape ``(..., M-1)``)."""
+def spacing_errors(
+    p: npt.ArrayLike, v: npt.ArrayLike, length: npt.ArrayLike, cfg: LawConfig, human: npt.ArrayLike | None = None
+) -> FloatArray:
+    """Spacing errors ``e_k = p_k - p_{k-1} + gap_k`` of members ``k = 1..M-1`` (shape ``(..., M-1)``;
+    ``human``: the human-driven members, whose gap has ``human_gap_s`` more)."""
     pp = np.asarray(p, dtype=np.float64)
-    c = virtual_offsets(v, length, cfg)
+    c = virtual_offsets(v, length, cfg, human=human)
     q = pp - c
     return np.asarray(q[..., 1:] - q[..., :-1], dtype=np.float64)
 
@@ -406,6 +441,7 @@ def step(
     actuated: npt.ArrayLike | None = None,
     member: BoolArray | None = None,
     graph: PlatoonGraph | None = None,
+    human: npt.ArrayLike | None = None,
 ) -> FloatArray:
     """One control step: optional prediction, the law, saturation and the jerk limit.
 
@@ -413,7 +449,7 @@ def step(
     :func:`consensus_rows`; ``now`` broadcasts against ``(..., R, 1)`` (own entries should carry
     ``t = now``).  ``a_max``, ``b_max``, ``u_prev`` and ``actuated`` broadcast against ``(..., R)``.
     Rows that are not ``actuated`` (human-driven members: they are neighbours but do not actuate) get
-    ``NaN``; use :func:`consensus_rows` if an advisory value is wanted.  ``graph``: see
+    ``NaN``; use :func:`consensus_rows` if an advisory value is wanted.  ``graph`` and ``human``: see
     :func:`consensus_rows`.
     """
     pp = np.asarray(p, dtype=np.float64)
@@ -423,7 +459,7 @@ def step(
         if now_b.ndim and now_b.shape[-1] != 1:
             now_b = now_b[..., None]
         pp, vv = predict(pp, vv, a, t, now_b, cfg.max_prediction_s)
-    u = saturate(consensus_rows(rows, pp, vv, length, cfg, member, graph=graph), a_max, b_max)
+    u = saturate(consensus_rows(rows, pp, vv, length, cfg, member, graph=graph, human=human), a_max, b_max)
     if u_prev is not None and cfg.j_max is not None:
         up = np.asarray(u_prev, dtype=np.float64)
         u = jerk_limit(u, np.where(np.isnan(up), u, up), dt, cfg.j_max)
@@ -441,15 +477,23 @@ class NeighbourStates:
     a: FloatArray  # accelerations, m/s^2
     t: FloatArray  # sample timestamps, s (same clock as ``now``)
     length: FloatArray  # vehicle lengths, m
+    human: BoolArray | None = None  # human-driven members (None: none)
 
     @staticmethod
     def from_lists(
-        p: npt.ArrayLike, v: npt.ArrayLike, a: npt.ArrayLike, t: npt.ArrayLike, length: npt.ArrayLike
+        p: npt.ArrayLike,
+        v: npt.ArrayLike,
+        a: npt.ArrayLike,
+        t: npt.ArrayLike,
+        length: npt.ArrayLike,
+        human: npt.ArrayLike | None = None,
     ) -> NeighbourStates:
         arrs = [np.asarray(x, dtype=np.float64) for x in (p, v, a, t, length)]
-        if len({x.shape for x in arrs}) != 1 or arrs[0].ndim != 1:
+        hb = None if human is None else np.asarray(human, dtype=bool)
+        if len({x.shape for x in arrs} | ({hb.shape} if hb is not None else set())) != 1 or arrs[0].ndim != 1:
             raise LawError("neighbour arrays must all be 1-D of the same length")
-        return NeighbourStates(*arrs)
+        p_, v_, a_, t_, length_ = arrs
+        return NeighbourStates(p_, v_, a_, t_, length_, human=hb)
 
 
 def step_one(
@@ -471,7 +515,8 @@ def step_one(
 
     ``members`` holds the latest received state of every member (the own entry is replaced by the fresh
     ``own_p``/``own_v``/``own_a`` at ``now``).  Returns the saturated, jerk-limited acceleration command.
-    ``graph``: ``platoon_graph([rank], members.length, cfg)``, cached while the platoon is unchanged.
+    ``graph``: ``platoon_graph([rank], members.length, cfg, human=members.human)``, cached while the
+    platoon is unchanged.
     """
     m = members.p.shape[0]
     if not 0 <= rank < m:
@@ -497,6 +542,7 @@ def step_one(
         u_prev=None if u_prev is None else np.array([u_prev]),
         dt=dt,
         graph=graph,
+        human=members.human,
     )
     return float(u[0])
 
@@ -543,10 +589,12 @@ def _step_one_scalar(
             v[k] = vp
     # virtual positions q_k = p_k + the gaps cumulated up to k (q = p - c)
     r, h = cfg.r, cfg.h
+    human = members.human.tolist() if members.human is not None else None
     q = [p[0]]
     acc = 0.0
     for k in range(1, len(p)):
-        acc += r + h * v[k] + (lengths[k - 1] if cfg.include_length else 0.0)
+        hk = h + cfg.human_gap_s if human is not None and human[k] else h
+        acc += r + hk * v[k] + (lengths[k - 1] if cfg.include_length else 0.0)
         q.append(p[k] + acc)
     qi, vi = q[rank], v[rank]
     bp, bv, ep, ev = cfg.beta_p, cfg.beta_v, cfg.eps_p, cfg.eps_v

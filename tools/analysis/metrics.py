@@ -72,7 +72,7 @@ def spacing_error_series(res: SimResult) -> tuple[FloatArray, FloatArray]:
     kk = np.arange(res.order.shape[0])[:, None]
     p = res.p[:, kk, res.order]
     v = res.v[:, kk, res.order]
-    e = law.spacing_errors(p, v, res.length[res.order], res.law)
+    e = law.spacing_errors(p, v, res.length[res.order], res.law, res.human[res.order])
     dv = v[..., 1:] - v[..., :-1]
     return e, dv
 

@@ -62,6 +62,7 @@ def plot_crossing(
     order: Sequence[int] | None = None,
     spacing_error: npt.ArrayLike | None = None,
     law_cfg: LawConfig | None = None,
+    human: npt.ArrayLike | None = None,
     title: str = "",
     prefix: str = "",
 ) -> list[FsPath]:
@@ -69,7 +70,8 @@ def plot_crossing(
 
     ``t`` is ``(S,)``; ``p``, ``v``, ``a`` are ``(S, N)`` in the order of ``names``; ``order`` lists the
     vehicle indices in virtual platoon order (default: by initial position, closest first).  Spacing errors
-    ``(S, N-1)`` are taken from ``spacing_error`` or computed with ``law_cfg`` (default gap parameters).
+    ``(S, N-1)`` are taken from ``spacing_error`` or computed with ``law_cfg`` (default gap parameters) and
+    ``human`` (``(N,)``, the human-driven vehicles).
     """
     import matplotlib
 
@@ -87,7 +89,8 @@ def plot_crossing(
     ordr = list(order) if order is not None else list(np.argsort(-pp[0], kind="stable"))
     if spacing_error is None and n > 1:
         cfg = law_cfg or LawConfig()
-        spacing_error = law.spacing_errors(pp[:, ordr], vv[:, ordr], ln[ordr], cfg)
+        hm = None if human is None else np.broadcast_to(np.asarray(human, dtype=bool), (n,))[ordr]
+        spacing_error = law.spacing_errors(pp[:, ordr], vv[:, ordr], ln[ordr], cfg, hm)
     occ = ca_occupancy_intervals(tt, pp, ln, ent, ext)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     col = {i: colours[k % len(colours)] for k, i in enumerate(range(n))}
@@ -177,6 +180,7 @@ def plot_sim_result(res: SimResult, out_dir: str | FsPath, run: int = 0, prefix:
         out_dir,
         order=list(res.order[run]),
         law_cfg=res.law,
+        human=res.human,
         title=f"virtual platoon {' > '.join(res.names[i] for i in res.order[run])} ({res.law.topology})",
         prefix=prefix,
     )

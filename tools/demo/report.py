@@ -97,6 +97,7 @@ def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True)
             plan.out,
             order=crossing.order,
             law_cfg=law,
+            human=[vs.human for vs in scenario.vehicles],
             title=f"recorded: virtual platoon {' > '.join(names[i] for i in crossing.order)}",
         )
         metrics["plots"] = [f.name for f in files]

@@ -168,7 +168,7 @@ def simulate(
         ha[s] = acc
         idx = held[s]  # (K, N_rcv, N_snd): sample step each vehicle holds from each other one
         if graph is None:
-            graph = law.platoon_graph(rows, L, cfg, member)
+            graph = law.platoon_graph(rows, L, cfg, member, human)
         if cfg.predict:
             pv, vv, av, tv = hp[idx, k3, j3], hv[idx, k3, j3], ha[idx, k3, j3], idx * dt
         else:

@@ -64,6 +64,34 @@ def test_spacing_errors_sign() -> None:
     np.testing.assert_allclose(law.spacing_errors([0.0, -30.0], [10.0, 9.0], [5.0, 4.6], cfg), [-6.0])
 
 
+def test_gap_in_front_of_a_human_driven_member_includes_the_rear_clearance_margin() -> None:
+    # h = 1, r = 10, human_gap_s = 0.8: the human-driven follower's gap is 10 + (1 + 0.8) 9 + 5 = 31.2 m
+    cfg = LawConfig(alpha=0.5, h=1.0, r=10.0, human_gap_s=0.8)
+    v, ln = [10.0, 9.0, 8.0], [5.0, 4.6, 4.0]
+    d = law.desired_offset_matrix(v, ln, cfg, human=[False, True, False])
+    assert d[0, 1] == pytest.approx(31.2) and d[1, 2] == pytest.approx(22.6)
+    np.testing.assert_allclose(law.spacing_errors([0.0, -31.2, -53.8], v, ln, cfg, [False, True, False]), [0.0, 0.0])
+    # a human-driven member that crosses first (the paper's trial) has no gap: the paper's formation
+    np.testing.assert_allclose(
+        law.desired_offset_matrix(v, ln, cfg, human=[True, False, False]), law.desired_offset_matrix(v, ln, cfg)
+    )
+    # 0 gives the paper's formation with humans too
+    paper = LawConfig(alpha=0.5, h=1.0, r=10.0, human_gap_s=0.0)
+    np.testing.assert_allclose(
+        law.desired_offset_matrix(v, ln, paper, human=[False, True, True]), law.desired_offset_matrix(v, ln, cfg)
+    )
+    # the law drives towards that formation: the vehicle ahead of the human is 6 m short of the margin
+    u = law.consensus_input([0.0, -25.2], [9.0, 9.0], [5.0, 4.6], cfg, human=[False, True])
+    assert u[0] > 0.0 > u[1]  # the one ahead pulls away (the human ignores its command)
+    assert law.consensus_input([0.0, -31.2], [9.0, 9.0], [5.0, 4.6], cfg, human=[False, True]) == pytest.approx(
+        [0.0, 0.0]
+    )
+    # batched graphs and a member mask agree with the one-view form
+    g = law.platoon_graph([0, 1, 2], ln, cfg, human=[False, True, False])
+    q = g.virtual_positions([0.0, -31.2, -53.8], v)
+    np.testing.assert_allclose(np.diff(q), [0.0, 0.0], atol=1e-12)
+
+
 platoons = st.integers(min_value=2, max_value=8).flatmap(
     lambda m: st.tuples(
         st.lists(st.floats(-300, 50), min_size=m, max_size=m),
@@ -177,7 +205,8 @@ def test_step_one_fast_path_is_the_vectorised_law(
     jerk: bool,
 ) -> None:
     """step_one's plain-Python path (small platoons) gives what law.step gives for the same view, in every
-    configuration: prediction (with vehicles braking to a stop), both exponent forms, both topologies."""
+    configuration: prediction (with vehicles braking to a stop), both exponent forms, both topologies,
+    human-driven members (their larger gap)."""
     cfg = LawConfig(
         alpha=0.5,
         exponents=exponents,
@@ -197,11 +226,12 @@ def test_step_one_fast_path_is_the_vectorised_law(
     now, rank = 10.0, int(rng.integers(0, m))
     own_p, own_v, own_a = p[rank] + 0.2, v[rank] + 0.1, a[rank]
     u_prev = float(rng.uniform(-2, 2))
-    members = NeighbourStates.from_lists(p, v, a, t, ln)
+    human = rng.uniform(0, 1, m) < 0.3
+    members = NeighbourStates.from_lists(p, v, a, t, ln, human)
     got = law.step_one(rank, own_p, own_v, members, now, cfg, 2.0, 4.0, own_a=own_a, u_prev=u_prev, dt=0.02)
     vp, vv, va, vt = (x.copy()[None, :] for x in (p, v, a, t))
     vp[0, rank], vv[0, rank], va[0, rank], vt[0, rank] = own_p, own_v, own_a, now
-    want = law.step([rank], vp, vv, va, vt, now, ln, cfg, 2.0, 4.0, u_prev=[u_prev], dt=0.02)[0]
+    want = law.step([rank], vp, vv, va, vt, now, ln, cfg, 2.0, 4.0, u_prev=[u_prev], dt=0.02, human=human)[0]
     assert got == pytest.approx(want, abs=1e-9, rel=1e-12)
 
 
