@@ -10,7 +10,14 @@
   not in it follow, by distance).
 * :class:`VirtualPlatoon` freezes the order while the membership (and the control info) is unchanged, so
   that two vehicles at similar distances do not swap places back and forth.  A vehicle that leaves is
-  removed without reordering the others; a vehicle that joins is inserted by its distance.
+  removed without reordering the others; a vehicle that joins is inserted by its distance.  One exception:
+  a member that is closer to the centre than the one ordered ahead of it by more than ``reorder_margin_m``
+  takes its place.  Every vehicle freezes its own order at its own moments (when it first sees each
+  member), so two near-equal vehicles, one of them faster, can freeze opposite orders: each then takes the
+  first slot, and both speed away from the other to the conflict area.  That a member has passed the one
+  ahead of it by metres is the same fact in every vehicle's view, so the swap brings the orders together
+  again; the law itself never makes a follower pass its predecessor, so the swap follows only what it
+  cannot control (a start like that, a driver who speeds past).
 """
 
 from __future__ import annotations
@@ -97,10 +104,13 @@ def virtual_platoon_order(members: Sequence[MemberInfo], control: PlatoonControl
 class VirtualPlatoon:
     """Stateful membership and frozen order of the virtual platoon."""
 
-    def __init__(self, r_cz: float) -> None:
+    def __init__(self, r_cz: float, reorder_margin_m: float = 3.0) -> None:
         if r_cz <= 0:
             raise ValueError(f"r_cz must be > 0, got {r_cz}")
+        if not reorder_margin_m > 0:
+            raise ValueError(f"reorder_margin_m must be > 0, got {reorder_margin_m}")
         self.r_cz = float(r_cz)
+        self.reorder_margin_m = float(reorder_margin_m)
         self._order: tuple[str, ...] = ()
         self._control: PlatoonControl = PlatoonControl()
         self._crossed: set[str] = set()
@@ -149,9 +159,26 @@ class VirtualPlatoon:
                     pos = next((k for k, w in enumerate(order) if by_name[w].p < m.p), len(order))
                     order.insert(pos, m.whoami)
                 new = tuple(order)
+        if ctl.forced_order is None and ctl.priority is None and len(new) > 1:
+            new = self._passed(new, {m.whoami: m.p for m in members})
         self._control = ctl
         self.changed = new != old
         if self.changed:
             log.debug("virtual platoon order %s -> %s", old, new)
         self._order = new
         return new
+
+    def _passed(self, order: tuple[str, ...], p: dict[str, float]) -> tuple[str, ...]:
+        """``order`` with every member that is more than ``reorder_margin_m`` closer to the centre than the
+        one ahead of it moved in front of it (repeated until none is)."""
+        out = list(order)
+        margin = self.reorder_margin_m
+        swapped = True
+        while swapped:
+            swapped = False
+            for k in range(1, len(out)):
+                if p[out[k]] > p[out[k - 1]] + margin:
+                    log.info("%s passed %s by %.1f m: it goes first", out[k], out[k - 1], p[out[k]] - p[out[k - 1]])
+                    out[k - 1], out[k] = out[k], out[k - 1]
+                    swapped = True
+        return tuple(out)

@@ -67,12 +67,44 @@ def test_frozen_order_while_membership_unchanged() -> None:
 def test_join_inserts_by_distance_and_keeps_others() -> None:
     vp = VirtualPlatoon(300.0)
     vp.update([mi("A", -100.0), mi("B", -110.0)])
-    # B is now ahead of A but stays behind it (kept order); a joining vehicle is inserted before the first
-    # member that is farther from the centre than itself: C (-290) goes last, D (-120) before C
-    order = vp.update([mi("A", -100.0), mi("B", -95.0), mi("C", -290.0)])
+    # B is now ahead of A, within the reorder margin: it stays behind it (kept order); a joining vehicle
+    # is inserted before the first member that is farther from the centre than itself: C (-290) goes
+    # last, D (-120) before C
+    order = vp.update([mi("A", -100.0), mi("B", -98.0), mi("C", -290.0)])
     assert order == ("A", "B", "C")
-    order = vp.update([mi("A", -99.0), mi("B", -94.0), mi("C", -280.0), mi("D", -120.0)])
+    order = vp.update([mi("A", -99.0), mi("B", -97.0), mi("C", -280.0), mi("D", -120.0)])
     assert order == ("A", "B", "D", "C")
+
+
+def test_a_member_that_passed_the_one_ahead_by_the_margin_takes_its_place() -> None:
+    vp = VirtualPlatoon(300.0, reorder_margin_m=3.0)
+    vp.update([mi("A", -100.0), mi("B", -110.0), mi("C", -130.0)])
+    assert vp.update([mi("A", -100.0), mi("B", -97.1), mi("C", -130.0)]) == ("A", "B", "C")  # 2.9 m: kept
+    assert vp.update([mi("A", -100.0), mi("B", -96.9), mi("C", -130.0)]) == ("B", "A", "C") and vp.changed
+    # and stays there as long as A does not pass it by the margin in turn
+    assert vp.update([mi("A", -98.0), mi("B", -97.0), mi("C", -130.0)]) == ("B", "A", "C")
+    # a vehicle that passed two goes in front of both
+    assert vp.update([mi("A", -98.0), mi("B", -97.0), mi("C", -90.0)]) == ("C", "B", "A")
+    # control-side info decides alone
+    assert vp.update([mi("A", -98.0), mi("B", -50.0), mi("C", -90.0)], PlatoonControl(priority="A"))[0] == "A"
+    with pytest.raises(ValueError):
+        VirtualPlatoon(300.0, reorder_margin_m=0.0)
+
+
+def test_two_views_that_froze_opposite_orders_agree_once_one_has_passed() -> None:
+    """Two near-equal vehicles, the one behind faster, each first seeing the other at a different moment
+    (a deployed-code run at 200 ms and 5 % loss): each put itself first.  Both views agree as soon as the
+    faster one is the margin ahead."""
+    xc90, s90 = VirtualPlatoon(300.0), VirtualPlatoon(300.0)
+    xc90.update([mi("XC90", -238.2)])
+    assert xc90.update([mi("XC90", -238.0), mi("S90", -239.0)]) == ("XC90", "S90")  # S90 still behind
+    s90.update([mi("S90", -237.5)])
+    assert s90.update([mi("S90", -237.5), mi("XC90", -237.9)]) == ("S90", "XC90")  # S90 just ahead
+    for t in range(14):  # S90 gains 1.65 m/s: 3.3 m ahead at 2.5 s
+        p_x, p_s = -238.0 + 9.7 * t * 0.25, -239.0 + 11.35 * t * 0.25
+        a = xc90.update([mi("XC90", p_x), mi("S90", p_s)])
+        b = s90.update([mi("S90", p_s), mi("XC90", p_x)])
+    assert a == b == ("S90", "XC90")
 
 
 def test_control_change_recomputes() -> None:
