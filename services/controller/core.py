@@ -791,11 +791,13 @@ class ControllerCore:
     def _start_yield(self, human: str, p: float, v: float, ca_entry: float) -> None:
         """The human-driven follower arrives before this vehicle can leave the conflict area (the rear
         clearance needs more than ``YIELD_FRACTION`` of ``a_max``, or more than the guard behind its own
-        predecessor allows): if it can still stop before the entry line, it lets the human pass first and
-        waits for it as for a predecessor, until the human has crossed; if it can no longer stop, it does
-        the most it can to clear (the rear clearance at ``a_max``)."""
+        predecessor allows): if it can still stop before the entry line at ``comfort_decel``, it lets the
+        human pass first and waits for it as for a predecessor, until the human has crossed; otherwise it
+        does the most it can to clear (the rear clearance at ``a_max``).  Not up to ``b_max``: the jerk limit
+        and the actuator's lag take a few tenths of a second to reach it, and a yield that turns out not to
+        stop in time ends in the worst place, slowed down at the entry with the human arriving."""
         cfg = self.supervisor.cfg
-        if required_decel(v, ca_entry - p - cfg.stop_margin_m) > cfg.b_max:
+        if required_decel(v, ca_entry - p - cfg.stop_margin_m) > cfg.comfort_decel:
             return
         self._yielding = human
         self.counters["yielded"] += 1

@@ -378,8 +378,11 @@ def test_a_vehicle_that_cannot_stay_ahead_of_a_human_driven_follower_lets_it_pas
 
 def test_a_member_inside_the_conflict_area_out_of_the_platoon_order_holds_the_vehicle_back() -> None:
     """XC90 is first in its platoon, but S90, behind it in that order, is already in the conflict area (its
-    own order put it first): XC90, 30 m before its line, brakes for it as for a predecessor."""
+    own order put it first): XC90, 30 m before its line, brakes for it as for a predecessor.  (S90 passed it
+    by far more than the reorder margin, which would also swap the two: the margin is raised here so that
+    the guard alone is under test; it is the last line while two orders disagree within the margin.)"""
     core = ControllerCore(ControllerConfig(whoami="XC90", path="west_east"), INTER)
+    core.platoon.reorder_margin_m = 1e6
     far = ("north_south", -60.0, 10.0)
     feed(core, T0, ("west_east", -30.0, 10.0), {"S90": far}, 1)
     core.on_neighbour(neighbour_msg("S90", *far, T0, node=10, seq=2), 10, T0, T0)
@@ -395,3 +398,37 @@ def test_a_member_inside_the_conflict_area_out_of_the_platoon_order_holds_the_ve
     entry = INTER.path("west_east").ca_entry
     assert res.u == pytest.approx(-required_decel(10.0, entry + 29.8 - 1.0), abs=1e-6)
     assert core.counters["guard_engaged"] == 1
+
+
+def test_a_member_that_passed_the_vehicle_takes_its_slot_and_is_waited_for() -> None:
+    """The same start with the default reorder margin: S90 is 28 m past XC90, so XC90's order puts S90 first
+    (as S90's own does), and XC90 waits for it as for its predecessor."""
+    core = ControllerCore(ControllerConfig(whoami="XC90", path="west_east"), INTER)
+    far = ("north_south", -60.0, 10.0)
+    feed(core, T0, ("west_east", -30.0, 10.0), {"S90": far}, 1)
+    core.on_neighbour(neighbour_msg("S90", *far, T0, node=10, seq=2), 10, T0, T0)
+    assert core.step(T0).order == ("XC90", "S90")
+    t = T0 + 0.02
+    inside = ("north_south", -2.0, 3.0)
+    feed(core, t, ("west_east", -29.8, 10.0), {"S90": inside}, 3)
+    core.on_neighbour(neighbour_msg("S90", *inside, t, node=10, seq=4), 10, t, t)
+    res = core.step(t)
+    assert res.mode == Mode.COOPERATIVE and res.order == ("S90", "XC90") and res.rank == 1
+    assert res.u < 0.0 and core.counters["guard_steps"] == 1
+
+
+def test_a_vehicle_that_could_stop_only_near_b_max_does_not_yield_but_clears_first() -> None:
+    """As above, but XC90 is 22 m before its line at 10 m/s: stopping needs 3.7 m/s^2, under b_max (4) but
+    over comfort_decel (2.5).  Braking that hard takes the jerk limit and the actuator's lag a few tenths of
+    a second to reach, and a yield that does not stop in time leaves XC90 slowed down at the entry with the
+    truck arriving: it does the most it can to clear first instead (a_max)."""
+    core = ControllerCore(ControllerConfig(whoami="XC90", path="west_east"), INTER)
+    truck = ("south_north", -35.0, 12.0)
+    feed(core, T0, ("west_east", -22.0, 10.0), {"FH16": truck}, 1)
+    core.on_neighbour(neighbour_msg("FH16", *truck, T0, node=10, seq=2, length=7.8, automation=2), 10, T0, T0)
+    res = core.step(T0)
+    entry = INTER.path("west_east").ca_entry
+    assert 2.5 < required_decel(10.0, entry + 22.0 - 1.0) < 4.0
+    assert res.mode == Mode.COOPERATIVE and res.order == ("XC90", "FH16")
+    assert core.counters["yielded"] == 0 and core.counters["rear_clearance_steps"] == 1
+    assert res.u == pytest.approx(2.0)  # a_max
