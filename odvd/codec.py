@@ -333,6 +333,20 @@ def frame_extent(data: bytes | bytearray | memoryview, pos: int = 0) -> int | No
     return size if avail >= size else None
 
 
+def is_frame(data: bytes | bytearray | memoryview) -> bool:
+    """True if ``data`` is exactly one OD4 frame by its header: the magic, and a length (within the OD4 limit)
+    that ends it at the end of ``data``.  ``frame_extent(data) == len(data)`` without raising; for readers
+    of whole messages (a datagram, a WebSocket message) on their hot path."""
+    n = len(data)
+    return (
+        n >= HEADER_SIZE
+        and data[0] == _MAGIC0
+        and data[1] == _MAGIC1
+        and HEADER_SIZE + (data[2] | (data[3] << 8) | (data[4] << 16)) == n
+        and n <= MAX_FRAME_SIZE
+    )
+
+
 def canonical_payload(data: bytes) -> tuple[int, int, int, int] | None:
     """``(dataType, payload start, payload end, frame end)`` of a frame at the start of ``data`` that opens as
     libcluon writes one (field 1, then field 2), or None for any other layout or a buffer cut short.

@@ -26,7 +26,7 @@ import operator
 from collections.abc import Callable, Collection, Mapping
 from typing import Any
 
-from odvd.codec import HEADER_SIZE, frame_bytes
+from odvd.codec import HEADER_SIZE, frame_bytes, is_frame
 from odvd.errors import EncodeError
 from odvd.messages import MessageSet
 
@@ -100,7 +100,7 @@ class FrameRelay:
     def parse(self, frame: bytes) -> Any | None:
         """The parsed frame (see the module's doc), or None where the general path must decide."""
         n = len(frame) - HEADER_SIZE
-        if n <= 0 or frame[0] != 0x0D or frame[1] != 0xA4 or frame[2] | (frame[3] << 8) | (frame[4] << 16) != n:
+        if n <= 0 or not is_frame(frame):
             return None
         try:
             e = self._from_string(frame[HEADER_SIZE:])

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 from odvd import Envelope, FrameError, MessageSet, PayloadError, TimeStamp, default_message_set
-from odvd.codec import HEADER_SIZE, frame_extent, frame_payload, split_frames
+from odvd.codec import HEADER_SIZE, frame_payload, is_frame, split_frames
 from odvd.errors import EncodeError
 from odvd.relay import FrameRelay
 from odvd.types.cic import Subscribe, TrafficUpdate, VehicleStatus
@@ -445,15 +445,8 @@ class Hub:
     # -- incoming -----------------------------------------------------------------------------------
     def on_message(self, client: Client, data: bytes | bytearray | memoryview | str) -> None:
         """One whole WebSocket message from a client.  Never raises for anything the peer sends."""
-        n = len(data)
         if (
-            client.state == ACTIVE
-            and client.vehicle is not None
-            and data.__class__ is bytes
-            and n > HEADER_SIZE
-            and data[0] == 0x0D
-            and data[1] == 0xA4
-            and data[2] | (data[3] << 8) | (data[4] << 16) == n - HEADER_SIZE
+            client.state == ACTIVE and client.vehicle is not None and data.__class__ is bytes and is_frame(data)
         ):  # one whole OD4 frame from a subscribed vehicle: what every vehicle sends at 20 Hz
             if self._charge_one(client):
                 try:
@@ -475,11 +468,7 @@ class Hub:
             return
         if isinstance(data, bytearray | memoryview):
             data = bytes(data)
-        try:
-            single = frame_extent(data) == n
-        except FrameError:
-            single = False
-        if single:  # a message holding exactly one frame
+        if is_frame(data):  # a message holding exactly one frame
             if self._charge_one(client):
                 self._on_frame(client, data)
             return

@@ -413,16 +413,7 @@ class _HermesConnection(ServerConnection):
             return
         if self._over_budget(parser.counters):
             return
-        client = self.hermes_client
-        if client is None or self.early is not None or len(events) != 1 or events[0].__class__ is not DataMessage:
-            self._handle_events(events)
-            return
-        # the common read: one whole message from a running connection (what a vehicle sends at 20 Hz)
-        text, payload = events[0]
-        try:
-            self.hermes.hub.on_message(client, "" if text else payload)
-        except Exception:  # a bug, not the peer's fault: count it, keep serving
-            self._handler_error(client)
+        self._handle_events(events)
 
     def _handle_events(self, events: list[Event]) -> None:
         for ev in events:
@@ -466,11 +457,8 @@ class _HermesConnection(ServerConnection):
         try:
             self.hermes.hub.on_message(client, "" if text else data)
         except Exception:  # a bug, not the peer's fault: count it, keep serving
-            self._handler_error(client)
-
-    def _handler_error(self, client: Client) -> None:
-        self.hermes.hub.counters["handler_errors"] += 1
-        log.exception("error handling a message from %r", client)
+            self.hermes.hub.counters["handler_errors"] += 1
+            log.exception("error handling a message from %r", client)
 
     # -- sending ----------------------------------------------------------------------------------
     def enqueue(self, frame: bytes) -> None:

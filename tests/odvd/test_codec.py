@@ -21,7 +21,7 @@ from odvd import (
     iter_frames,
     split_frames,
 )
-from odvd.codec import MAX_FRAME_OVERHEAD, MAX_FRAME_SIZE, decode_envelope, frame_size
+from odvd.codec import MAX_FRAME_OVERHEAD, MAX_FRAME_SIZE, decode_envelope, frame_size, is_frame
 from odvd.errors import PayloadError, UnknownMessageError
 from odvd.messages import MessageSet
 from odvd.relay import FrameRelay
@@ -348,6 +348,22 @@ def test_decode_frame_applies_first_wins_and_narrow_rules() -> None:
     assert (msg.latitude, msg.longitude) == (1.0, 0.0)
     d2 = bytes.fromhex("0da410000008a010120b08ffffffffffffffffff01")
     assert ms.decode_frame(d2)[1].state == -32768
+
+
+@settings(max_examples=400, deadline=None)
+@given(pos=st.integers(0, len(V1) - 1), value=st.integers(0, 255), cut=st.integers(-3, 8))
+def test_is_frame_is_frame_extent_of_the_whole_buffer(pos: int, value: int, cut: int) -> None:
+    data = bytearray(V1)
+    data[pos] = value
+    buf = bytes(data[: len(data) - cut]) if cut >= 0 else bytes(data) + b"\x00" * -cut
+    try:
+        whole = frame_extent(buf) == len(buf)
+    except FrameError:
+        whole = False
+    assert is_frame(buf) is whole
+    assert is_frame(V1) and not is_frame(b"") and not is_frame(V1[:4])
+    big = b"\x0d\xa4" + (MAX_FRAME_SIZE - 4).to_bytes(3, "little") + bytes(MAX_FRAME_SIZE - 4)
+    assert not is_frame(big)  # over the OD4 limit, as frame_extent says
 
 
 # --- a relay's one-parse path (odvd.relay) must agree with decode_frame + reframe, frame for frame ---------
