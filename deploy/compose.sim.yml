@@ -8,8 +8,11 @@
 #   python-can's udp_multicast (instead of SocketCAN);
 # - every service moves from the host network to a private bridge network `lan`: udp_multicast cannot
 #   pin an interface, and on a bridge the simulated CAN bus and OD4 stay inside the vehicle's containers.
-#   comm_5g still reaches HERMES_URL through the bridge's gateway (with profile `hermes`:
-#   HERMES_URL=ws://hermes:8080/v1/vehicles, and the monitor on http://127.0.0.1:${HERMES_PORT:-8080}/).
+# - comm_5g's Hermes is SIM_HERMES_URL, by default the local Hermes of profile `hermes`
+#   (ws://hermes:8080/v1/vehicles, its monitor on http://127.0.0.1:${HERMES_PORT:-8080}/).  HERMES_URL of
+#   .env is not used: it names the vehicle's Hermes as seen from the host network, and inside the bridge
+#   127.0.0.1 is the container itself.  For a Hermes elsewhere, set SIM_HERMES_URL (the bridge reaches
+#   other hosts through its gateway).
 x-sim-can: &sim-can
   CIC_CAN_INTERFACE: udp_multicast
   CIC_CAN_CHANNEL: ${SIM_CAN_GROUP:-239.74.163.2}
@@ -55,6 +58,8 @@ services:
   comm_5g:
     network_mode: !reset null
     networks: [lan]
+    environment:
+      CIC_HERMES: ${SIM_HERMES_URL:-ws://hermes:8080/v1/vehicles}
 
   hermes:
     profiles: [hermes]

@@ -236,6 +236,21 @@ class Comm5GCore:
     def active_links(self, now: float) -> int:
         return sum(1 for info in self.links if info.active(now, self.link_timeout))
 
+    def describe_links(self, now: float) -> str:
+        """The health line: how many links are active and, for each one that is not, why and to which URL
+        (the last error: refused with its code, cannot connect, no SubscribeAck, or waiting for updates)."""
+        down = [info for info in self.links if not info.active(now, self.link_timeout)]
+        text = f"{len(self.links) - len(down)} of {len(self.links)} Hermes link(s) active"
+        for info in down:
+            if info.state == "subscribed" and info.last_update == -math.inf:
+                why = "subscribed, waiting for the first TrafficUpdate"
+            elif info.state == "subscribed":
+                why = f"subscribed, no TrafficUpdate for {now - info.last_update:.1f} s"
+            else:
+                why = info.last_error or info.state
+            text += f"; {info.url}: {why}"
+        return text
+
     def lan_active(self, now: float) -> bool:
         """What LinkStatus.status says: a link brings updates, and one was replayed on the LAN, both within
         ``link_timeout_ms`` (see the module doc)."""

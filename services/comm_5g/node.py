@@ -144,6 +144,9 @@ class Comm5G:
     def active_links(self, now: float | None = None) -> int:
         return self.core.active_links(time.monotonic() if now is None else now)
 
+    def describe_links(self) -> str:
+        return self.core.describe_links(time.monotonic())
+
     def state_rtt(self) -> dict[str, float]:
         """Latest state RTT and p50/p99 over the window (ms), and the software share (RTT minus tick wait)."""
         return self.core.state_rtt(time.monotonic())

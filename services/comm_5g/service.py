@@ -155,8 +155,7 @@ async def run(args: argparse.Namespace, stop: asyncio.Event, health: Health) -> 
                 raise ConfigError(f"cannot serve metrics on {args.metrics_host}:{args.metrics_port}: {exc}") from exc
         try:
             while not stop.is_set():
-                active = comm.active_links()
-                health.set(True, f"{active} of {len(comm.links)} Hermes link(s) active")
+                health.set(True, comm.describe_links())
                 try:
                     await asyncio.wait_for(stop.wait(), 1.0)
                 except TimeoutError:

@@ -278,3 +278,33 @@ def test_a_vehicle_whose_clock_is_unknown_is_replayed_as_uncorrectable() -> None
     rig.hub.tick()
     ns = [MS.unpack(e) for e in rig.deliver(a).lan if e.data_type == ID_NEIGHBOUR]
     assert ns and ns[0].status.clockStatus == 0 and ns[0].clockStatus == 0 and ns[0].sampleTimestamp == 0
+
+
+def test_the_health_line_says_why_each_link_is_down_and_which_url_it_tried() -> None:
+    rig = Rig()
+    urls = ("ws://a/v1/vehicles", "ws://hermes:8080/v1/vehicles")
+    core = Comm5GCore(config("XC90", urls=urls), message_set=MS)
+    twin = Comm5GCore(config("XC90"), message_set=MS, link_session=9)
+    rig.add(core)
+    rig.add(twin)
+    assert core.describe_links(rig.clock.t) == (
+        "0 of 2 Hermes link(s) active; ws://a/v1/vehicles: idle; ws://hermes:8080/v1/vehicles: idle"
+    )
+    rig.connect(core, 0)
+    assert "ws://a/v1/vehicles: subscribed, waiting for the first TrafficUpdate" in core.describe_links(rig.clock.t)
+    rig.clock.t += 0.05
+    rig.hub.tick()
+    rig.deliver(core, 0)
+    core.link_connecting(1, rig.clock.t)
+    core.link_connect_failed(1, "OSError: [Errno -2] Name or service not known")
+    core.link_down(1, rig.clock.t, rig.clock.ts())
+    line = core.describe_links(rig.clock.t)
+    assert line.startswith("1 of 2 Hermes link(s) active; ws://hermes:8080/v1/vehicles: OSError: [Errno -2]")
+    assert "ws://a/v1" not in line  # the active link is not listed
+    # refused by Hermes: the close code and Hermes' reason
+    rig.connect(twin)
+    twin.link_down(0, rig.clock.t, rig.clock.ts(), close_code=CLOSE_DUPLICATE)
+    assert f"ws://hermes/v1/vehicles: rejected ({CLOSE_DUPLICATE}): " in twin.describe_links(rig.clock.t)
+    # subscribed but silent
+    rig.clock.t += 2.0
+    assert "ws://a/v1/vehicles: subscribed, no TrafficUpdate for 2.0 s" in core.describe_links(rig.clock.t)

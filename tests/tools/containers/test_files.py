@@ -97,8 +97,7 @@ def test_the_vehicle_compose_file_names_a_missing_setting(tmp_path: Path) -> Non
 
 
 def test_the_simulated_hardware_override(tmp_path: Path) -> None:
-    env = _example_env() | {"HERMES_URL": "ws://hermes:8080/v1/vehicles"}
-    doc = _config(tmp_path, "docker-compose.yml", "deploy/compose.sim.yml", env=env, profile="hermes")
+    doc = _config(tmp_path, "docker-compose.yml", "deploy/compose.sim.yml", env=_example_env(), profile="hermes")
     services = doc["services"]
     assert set(services) == VEHICLE_SERVICES | {"vehicle_sim", "hermes"}
     for name, s in services.items():
@@ -109,6 +108,12 @@ def test_the_simulated_hardware_override(tmp_path: Path) -> None:
     assert services["gnss_proxy"]["command"][-2:] == ["--nmea-tcp", "vehicle_sim:5000"]
     assert not services["gnss_proxy"].get("devices")
     assert services["hermes"]["ports"][0]["host_ip"] == "127.0.0.1"
+    # .env.example as it is: the simulated vehicle's Hermes is the local one, not HERMES_URL's 127.0.0.1,
+    # which inside the bridge network is the comm_5g container itself
+    assert services["comm_5g"]["environment"]["CIC_HERMES"] == "ws://hermes:8080/v1/vehicles"
+    elsewhere = _example_env() | {"SIM_HERMES_URL": "wss://edge.example.test/v1/vehicles"}
+    doc = _config(tmp_path, "docker-compose.yml", "deploy/compose.sim.yml", env=elsewhere)
+    assert doc["services"]["comm_5g"]["environment"]["CIC_HERMES"] == "wss://edge.example.test/v1/vehicles"
 
 
 def test_the_fleet_file_is_what_the_scenario_generates(tmp_path: Path) -> None:

@@ -1,9 +1,10 @@
 """One vehicle as a lab runs it: ``docker compose up`` of docker-compose.yml with the simulated hardware.
 
 The repo's docker-compose.yml and deploy/compose.sim.yml, the .env of .env.example (the XC90) with only
-the image and Hermes changed, and the override's local Hermes (``--profile hermes``): every service comes
-up healthy, gnss_proxy has a fix from the simulator, comm_5g's link is active, and Hermes' monitor shows
-the XC90 driving.  Torn down at the end, also on failure.
+the image, the project name and Hermes' host port changed, and the override's local Hermes
+(``--profile hermes``), which is comm_5g's Hermes with the example as it is: every service comes up
+healthy, gnss_proxy has a fix from the simulator, comm_5g's link is active, and Hermes' monitor shows the
+XC90 driving.  Torn down at the end, also on failure.
 """
 
 from __future__ import annotations
@@ -36,9 +37,10 @@ def test_one_simulated_vehicle_with_docker_compose_up(cic_image: str, docker_cli
     shutil.copy(REPO / "deploy" / "compose.sim.yml", proj / "deploy")
     shutil.copytree(REPO / "scenarios", proj / "scenarios")
     port = free_port()
+    # .env.example as it is, then what this machine needs: the image under test, a project name and a free
+    # port of its own (other tests may run), a shorter start delay
     env = (REPO / ".env.example").read_text()
-    env += f"\nCIC_IMAGE={cic_image}\nCOMPOSE_PROJECT_NAME={PROJECT}\nHERMES_URL=ws://hermes:8080/v1/vehicles\n"
-    env += f"HERMES_PORT={port}\nSIM_START_DELAY=2\n"
+    env += f"\nCIC_IMAGE={cic_image}\nCOMPOSE_PROJECT_NAME={PROJECT}\nHERMES_PORT={port}\nSIM_START_DELAY=2\n"
     (proj / ".env").write_text(env)
     compose = [
         "docker",
@@ -80,6 +82,7 @@ def test_one_simulated_vehicle_with_docker_compose_up(cic_image: str, docker_cli
             timeout=120,
         )
         assert r.returncode == 0 and "XC90" in r.stdout, r.stdout + r.stderr
+        assert "1 of 1 Hermes link(s) active" in r.stdout, r.stdout
     finally:
         subprocess.run([*compose, "down", "-t", "10", "--remove-orphans"], cwd=proj, capture_output=True, timeout=180)
         label = f"com.docker.compose.project={PROJECT}"
