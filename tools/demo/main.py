@@ -26,6 +26,12 @@ virtual platoon order), with no conflict-area overlap, the platoon settled (ever
 least ``r`` behind its predecessor when it entered; each failure is named.  1 if not; 2 for a
 configuration error; 130 when stopped by Ctrl-C.
 
+``--gnss opendlv-device-gps-nmea`` runs the real OpenDLV GNSS proxy in every vehicle in place of ours, fed
+by the simulator's NMEA over TCP on 127.0.0.1 (``--gnss-binary``, or on PATH, or built from
+``../shared/opendlv/`` by ``scripts/build-opendlv-gps-nmea``).  Its OD4 session joins the group on the
+default interface and cannot be pinned, so the demo then runs itself inside a private network namespace
+whose only device is loopback (``unshare -n``; root or CAP_SYS_ADMIN): nothing it sends can leave the host.
+
 ``--time-scale S`` runs the whole fleet S times faster than real time (every child process's clocks are
 warped together, see :mod:`tools.demo.timewarp`); metrics and figures are in scenario seconds.
 """
@@ -40,24 +46,27 @@ import json
 import logging
 import os
 import re
+import shutil
 import signal
+import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from odvd import Envelope
 from odvd.flags import normalise_flags
 from services.common import lan
 from services.controller.law import ROBUST_LAW
-from tools.demo.plan import SIM_START_DELAY_S, DemoPlan, LinkShape, child_commands, plan_demo
+from tools.demo.plan import OPENDLV_GNSS, SIM_START_DELAY_S, DemoPlan, LinkShape, child_commands, plan_demo
 from tools.demo.procs import ProcessGroup
 from tools.demo.report import analyse, verdict
 from tools.demo.timewarp import ENV as WARP_ENV
 from tools.demo.timewarp import PREIMPORT_ENV, START_ENV, START_FILE_ENV, WarpSpec
 from tools.demo.timewarp import release as release_start
 from tools.linkemu import LinkEmulator
-from tools.net import port_free
+from tools.net import in_private_netns, net_devices, netns_argv, netns_available, port_free
 
 __all__ = ["Demo", "build_parser", "main"]
 
@@ -68,6 +77,7 @@ STARTUP_TIMEOUT_S = 60.0  # real seconds for every child to come up
 SIM_RELEASE_S = 0.3  # real seconds from the simulators' readiness (imports done) to their release
 CROSSED_MARGIN_S = 3.0  # scenario seconds recorded after the last vehicle has crossed
 MONITOR_DEFAULT_PORT = 8080
+NETNS_ENV = "CIC_DEMO_NETNS"  # set in the demo that re-ran itself inside a private network namespace
 # what vehicle-sim imports only when it runs: imported before the start barrier
 SIM_PREIMPORT = "services.common.scenario,services.common.geometry,services.common.canbus.loopback,cantools,yaml"
 
@@ -102,8 +112,71 @@ def build_parser() -> argparse.ArgumentParser:
     net.add_argument("--jitter-ms", type=float, default=0.0, help="uniform +- on each direction (never reorders)")
     net.add_argument("--loss", type=float, default=0.0, help="segment loss: a lost one comes again --rto-ms later")
     net.add_argument("--rto-ms", type=float, default=200.0, help="TCP retransmission timeout (default 200)")
+    gnss = p.add_argument_group("GNSS proxy")
+    gnss.add_argument(
+        "--gnss",
+        choices=("cic", OPENDLV_GNSS),
+        default="cic",
+        help=f"cic (default): cic gnss-proxy; {OPENDLV_GNSS}: the real OpenDLV microservice in every vehicle, "
+        "fed by the simulator's NMEA over TCP on 127.0.0.1 (the whole demo then runs in a private network "
+        "namespace: its OD4 session cannot be pinned to 127.0.0.1; needs --time-scale 1)",
+    )
+    gnss.add_argument(
+        "--gnss-binary",
+        type=Path,
+        default=None,
+        help=f"the {OPENDLV_GNSS} program (default: on PATH, else built by scripts/build-opendlv-gps-nmea "
+        "from ../shared/opendlv/, cached)",
+    )
     p.add_argument("--verbose", action="store_true", help="debug logging in the children")
     return p
+
+
+def find_opendlv_gnss(given: Path | None) -> Path:
+    """The real GNSS proxy's program: ``given``, else on PATH, else built from the source beside the
+    checkout (scripts/build-opendlv-gps-nmea, cached); ValueError says what is missing."""
+    if given is not None:
+        if not (given.is_file() and os.access(given, os.X_OK)):
+            raise ValueError(f"--gnss-binary {given}: not an executable file")
+        return given.resolve()
+    found = shutil.which(OPENDLV_GNSS)
+    if found:
+        return Path(found)
+    build = Path(__file__).resolve().parents[2] / "scripts" / "build-opendlv-gps-nmea"
+    if not build.exists():
+        raise ValueError(f"{OPENDLV_GNSS} is not on PATH (give --gnss-binary, or run from a checkout to build it)")
+    print(f"building {OPENDLV_GNSS} (scripts/build-opendlv-gps-nmea, cached) ...", flush=True)
+    r = subprocess.run([str(build)], capture_output=True, text=True, timeout=900)
+    if r.returncode != 0:
+        raise ValueError(f"cannot build {OPENDLV_GNSS}: {r.stderr.strip().splitlines()[-1:] or r.returncode}")
+    return Path(r.stdout.strip().splitlines()[-1])
+
+
+def _reexec_in_private_netns(argv: Sequence[str], binary: Path) -> int:
+    """Run this demo again inside a new network namespace whose only device is loopback: the real GNSS
+    proxy joins its OD4 group on the default interface, which there is loopback, so nothing leaves the host.
+    Returns only on failure (exit code 2)."""
+    if os.environ.get(NETNS_ENV):  # already re-run once, and still not alone on loopback: never loop
+        print(f"cic demo: inside the network namespace, devices other than lo remain: {net_devices()}", file=sys.stderr)
+        return 2
+    ok, why = netns_available()
+    if not ok:
+        print(
+            f"cic demo: --gnss {OPENDLV_GNSS} runs only inside a private network namespace (its multicast cannot "
+            f"be pinned to 127.0.0.1), and {why}",
+            file=sys.stderr,
+        )
+        return 2
+    env = dict(os.environ)
+    env[NETNS_ENV] = "1"
+    root = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    args = list(argv)
+    if "--gnss-binary" not in args:
+        args += ["--gnss-binary", str(binary)]
+    print("inside a private network namespace (the monitor page is not reachable from the host) ...", flush=True)
+    sys.stdout.flush()
+    os.execvpe("unshare", netns_argv([sys.executable, "-m", "tools.cli", "demo", *args]), env)
 
 
 def _read_health(path: Path) -> dict[str, Any] | None:
@@ -257,8 +330,15 @@ class Demo:
         self.t_move = release + SIM_START_DELAY_S
         await self._wait_nmea_servers(release)
         for name, argv in gnss:
-            self.procs.start(name, argv)
-        await self._wait_health([n for n, _ in gnss + sims])
+            if self.plan.gnss_binary is None:
+                self.procs.start(name, argv)
+            else:
+                self.procs.start_program(name, argv)
+        if self.plan.gnss_binary is None:
+            await self._wait_health([n for n, _ in gnss + sims])
+        else:  # the real one keeps no health record: it is up when its positions are on the LAN
+            await self._wait_health([n for n, _ in sims])
+            await self._wait_positions()
         if time.time() > self.t_move:
             log.warning("the services came up %.1f s after the vehicles started", time.time() - self.t_move)
 
@@ -275,6 +355,37 @@ class Demo:
                     del pending[w]
             if pending and await self._wait(0.1):
                 raise KeyboardInterrupt
+
+    async def _wait_positions(self) -> None:
+        """Until every vehicle's LAN carries a GeodeticWgs84Reading from its GNSS proxy (senderStamp lan.GNSS)."""
+        from odvd.session import OD4Session
+
+        seen: set[int] = set()
+        sessions = []
+
+        def on_position(cid: int) -> Callable[[object, Envelope], None]:
+            def on(_msg: object, env: Envelope) -> None:
+                if env.sender_stamp == lan.GNSS:
+                    seen.add(cid)
+
+            return on
+
+        try:
+            for v in self.plan.vehicles:
+                od4 = await OD4Session(v.cid, mcast_if="127.0.0.1").start()
+                od4.on("opendlv.proxy.GeodeticWgs84Reading", on_position(v.cid))
+                sessions.append(od4)
+            t0 = time.monotonic()
+            while len(seen) < len(self.plan.vehicles):
+                self._died()
+                if time.monotonic() - t0 > STARTUP_TIMEOUT_S:
+                    quiet = [v.whoami for v in self.plan.vehicles if v.cid not in seen]
+                    raise DemoFailed(f"no GNSS position on the LAN of {', '.join(quiet)} from {self.plan.gnss}")
+                if await self._wait(0.1):
+                    raise KeyboardInterrupt
+        finally:
+            for od4 in sessions:
+                await od4.close()
 
     async def _wait_health(self, names: Sequence[str]) -> None:
         t0 = time.monotonic()
@@ -359,7 +470,7 @@ class Demo:
             await self.start_links()
             await self.start_vehicles()
             self.say(
-                f"{len(self.plan.vehicles)} vehicles up; the scenario starts"
+                f"{len(self.plan.vehicles)} vehicles up ({self.plan.gnss}); the scenario starts"
                 + (f" (time scale {self.plan.time_scale:g})" if self.plan.time_scale != 1.0 else "")
             )
             return await self.run_live()
@@ -392,6 +503,15 @@ def main(argv: Sequence[str]) -> int:
     if not 0.1 <= args.time_scale <= 20.0:
         print(f"cic demo: --time-scale must be in 0.1..20, got {args.time_scale}", file=sys.stderr)
         return 2
+    binary: Path | None = None
+    if args.gnss == OPENDLV_GNSS:
+        try:
+            binary = find_opendlv_gnss(args.gnss_binary)
+        except ValueError as exc:
+            print(f"cic demo: {exc}", file=sys.stderr)
+            return 2
+        if not in_private_netns():
+            return _reexec_in_private_netns(argv, binary)
     try:
         scenario = Scenario.load(scenario_file)
         overrides = dict(ROBUST_LAW) if args.law == "robust" else {}
@@ -413,6 +533,7 @@ def main(argv: Sequence[str]) -> int:
             port=port,
             law_overrides=overrides,
             link=LinkShape.from_args(args),
+            gnss_binary=binary,
         )
     except (ScenarioError, IntersectionError, ValueError, OSError) as exc:
         print(f"cic demo: {exc}", file=sys.stderr)

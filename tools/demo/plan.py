@@ -14,10 +14,20 @@ from typing import Any
 from services.common import lan
 from tools.net import free_port
 
-__all__ = ["CAN_GROUP", "DemoPlan", "LinkShape", "VehiclePlan", "child_commands", "law_flags", "plan_demo"]
+__all__ = [
+    "CAN_GROUP",
+    "OPENDLV_GNSS",
+    "DemoPlan",
+    "LinkShape",
+    "VehiclePlan",
+    "child_commands",
+    "law_flags",
+    "plan_demo",
+]
 
 CAN_GROUP = "239.74.163.2"
 CAN_PORT_BASE = 43100  # + CID: each vehicle its own CAN bus
+OPENDLV_GNSS = "opendlv-device-gps-nmea"
 SIM_START_DELAY_S = 3.0  # real seconds from the simulators' release to the vehicles' start (gnss_proxy connects)
 
 
@@ -81,6 +91,12 @@ class DemoPlan:
     hermes_port: int
     law_flags: tuple[str, ...] = ()
     link: LinkShape = LinkShape()
+    #: the real OpenDLV GNSS proxy (opendlv-device-gps-nmea) in place of ``cic gnss-proxy``, if set
+    gnss_binary: Path | None = None
+
+    @property
+    def gnss(self) -> str:
+        return "cic gnss-proxy" if self.gnss_binary is None else OPENDLV_GNSS
 
     def health_file(self, name: str) -> Path:
         return self.out / "health" / f"{name}.json"
@@ -125,6 +141,7 @@ def plan_demo(
     port: int,
     law_overrides: dict[str, Any] | None = None,
     link: LinkShape | None = None,
+    gnss_binary: Path | None = None,
 ) -> DemoPlan:
     vehicles = []
     for i, vs in enumerate(scenario.vehicles):
@@ -137,15 +154,26 @@ def plan_demo(
         )
     inter = _intersection_file(scenario_file)
     flags = law_flags(law_overrides or {})
+    if gnss_binary is not None and time_scale != 1.0:
+        raise ValueError(f"{OPENDLV_GNSS} runs on the real clock: the demo with it needs --time-scale 1")
     return DemoPlan(
-        scenario_file.resolve(), inter, out.resolve(), vehicles, time_scale, port, flags, link or LinkShape()
+        scenario_file.resolve(),
+        inter,
+        out.resolve(),
+        vehicles,
+        time_scale,
+        port,
+        flags,
+        link or LinkShape(),
+        gnss_binary,
     )
 
 
 def child_commands(
     plan: DemoPlan, hermes_url: str | Mapping[str, str], *, verbose: bool = False
 ) -> list[tuple[str, list[str]]]:
-    """(name, cic argv) of every vehicle's children, in start order (the simulators come last).
+    """(name, cic argv) of every vehicle's children, in start order (the simulators come last); with
+    ``plan.gnss_binary``, each gnss_proxy's is that program's whole argv instead.
     ``hermes_url``: Hermes' base URL, or each vehicle's (through its link emulator)."""
     sc, inter = str(plan.scenario_file), str(plan.intersection_file)
     common = ["--mcast-if", "127.0.0.1"] + (["--verbose"] if verbose else [])
@@ -168,7 +196,11 @@ def child_commands(
 
         rec = ["od4", "record", "--cid", cid, "--mcast-if", "127.0.0.1", "-o", str(plan.rec_file(v))]
         out.append((f"{w}-recorder", rec))
-        out.append(service("gnss_proxy", "gnss-proxy", lan.GNSS, "--nmea-tcp", f"127.0.0.1:{v.nmea_port}"))
+        if plan.gnss_binary is None:
+            out.append(service("gnss_proxy", "gnss-proxy", lan.GNSS, "--nmea-tcp", f"127.0.0.1:{v.nmea_port}"))
+        else:  # the real one: its own flags, no health file (the demo waits for its OD4 traffic instead)
+            nmea = ["--nmea_ip=127.0.0.1", f"--nmea_port={v.nmea_port}"]
+            out.append((f"{w}-gnss_proxy", [str(plan.gnss_binary), f"--cid={cid}", f"--id={lan.GNSS}", *nmea]))
         out.append(service("can_proxy", "can-proxy", lan.CAN, *can))
         # a human-driven vehicle: the actuation only logs (--dry-run), nothing may command it
         dry = ["--dry-run"] if v.human else []

@@ -78,10 +78,14 @@ class ProcessGroup:
 
     def start(self, name: str, args: Sequence[str], *, env: Mapping[str, str] | None = None) -> Child:
         """Start ``cic ARGS`` (through the launcher: the cic dispatcher or the time warp) as ``name``."""
+        return self.start_program(name, [self.python, *self.launcher, *args], env=env)
+
+    def start_program(self, name: str, argv: Sequence[str], *, env: Mapping[str, str] | None = None) -> Child:
+        """Start another program (``argv[0]``, for example a real OpenDLV microservice) as ``name``."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log_path = self.log_dir / f"{name}.log"
         fh = open(log_path, "wb")  # noqa: SIM115 - closed in stop_all
-        argv = [self.python, *self.launcher, *args]
+        argv = list(argv)
         try:
             proc = subprocess.Popen(
                 argv,

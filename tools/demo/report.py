@@ -54,6 +54,7 @@ def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True)
     measured_rtts = sorted(float(r["p50"]) for r in rtts.values() if r["p50"] is not None)
     metrics: dict[str, Any] = {
         "scenario": scenario.name,
+        "gnss_proxy": plan.gnss,
         "law": {k: getattr(law, k) for k in law.__dataclass_fields__},
         "comm": {
             "hermes": "cic hermes (local)",

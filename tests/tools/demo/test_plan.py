@@ -76,3 +76,25 @@ def test_link_shape_from_the_flags_and_its_bounds() -> None:
         LinkShape(jitter_ms=-1.0)
     with pytest.raises(ValueError, match="--loss"):
         LinkShape(loss=1.0)
+
+
+def test_the_real_opendlv_gnss_proxy_in_place_of_ours(tmp_path: Path) -> None:
+    sc = Scenario.load(SCENARIO_FILE)
+    binary = tmp_path / "opendlv-device-gps-nmea"
+    plan = plan_demo(sc, SCENARIO_FILE, tmp_path, cid_base=111, time_scale=1.0, port=0, gnss_binary=binary)
+    assert plan.gnss == "opendlv-device-gps-nmea"
+    cmds = dict(child_commands(plan, "ws://127.0.0.1:1"))
+    for v in plan.vehicles:
+        # its own flags (libcluon style), the senderStamp the consumers read, the simulator's NMEA on loopback
+        assert cmds[f"{v.whoami}-gnss_proxy"] == [
+            str(binary),
+            f"--cid={v.cid}",
+            f"--id={lan.GNSS}",
+            "--nmea_ip=127.0.0.1",
+            f"--nmea_port={v.nmea_port}",
+        ]
+        assert _flag(cmds[f"{v.whoami}-controller"], "--gnss-id") == str(lan.GNSS)
+    # it stamps with the real clock: a warped fleet would not agree with it
+    with pytest.raises(ValueError, match="--time-scale 1"):
+        plan_demo(sc, SCENARIO_FILE, tmp_path, cid_base=111, time_scale=2.0, port=0, gnss_binary=binary)
+    assert plan_demo(sc, SCENARIO_FILE, tmp_path, cid_base=111, time_scale=1.0, port=0).gnss == "cic gnss-proxy"
