@@ -2,7 +2,9 @@
 
 Each vehicle's recording holds its LAN: gnss_proxy's ``GeodeticWgs84Reading`` (the position, projected on
 the vehicle's path), can_proxy's ``GroundSpeedReading`` and ``AccelerationReading``, the controller's
-``cic.ControllerState`` and comm_5g's ``cic.LinkStatus``.  The series are resampled on one time base
+``cic.ControllerState`` and comm_5g's ``cic.LinkStatus`` and ``cic.NeighbourState`` (the other vehicles' statuses
+as Hermes relayed them: what :mod:`tools.analysis.report` tells a recording's vehicle by).  The series are
+resampled on one time base
 (sample timestamps, so the same for every vehicle) and handed to the simulator's own metrics
 (:func:`tools.analysis.metrics.compute_metrics`) and figures
 (:func:`tools.analysis.plots.plot_crossing`), so ``metrics.json`` has the keys ``cic sim`` writes.
@@ -25,12 +27,39 @@ from odvd.errors import FrameError, UnknownMessageError
 from odvd.rec import read_recording
 from services.controller.law import LawConfig
 
-__all__ = ["Track", "crossing_metrics", "load_track", "order_from_ranks", "resample"]
+__all__ = [
+    "Crossing",
+    "Neighbour",
+    "RecordingError",
+    "Track",
+    "Vehicle",
+    "crossing_metrics",
+    "crossing_metrics_of",
+    "load_track",
+    "order_from_ranks",
+    "read_track",
+    "resample",
+]
 
 log = logging.getLogger(__name__)
 
 FloatArray = npt.NDArray[np.float64]
 GRID_HZ = 20.0
+
+
+class RecordingError(ValueError):
+    """A file that is not an OD4 recording (its first frame does not decode)."""
+
+
+@dataclass
+class Neighbour:
+    """Another vehicle's statuses as comm_5g replayed them on this LAN (``cic.NeighbourState``)."""
+
+    t: list[float] = field(default_factory=list)  # status.sampleTimestamp, s since the epoch (its clock)
+    lat: list[float] = field(default_factory=list)
+    lon: list[float] = field(default_factory=list)
+    length: list[float] = field(default_factory=list)
+    automation: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -39,7 +68,9 @@ class Track:
 
     whoami: str
     pos_t: list[float] = field(default_factory=list)
-    pos_p: list[float] = field(default_factory=list)
+    pos_p: list[float] = field(default_factory=list)  # path positions, once projected (:meth:`project`)
+    lat: list[float] = field(default_factory=list)  # the GNSS fixes of pos_t
+    lon: list[float] = field(default_factory=list)
     speed_t: list[float] = field(default_factory=list)
     speed_v: list[float] = field(default_factory=list)
     accel_t: list[float] = field(default_factory=list)
@@ -48,10 +79,21 @@ class Track:
     rank: list[int] = field(default_factory=list)
     modes: list[tuple[float, int]] = field(default_factory=list)  # mode changes
     rtt_ms: list[float] = field(default_factory=list)  # each LinkStatus' latest state RTT, scenario ms
+    rtt_t: list[float] = field(default_factory=list)  # the sample time of each of rtt_ms
     update_t: list[float] = field(default_factory=list)  # when comm_5g put each cic.TrafficUpdate on the LAN
+    controller_paths: dict[str, int] = field(default_factory=dict)  # ControllerState.path values, counted
+    neighbours: dict[str, Neighbour] = field(default_factory=dict)  # by whoami
     envelopes: int = 0
     undecodable: int = 0
     by_type: dict[str, int] = field(default_factory=dict)
+    stopped: str | None = None  # where and why reading stopped before the end of the file (a cut-off last frame)
+
+    def project(self, project: Any) -> None:
+        """Fill in the path positions: ``project(lat, lon)`` gives the path position of WGS84 fixes."""
+        if self.lat:
+            self.pos_p = [float(x) for x in np.asarray(project(np.asarray(self.lat), np.asarray(self.lon)), dtype=float)]
+        else:
+            self.pos_p = []
 
 
 def load_track(
@@ -64,6 +106,25 @@ def load_track(
     controller_id: int | None = None,
 ) -> Track:
     """Read one vehicle's recording.  ``project(lat, lon)`` gives the path position of a WGS84 fix."""
+    tr = read_track(rec, whoami, gnss_id=gnss_id, can_id=can_id, controller_id=controller_id)
+    tr.project(project)
+    return tr
+
+
+def read_track(
+    rec: str | Path,
+    whoami: str = "",
+    *,
+    gnss_id: int = 0,
+    can_id: int = 1,
+    controller_id: int | None = None,
+) -> Track:
+    """Read one vehicle's recording, without path positions (:meth:`Track.project` adds them).
+
+    Raises RecordingError if the file does not start with an OD4 frame, OSError if it cannot be read.  A frame
+    that does not decode further on ends the reading there (``Track.stopped`` says where), as cluon-replay
+    does with a file whose last write was interrupted.
+    """
     ms = default_message_set()
     ids = {
         name: ms.id_of(name)
@@ -73,6 +134,7 @@ def load_track(
             "opendlv.proxy.AccelerationReading",
             "cic.ControllerState",
             "cic.LinkStatus",
+            "cic.NeighbourState",
         )
     }
     id_update = ms.id_of("cic.TrafficUpdate")
@@ -81,7 +143,18 @@ def load_track(
     lon: list[float] = []
     gnss_speed: list[tuple[float, float]] = []
     last_mode: int | None = None
-    for env in read_recording(rec, strict=False):
+    envelopes = read_recording(rec, strict=True)
+    while True:
+        try:
+            env = next(envelopes)
+        except StopIteration:
+            break
+        except FrameError as exc:
+            if tr.envelopes == 0:
+                raise RecordingError(f"{rec}: not an OD4 recording (no OD4 frame at its start: {exc})") from exc
+            tr.stopped = str(exc)
+            log.warning("recording %s: stopped after %d envelopes: %s", rec, tr.envelopes, exc)
+            break
         tr.envelopes += 1
         dt = env.data_type
         try:
@@ -120,14 +193,27 @@ def load_track(
             if int(msg.mode) != last_mode:
                 last_mode = int(msg.mode)
                 tr.modes.append((t, last_mode))
+            if msg.path:
+                tr.controller_paths[str(msg.path)] = tr.controller_paths.get(str(msg.path), 0) + 1
         elif dt == ids["cic.LinkStatus"]:
             rtt = float(msg.stateRtt)
             if math.isfinite(rtt) and rtt > 0:
                 tr.rtt_ms.append(rtt)  # comm_5g's clock runs at the scenario's rate: scenario ms
+                tr.rtt_t.append(t)
+        elif dt == ids["cic.NeighbourState"]:
+            st = msg.status
+            if st.whoami and st.sampleTimestamp > 0:
+                nb = tr.neighbours.setdefault(str(st.whoami), Neighbour())
+                nb.t.append(st.sampleTimestamp * 1e-6)
+                nb.lat.append(float(st.latitude))
+                nb.lon.append(float(st.longitude))
+                nb.length.append(float(st.length))
+                nb.automation.append(int(st.automation))
     if lat:
         order = np.argsort(np.asarray(tr.pos_t), kind="stable")
         tr.pos_t = [tr.pos_t[i] for i in order]
-        tr.pos_p = [float(x) for x in np.asarray(project(np.asarray(lat), np.asarray(lon)), dtype=float)[order]]
+        tr.lat = [lat[i] for i in order]
+        tr.lon = [lon[i] for i in order]
     if not tr.speed_t and gnss_speed:  # no CAN speed: the receiver's
         tr.speed_t, tr.speed_v = [t for t, _ in gnss_speed], [v for _, v in gnss_speed]
     return tr
@@ -154,8 +240,34 @@ class Crossing:
     t0: float  # s since the epoch of t = 0
 
 
+@dataclass(frozen=True)
+class Vehicle:
+    """What the metrics need to know of a recorded vehicle besides its track."""
+
+    whoami: str
+    path: str  # the intersection's path it drove
+    length: float  # m
+    human: bool = False  # human-driven (a member that does not actuate)
+
+
 def crossing_metrics(scenario: Any, tracks: Sequence[Track], *, t_start: float | None = None) -> Crossing:
-    """The simulator's metrics of a recorded crossing (``scenario``: a ``services.common.scenario.Scenario``).
+    """The simulator's metrics of a recorded crossing of ``scenario`` (a ``services.common.scenario.Scenario``):
+    :func:`crossing_metrics_of` with its vehicles, intersection and law."""
+    vehicles = [Vehicle(v.whoami, v.path, float(v.length), bool(v.human)) for v in scenario.vehicles]
+    law = LawConfig.from_mapping(scenario.law, source=scenario.source)
+    return crossing_metrics_of(scenario.intersection, vehicles, law, tracks, t_start=t_start)
+
+
+def crossing_metrics_of(
+    intersection: Any,
+    vehicles: Sequence[Vehicle],
+    law: LawConfig,
+    tracks: Sequence[Track],
+    *,
+    t_start: float | None = None,
+) -> Crossing:
+    """The simulator's metrics of a recorded crossing (``intersection``: a ``services.common.geometry.Intersection``;
+    ``tracks`` with path positions, matched to ``vehicles`` by whoami).
 
     ``t_start`` (s since the epoch) is time zero; default: the first position sample of any vehicle.
     Raises ValueError if a vehicle has no positions.
@@ -163,7 +275,7 @@ def crossing_metrics(scenario: Any, tracks: Sequence[Track], *, t_start: float |
     from services.controller.platoon import MemberInfo, virtual_platoon_order
     from tools.analysis.metrics import SimResult, compute_metrics
 
-    names = [v.whoami for v in scenario.vehicles]
+    names = [v.whoami for v in vehicles]
     by_name = {tr.whoami: tr for tr in tracks}
     missing = [n for n in names if not by_name.get(n) or not by_name[n].pos_t]
     if missing:
@@ -182,8 +294,8 @@ def crossing_metrics(scenario: Any, tracks: Sequence[Track], *, t_start: float |
     a = np.empty_like(v)
     for i, tr in enumerate(trs):
         a[:, i] = resample(grid, tr.accel_t, tr.accel_a) if tr.accel_t else np.gradient(v[:, i], grid)
-    paths = [scenario.intersection.path(vs.path) for vs in scenario.vehicles]
-    length = np.array([vs.length for vs in scenario.vehicles])
+    paths = [intersection.path(vs.path) for vs in vehicles]
+    length = np.array([vs.length for vs in vehicles], dtype=float)
     ca_entry = np.array([float(pth.ca_entry) for pth in paths])
     ca_exit = np.array([float(pth.ca_exit) for pth in paths])
     # the platoon order the controllers used: their ranks when all of them had one; else from the start
@@ -201,12 +313,12 @@ def crossing_metrics(scenario: Any, tracks: Sequence[Track], *, t_start: float |
         order=np.asarray([order], dtype=np.intp),
         names=names,
         length=length,
-        human=np.array([vs.human for vs in scenario.vehicles]),
+        human=np.array([vs.human for vs in vehicles], dtype=bool),
         ca_entry=ca_entry,
         ca_exit=ca_exit,
         p0=p[:1],
         v0=v[:1],
-        law=LawConfig.from_mapping(scenario.law, source=scenario.source),
+        law=law,
     )
     metrics = compute_metrics(res)[0]
     return Crossing(metrics, t, p, v, a, order, float(t0))
