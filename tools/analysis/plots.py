@@ -6,15 +6,19 @@ recordings (resampled onto one time base); :func:`plot_sim_result` adapts a simu
 Files written: ``timeseries.png`` (positions with the conflict-area bounds, speeds, accelerations and
 spacing errors, with lines where vehicles enter / leave the conflict area) and ``phase_plane.png``
 (each follower's position against the first vehicle's, with the collision rectangle and the uncontrolled
-trajectories, initial speeds held, dashed).
+trajectories, initial speeds held, dashed).  From recordings, also :func:`plot_state_rtt` (``state_rtt.png``:
+each vehicle's state RTT over time, as its comm_5g published it in ``cic.LinkStatus``) and
+:func:`plot_ca_occupancy` (``ca_occupancy.png``: who is inside the conflict area when, one bar per vehicle,
+overlaps in red).
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path as FsPath
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -25,7 +29,7 @@ from services.controller.law import LawConfig
 if TYPE_CHECKING:
     from tools.analysis.metrics import SimResult
 
-__all__ = ["ca_occupancy_intervals", "plot_crossing", "plot_sim_result"]
+__all__ = ["ca_occupancy_intervals", "plot_ca_occupancy", "plot_crossing", "plot_sim_result", "plot_state_rtt"]
 
 log = logging.getLogger(__name__)
 
@@ -184,3 +188,95 @@ def plot_sim_result(res: SimResult, out_dir: str | FsPath, run: int = 0, prefix:
         title=f"virtual platoon {' > '.join(res.names[i] for i in res.order[run])} ({res.law.topology})",
         prefix=prefix,
     )
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_state_rtt(
+    series: Mapping[str, tuple[Sequence[float], Sequence[float]]],
+    out_dir: str | FsPath,
+    *,
+    title: str = "",
+    prefix: str = "",
+) -> FsPath:
+    """``state_rtt.png``: ``{whoami: (times s, state RTT ms)}``, one line per vehicle (a note if none has any)."""
+    plt = _pyplot()
+    out = FsPath(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(9, 4))
+    drawn = 0
+    for name, (ts, rtt) in series.items():
+        if len(ts):
+            ax.plot(np.asarray(ts, dtype=float), np.asarray(rtt, dtype=float), lw=0.9, label=name)
+            drawn += 1
+    if drawn:
+        ax.legend(loc="upper right", fontsize=8)
+        ax.set_ylim(bottom=0.0)
+    else:
+        ax.text(0.5, 0.5, "no state RTT recorded (no cic.LinkStatus)", ha="center", va="center", transform=ax.transAxes)
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("state RTT [ms]")
+    ax.grid(True, alpha=0.3)
+    ax.set_title(title or "state RTT (comm_5g's cic.LinkStatus)")
+    fig.tight_layout()
+    f = out / f"{prefix}state_rtt.png"
+    fig.savefig(f, dpi=110)
+    plt.close(fig)
+    return f
+
+
+def plot_ca_occupancy(
+    occupancy: Sequence[Mapping[str, Any]],
+    t_end: float,
+    out_dir: str | FsPath,
+    *,
+    title: str = "",
+    prefix: str = "",
+) -> FsPath:
+    """``ca_occupancy.png``: a bar per vehicle from entering the conflict area (front in) to leaving it (rear
+    out), from ``metrics.json``'s ``ca_occupancy`` (``[{vehicle, enter_s, exit_s}]``, None: never / not left,
+    drawn to ``t_end`` and hatched); where two bars overlap in time, that span is red."""
+    plt = _pyplot()
+    out = FsPath(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rows = list(occupancy)
+    fig, ax = plt.subplots(figsize=(9, 1.2 + 0.6 * max(len(rows), 1)))
+    spans: list[tuple[float, float]] = []
+    for k, o in enumerate(rows):
+        enter, leave = o.get("enter_s"), o.get("exit_s")
+        if enter is None:
+            ax.text(0.0, k, "  did not enter", va="center", fontsize=8)
+            spans.append((math.inf, math.inf))
+            continue
+        end = float(t_end) if leave is None else float(leave)
+        ax.broken_barh(
+            [(float(enter), end - float(enter))],
+            (k - 0.35, 0.7),
+            facecolors="tab:blue",
+            hatch="//" if leave is None else None,
+        )
+        spans.append((float(enter), end))
+    for i in range(len(spans)):
+        for j in range(i + 1, len(spans)):
+            lo, hi = max(spans[i][0], spans[j][0]), min(spans[i][1], spans[j][1])
+            if lo < hi:
+                ax.axvspan(lo, hi, color="tab:red", alpha=0.35, zorder=0)
+    ax.set_yticks(range(len(rows)), [str(o.get("vehicle", "?")) for o in rows])
+    ax.set_ylim(-0.7, len(rows) - 0.3)
+    ax.invert_yaxis()
+    ax.set_xlim(0.0, max(float(t_end), 1.0))
+    ax.set_xlabel("time [s]  (red: two vehicles inside at once; hatched: not left)")
+    ax.grid(True, axis="x", alpha=0.3)
+    ax.set_title(title or "conflict-area occupancy")
+    fig.tight_layout()
+    f = out / f"{prefix}ca_occupancy.png"
+    fig.savefig(f, dpi=110)
+    plt.close(fig)
+    return f
