@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "actuation": ("services.actuation.service:main", "acceleration requests to CAN, with limits and a watchdog"),
     "vehicle-sim": ("services.vehicle_sim.service:main", "one simulated vehicle speaking NMEA and CAN"),
     "demo": ("tools.demo.main:main", "the paper's three-vehicle crossing, live, as local processes"),
+    "report": ("tools.analysis.report:main", "metrics.json and the figures of a crossing from its recordings"),
     "vehicle": ("tools.containers.vehicle:main", "a vehicle's containers: status, swap"),
     "fleet": ("tools.containers.fleet:main", "bring a fleet scenario up or down with Docker"),
 }

@@ -91,7 +91,8 @@ class Track:
     def project(self, project: Any) -> None:
         """Fill in the path positions: ``project(lat, lon)`` gives the path position of WGS84 fixes."""
         if self.lat:
-            self.pos_p = [float(x) for x in np.asarray(project(np.asarray(self.lat), np.asarray(self.lon)), dtype=float)]
+            pos = np.asarray(project(np.asarray(self.lat), np.asarray(self.lon)), dtype=float)
+            self.pos_p = [float(x) for x in pos]
         else:
             self.pos_p = []
 

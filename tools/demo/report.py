@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Sequence
 from typing import Any
 
 from services.common import lan
@@ -26,106 +25,42 @@ def _expected_order(scenario: Any) -> list[str]:
 
 
 def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True) -> dict[str, Any]:
-    """metrics.json and the figures from the recordings; returns the metrics."""
-    from services.controller.law import LawConfig
-    from tools.analysis.recordings import crossing_metrics, load_track
+    """metrics.json and the figures from the recordings; returns the metrics.
 
-    tracks = []
-    for v in plan.vehicles:
-        rec = plan.rec_file(v)
+    The analysis is ``cic report --scenario``'s (:mod:`tools.analysis.report`: the same reading, the same
+    identification of each recording's vehicle, the same metrics and figures); the run's own facts are added
+    (the emulated link, wall time, time scale, the expected order, each vehicle's CID)."""
+    from services.controller.law import LawConfig
+    from tools.analysis.report import analyse_recordings, identify, read_tracks
+
+    recs = [plan.rec_file(v) for v in plan.vehicles]
+    for rec in recs:
         if not rec.exists():
             raise ValueError(f"no recording {rec}")
-        path_name = v.path
-        tracks.append(
-            load_track(
-                rec,
-                v.whoami,
-                lambda la, lo, pn=path_name: scenario.intersection.path_position(pn, la, lo),
-                gnss_id=lan.GNSS,
-                can_id=lan.CAN,
-                controller_id=lan.CONTROLLER,
-            )
-        )
-    crossing = crossing_metrics(scenario, tracks)
+    tracks = read_tracks(recs, gnss_id=lan.GNSS, can_id=lan.CAN, controller_id=lan.CONTROLLER)
+    vehicles = identify(recs, tracks, scenario.intersection, scenario=scenario)
+    for rv, v in zip(vehicles, plan.vehicles, strict=True):
+        if rv.vehicle.whoami != v.whoami:
+            raise ValueError(f"{rv.recording} is {v.whoami}'s recording, but holds {rv.vehicle.whoami}'s track")
     law = LawConfig.from_mapping(scenario.law, source=scenario.source)
-    rates = {tr.whoami: _rate_hz(tr.update_t) for tr in tracks}
-    rtts = {tr.whoami: _rtt_summary(tr.rtt_ms) for tr in tracks}
-    measured_rates = sorted(r for r in rates.values() if r is not None)
-    measured_rtts = sorted(float(r["p50"]) for r in rtts.values() if r["p50"] is not None)
+    common = analyse_recordings(vehicles, tracks, scenario.intersection, law, plan.out, name=scenario.name, plots=plots)
     metrics: dict[str, Any] = {
-        "scenario": scenario.name,
-        "law": {k: getattr(law, k) for k in law.__dataclass_fields__},
+        **common,
         "comm": {
             "hermes": "cic hermes (local)",
             "link": {**dataclasses.asdict(plan.link), "emulated": plan.link.emulated},
-            # what the vehicles saw: traffic updates on their LAN, and comm_5g's state RTT (scenario time)
-            "update_rate_hz_measured": measured_rates[len(measured_rates) // 2] if measured_rates else None,
-            "state_rtt_ms_measured": measured_rtts[len(measured_rtts) // 2] if measured_rtts else None,
+            **common["comm"],
         },
-        "source": "recordings",
-        **crossing.metrics,
         "wall_time_s": round(wall_s, 3),
         "time_scale": plan.time_scale,
         "expected_order": _expected_order(scenario),
-        "vehicles": {
-            tr.whoami: {
-                "cid": v.cid,
-                "recording": plan.rec_file(v).name,
-                "envelopes": tr.envelopes,
-                "positions": len(tr.pos_t),
-                "state_rtt_ms": rtts[tr.whoami],
-                "update_rate_hz": rates[tr.whoami],
-                "modes": [{"t": round(t - crossing.t0, 3), "mode": m} for t, m in tr.modes][:50],
-            }
-            for tr, v in zip(tracks, plan.vehicles, strict=True)
-        },
         "hermes_log": "hermes.log",
     }
-    if plots:
-        from tools.analysis.plots import plot_crossing
-
-        names = [vs.whoami for vs in scenario.vehicles]
-        files = plot_crossing(
-            crossing.t,
-            crossing.p,
-            crossing.v,
-            crossing.a,
-            names,
-            [vs.length for vs in scenario.vehicles],
-            [float(scenario.intersection.path(vs.path).ca_entry) for vs in scenario.vehicles],
-            [float(scenario.intersection.path(vs.path).ca_exit) for vs in scenario.vehicles],
-            plan.out,
-            order=crossing.order,
-            law_cfg=law,
-            human=[vs.human for vs in scenario.vehicles],
-            title=f"recorded: virtual platoon {' > '.join(names[i] for i in crossing.order)}",
-        )
-        metrics["plots"] = [f.name for f in files]
+    for v in plan.vehicles:
+        metrics["vehicles"][v.whoami] = {"cid": v.cid, **metrics["vehicles"][v.whoami]}
     with open(plan.out / "metrics.json", "w", encoding="utf-8") as fh:
         json.dump(metrics, fh, indent=2)
     return metrics
-
-
-def _rate_hz(times: Sequence[float]) -> float | None:
-    """Messages per (scenario) second over the recording."""
-    if len(times) < 2:
-        return None
-    span = max(times) - min(times)
-    return round((len(times) - 1) / span, 3) if span > 0 else None
-
-
-def _rtt_summary(values: Sequence[float]) -> dict[str, float | int | None]:
-    if not values:
-        return {"count": 0, "p50": None, "p99": None, "max": None}
-    from services.common.stats import percentile
-
-    srt = sorted(values)
-    return {
-        "count": len(srt),
-        "p50": round(percentile(srt, 50), 3),
-        "p99": round(percentile(srt, 99), 3),
-        "max": round(srt[-1], 3),
-    }
 
 
 def verdict(metrics: dict[str, Any]) -> tuple[bool, str]:

@@ -104,7 +104,7 @@ def test_the_demo_reaches_the_formation_before_the_conflict_area(tmp_path: Path,
     assert comm["link"]["emulated"] == bool(rtt_ms)
     assert 19.0 <= comm["update_rate_hz_measured"] <= 21.0
     assert rtt_ms <= comm["state_rtt_ms_measured"] <= rtt_ms + 10.0 + 50.0 + 30.0
-    assert {p for p in metrics["plots"]} == {"timeseries.png", "phase_plane.png"}
+    assert set(metrics["plots"]) == {"timeseries.png", "phase_plane.png", "state_rtt.png", "ca_occupancy.png"}
     for p in metrics["plots"]:
         assert (out / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
