@@ -14,7 +14,8 @@ Without it the law is :class:`~services.controller.law.LawConfig`'s defaults, an
   (``cic.NeighbourState``, never replayed on its own LAN); the one whose positions lie on this recording's GNSS
   track (median within :data:`SAME_VEHICLE_MAX_M`) is it.  With no such status: the file's name;
 * its path: the one its controller drove (``cic.ControllerState.path``), else the intersection's path nearest
-  to its GNSS track; either way that track must lie within :data:`NEAREST_PATH_MAX_M` of it;
+  to its GNSS track along which it moved forward; either way that track must lie within
+  :data:`NEAREST_PATH_MAX_M` of it;
 * its length: what it published to Hermes (``VehicleStatus.length`` in the others' recordings), else
   :data:`DEFAULT_LENGTH_M`; human-driven if it said so (``automation`` 2) or its controller was passive (mode 4).
 
@@ -250,7 +251,8 @@ def identify(
 
 
 def _path_of(rec: Path, tr: Track, intersection: Any, e: FloatArray, n: FloatArray) -> tuple[str, str]:
-    """The path the controller said it drove, else the one nearest the GNSS track."""
+    """The path the controller said it drove, else the nearest one along which the vehicle moved forward
+    (two directions of one road are two paths on the same line; only one of them has the track's direction)."""
     if tr.controller_paths:
         name = max(tr.controller_paths.items(), key=lambda kv: kv[1])[0]
         if name not in intersection.paths:
@@ -259,8 +261,13 @@ def _path_of(rec: Path, tr: Track, intersection: Any, e: FloatArray, n: FloatArr
                 f"(its paths: {', '.join(intersection.paths)})"
             )
         return name, "controller"
-    dists = {name: _path_distance(intersection, name, e, n) for name in intersection.paths}
-    return min(dists, key=lambda k: dists[k]), "nearest path"
+    scored = []
+    for name in intersection.paths:
+        s = np.asarray(intersection.path(name).project(e, n), dtype=float)
+        forward = bool(s[-1] - s[0] > 0.0)
+        dist = _path_distance(intersection, name, e, n)
+        scored.append((dist > NEAREST_PATH_MAX_M, not forward, dist, name))
+    return min(scored)[3], "nearest path"
 
 
 # --- the analysis ----------------------------------------------------------------------------------

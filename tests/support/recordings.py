@@ -1,0 +1,98 @@
+"""A simulated crossing written as each vehicle's LAN recording: what our services put on the LAN, from
+the ideal simulator's run of the paper's scenario (so tests know the truth the recordings must give back).
+
+Per vehicle, at 20 Hz: can_proxy's speed and acceleration (senderStamp 1), the controller's ControllerState
+(3), comm_5g's LinkStatus and TrafficUpdate (4) and one NeighbourState per other vehicle (senderStamp its
+nodeId, the status as that vehicle sent it); at 10 Hz gnss_proxy's fix (0).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+from odvd import Envelope, TimeStamp, default_message_set
+from odvd.rec import RecordingWriter
+from services.common import lan
+from services.common.scenario import Scenario
+from tools.analysis.metrics import SimResult
+from tools.sim.ideal import simulate
+
+REPO = Path(__file__).resolve().parents[2]
+SCENARIO_FILE = REPO / "scenarios" / "astazero.yaml"
+INTERSECTION_FILE = REPO / "scenarios" / "astazero-intersection.yaml"
+SCENARIO = Scenario.load(SCENARIO_FILE)
+T0 = 1_800_000_000.0  # sample time of the simulation's t = 0
+DURATION_S = 35.0
+MS = default_message_set()
+
+
+@functools.cache
+def simulated_run() -> SimResult:
+    return simulate(SCENARIO, duration_s=DURATION_S)
+
+
+def rtt_ms(i: int, t: float) -> float:
+    """The state RTT vehicle ``i``'s comm_5g reports at scenario time ``t``."""
+    return 30.0 + 10.0 * i + 8.0 * math.sin(0.5 * t + i)
+
+
+def _env(name: str, stamp: int, ts: TimeStamp, **fields: object) -> Envelope:
+    return MS.envelope(MS.new(name, **fields), sender_stamp=stamp, sent=ts, sample=ts)
+
+
+def write_fleet(
+    folder: Path,
+    *,
+    names: Sequence[str] | None = None,
+    controller_path: bool = True,
+) -> list[Path]:
+    """One recording per scenario vehicle in ``folder`` (``names[i]``: its file's name, default
+    ``<WHOAMI>.rec``); ``controller_path``: whether ControllerState says the path.  Returns the files."""
+    res = simulated_run()
+    sc = SCENARIO
+    folder.mkdir(parents=True, exist_ok=True)
+    ranks = {res.names[j]: r for r, j in enumerate(res.order[0])}
+    lat_lon = [sc.intersection.wgs84_at(v.path, res.p[:, 0, i]) for i, v in enumerate(sc.vehicles)]
+    files = []
+    for i, vs in enumerate(sc.vehicles):
+        f = folder / (names[i] if names else f"{vs.whoami}.rec")
+        with RecordingWriter(f) as w:
+            for k in range(0, len(res.t), 5):
+                t = float(res.t[k])
+                ts = TimeStamp.from_float(T0 + t)
+                w.write(_env("opendlv.proxy.GroundSpeedReading", lan.CAN, ts, groundSpeed=float(res.v[k, 0, i])))
+                w.write(_env("opendlv.proxy.AccelerationReading", lan.CAN, ts, accelerationX=float(res.a[k, 0, i])))
+                w.write(
+                    _env(
+                        "cic.ControllerState",
+                        lan.CONTROLLER,
+                        ts,
+                        pathPosition=float(res.p[k, 0, i]),
+                        platoonRank=ranks[vs.whoami],
+                        mode=4 if vs.human else 1,
+                        platoonSize=len(sc.vehicles),
+                        path=vs.path if controller_path else "",
+                    )
+                )
+                if k % 10 == 0:
+                    lat, lon = float(lat_lon[i][0][k]), float(lat_lon[i][1][k])
+                    w.write(_env("opendlv.proxy.GeodeticWgs84Reading", lan.GNSS, ts, latitude=lat, longitude=lon))
+                w.write(_env("cic.TrafficUpdate", lan.COMM_5G, ts, connectedNodes=3, vehicleCount=3))
+                for j, other in enumerate(sc.vehicles):
+                    if j == i:
+                        continue  # comm_5g never replays its own vehicle's status
+                    status = {
+                        "whoami": other.whoami,
+                        "automation": 2 if other.human else 1,
+                        "latitude": float(lat_lon[j][0][k]),
+                        "longitude": float(lat_lon[j][1][k]),
+                        "length": other.length,
+                        "sampleTimestamp": ts.to_micros(),
+                    }
+                    w.write(_env("cic.NeighbourState", j + 1, ts, status=status, nodeId=j + 1, active=True))
+                w.write(_env("cic.LinkStatus", lan.COMM_5G, ts, status=1, stateRtt=rtt_ms(i, t)))
+        files.append(f)
+    return files
