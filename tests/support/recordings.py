@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
+from typing import Any
 
 from odvd import Envelope, TimeStamp, default_message_set
 from odvd.rec import RecordingWriter
@@ -96,3 +97,36 @@ def write_fleet(
                 w.write(_env("cic.LinkStatus", lan.COMM_5G, ts, status=1, stateRtt=rtt_ms(i, t)))
         files.append(f)
     return files
+
+
+#: keys only ``cic report`` writes (what it read), and the scenario's name, which it knows only from a scenario
+REPORT_ONLY = frozenset({"intersection", "recordings", "scenario"})
+
+
+def differences_from_demo(
+    report: Mapping[str, Any], demo: Mapping[str, Any], *, law_keys_differ: Iterable[str] = ()
+) -> list[str]:
+    """Where ``cic report``'s metrics.json (no scenario) and ``cic demo``'s of the same run folder differ,
+    beyond what only one of them knows: the demo's run facts (link, wall time, CIDs, ...), where ``cic report``
+    found each vehicle's facts, and the law settings in ``law_keys_differ`` (the demo's overrides, which no
+    recording holds and which the metrics do not read).  Empty: they agree."""
+    out = [f"{k}: only in cic report" for k in set(report) - REPORT_ONLY - set(demo)]
+    skip = set(law_keys_differ)
+    for key in set(report) - REPORT_ONLY - {"vehicles", "comm", "law"}:
+        if key in demo and report[key] != demo[key]:
+            out.append(f"{key}: report {report[key]!r}, demo {demo[key]!r}")
+    law_r = {k: v for k, v in report["law"].items() if k not in skip}
+    law_d = {k: v for k, v in demo["law"].items() if k not in skip}
+    if law_r != law_d:
+        out.append(f"law: report {law_r}, demo {law_d}")
+    for k, v in report["comm"].items():
+        if demo["comm"].get(k) != v:
+            out.append(f"comm.{k}: report {v!r}, demo {demo['comm'].get(k)!r}")
+    if list(report["vehicles"]) != list(demo["vehicles"]):
+        out.append(f"vehicles: report {list(report['vehicles'])}, demo {list(demo['vehicles'])}")
+    for who, v in report["vehicles"].items():
+        d = demo["vehicles"].get(who, {})
+        for k in set(v) - {"found"}:
+            if d.get(k) != v[k]:
+                out.append(f"vehicles.{who}.{k}: report {v[k]!r}, demo {d.get(k)!r}")
+    return out

@@ -18,6 +18,7 @@ from tests.support.recordings import (
     MS,
     SCENARIO,
     SCENARIO_FILE,
+    differences_from_demo,
     rtt_ms,
     simulated_run,
     write_fleet,
@@ -105,24 +106,12 @@ def test_cic_report_gives_the_demos_metrics_for_the_demos_recordings(tmp_path: P
     assert r.returncode == 0, r.stderr
     assert "XC90: XC90.rec, path west_east, 4.6 m (whoami: neighbour states" in r.stdout
     got = json.loads((out / "metrics.json").read_text())
-    only_report = {"intersection", "recordings", "scenario"}  # what it read; the scenario's name it does not know
-    assert set(got) - only_report <= set(demo)
+    assert differences_from_demo(got, demo) == []
     assert got["scenario"] is None and demo["scenario"] == SCENARIO.name
-    for key in set(got) - only_report - {"vehicles", "comm"}:
-        assert got[key] == demo[key], key
-    assert got["comm"] == {k: demo["comm"][k] for k in ("update_rate_hz_measured", "state_rtt_ms_measured")}
-    assert list(got["vehicles"]) == list(demo["vehicles"])
+    assert {k for k in set(demo) - set(got)} == {"wall_time_s", "time_scale", "expected_order", "hermes_log"}
     for who, v in got["vehicles"].items():
-        d = dict(demo["vehicles"][who])
-        assert d.pop("cid") == plan.vehicles[[p.whoami for p in plan.vehicles].index(who)].cid
-        assert d.pop("found") == {
-            "whoami": "neighbour states",
-            "path": "scenario",
-            "length": "scenario",
-            "human": "scenario",
-        }
-        assert v.pop("found")["path"] == "controller"
-        assert v == d, who
+        assert demo["vehicles"][who]["found"]["path"] == "scenario" and v["found"]["path"] == "controller"
+        assert demo["vehicles"][who]["cid"] == next(p.cid for p in plan.vehicles if p.whoami == who)
     assert got["ca_occupancy"] == demo["ca_occupancy"] and demo["ca_conflicts"] == 0  # not vacuous
 
 

@@ -4,7 +4,8 @@ In real time at 0 ms and at the paper's measured 70 ms state RTT (35 + 35 ms and
 link emulator); the Ctrl-C test faster (``--time-scale 2``: the whole fleet's clocks warped together).  Checked:
 PASS, which is the paper's claim (the crossing order, no overlap in the conflict area, settled before the
 first entry, at least r between the vehicles there), every vehicle subscribed at Hermes, the same figures
-again, independently, from the recordings, what the vehicles measured of the link, and the agreement
+again, independently, from the recordings, ``cic report`` of the run folder (the same metrics, with no
+scenario), what the vehicles measured of the link, and the agreement
 with the deployed-code simulation of the same scenario and delays; no child process left behind, also
 after a Ctrl-C.
 """
@@ -25,6 +26,7 @@ import pytest
 
 from services.common.scenario import Scenario
 from services.controller.law import ROBUST_LAW, LawConfig
+from tests.support.recordings import differences_from_demo
 from tools.analysis.metrics import agreement, compute_metrics
 from tools.analysis.recordings import crossing_metrics, load_track
 from tools.sim.deployed import NetworkModel, RunSpec, simulate_deployed
@@ -124,6 +126,26 @@ def test_the_demo_reaches_the_formation_before_the_conflict_area(tmp_path: Path,
     occ = sorted(again["ca_occupancy"], key=lambda o: o["enter_s"])
     assert all(a["exit_s"] <= b["enter_s"] for a, b in zip(occ, occ[1:], strict=False))
     assert again["settled_before_ca"]
+
+    # cic report of the run folder, given no scenario: the demo's metrics (one analysis), each recording's
+    # vehicle told from the recordings (the statuses the others relayed), the law's defaults but for the
+    # demo's robust overrides, which no recording holds
+    rep = tmp_path / "report"
+    inter = REPO / "scenarios" / "astazero-intersection.yaml"
+    r = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "report", str(out), "--intersection", str(inter), "--out", str(rep)],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
+    assert r.returncode == 0, r.stderr
+    reported = json.loads((rep / "metrics.json").read_text())
+    assert differences_from_demo(reported, metrics, law_keys_differ=ROBUST_LAW) == []
+    assert {w: v["found"]["whoami"] for w, v in reported["vehicles"].items()} == dict.fromkeys(
+        EXPECTED, "neighbour states"
+    )
 
     # the deployed-code simulation of the same scenario and link agrees with the live run
     law = LawConfig.from_mapping({**SCENARIO.law, **ROBUST_LAW})
