@@ -355,6 +355,12 @@ class LinkStatus(Protocol):
     clockReason: str
     """string [id = 13]: why the clock is not ok ("" when it is)"""
 
+    nodeId: int
+    """uint32 [id = 14]: the nodeId of Hermes' SubscribeAck on a subscribed link (0: none is)"""
+
+    subscriptionError: str
+    """string [id = 15]: why no link is subscribed: Hermes' refusal, no SubscribeAck, cannot"""
+
     def __init__(
         self,
         *,
@@ -371,6 +377,8 @@ class LinkStatus(Protocol):
         clockUncertainty: float = ...,
         clockStatus: int = ...,
         clockReason: str = ...,
+        nodeId: int = ...,
+        subscriptionError: str = ...,
     ) -> None: ...
 
 

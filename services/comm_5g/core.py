@@ -617,6 +617,7 @@ class Comm5GCore:
         n, p50, p99 = self.rtt.stats(now)
         ctx = self.replayer.context
         clock = self.clock.estimate(now)
+        node_id, subscription_error = self._subscription()
         msg = self._ls_cls(
             status=1 if up else 0,
             stateRtt=self.rtt.latest_ms,
@@ -631,12 +632,21 @@ class Comm5GCore:
             clockUncertainty=clock.uncertainty_ms if math.isfinite(clock.uncertainty_ms) else -1.0,
             clockStatus=int(clock.status),
             clockReason=clock.reason,
+            nodeId=node_id,
+            subscriptionError=subscription_error,
         )
         self.counters_["link_status_sent"] += 1
         if not up:
             self._last_inactive = now
             self.counters_["link_status_inactive_sent"] += 1
         return self.ms.envelope(msg, sender_stamp=self.config.sender_stamp, sent=now_ts)
+
+    def _subscription(self) -> tuple[int, str]:
+        """(nodeId of the first subscribed link, "") or, with none subscribed, (0, the first link error there is)."""
+        for info in self.links:
+            if info.state == "subscribed":
+                return info.node_id, ""
+        return 0, next((info.last_error for info in self.links if info.last_error), "")
 
     def poll(self, now: float, now_ts: TimeStamp) -> Output:
         """Timeouts: the inactive LinkStatus repeated, silent links and late SubscribeAcks to drop."""

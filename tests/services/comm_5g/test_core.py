@@ -121,8 +121,8 @@ def test_subscribe_ack_then_updates_make_the_link_active() -> None:
     info = core.links[0]
     assert info.state == "subscribed" and info.node_id == 1 and info.server_epoch == 7
     assert core.next_sequence == 0  # a new subscription of the vehicle: localSequence starts again
-    # subscribed, but no update yet: not active, and the LAN is told so at once
-    assert [ls.status for ls in link_status(out)] == [0]
+    # subscribed, but no update yet: not active, and the LAN is told so at once, with the nodeId Hermes gave
+    assert [(ls.status, ls.nodeId, ls.subscriptionError) for ls in link_status(out)] == [(0, 1, "")]
     with_position(core, rig.clock)
     assert rig.send_status(core) == 1
     rig.clock.t += 0.05
@@ -159,8 +159,11 @@ def test_a_refused_duplicate_whoami_is_counted_and_retries_within_a_second() -> 
     out = rig.connect(twin)
     assert out.close  # Hermes refused: close once it has
     assert rig.closed(twin) == CLOSE_DUPLICATE
-    delay, _ = twin.link_down(0, rig.clock.t, rig.clock.ts(), close_code=CLOSE_DUPLICATE)
+    delay, down = twin.link_down(0, rig.clock.t, rig.clock.ts(), close_code=CLOSE_DUPLICATE)
     assert 0 < delay <= 1.0
+    # the LAN learns at once that no link is subscribed, and why
+    [ls] = link_status(down)
+    assert ls.status == 0 and ls.nodeId == 0 and ls.subscriptionError.startswith("rejected (4409): ")
     c = twin.counters(rig.clock.t)
     assert c["rejected_duplicate"] == 1 and c["rejected"] == 1
     assert "rejected (4409)" in twin.links[0].last_error
