@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "actuation": ("services.actuation.service:main", "acceleration requests to CAN, with limits and a watchdog"),
     "vehicle-sim": ("services.vehicle_sim.service:main", "one simulated vehicle speaking NMEA and CAN"),
     "demo": ("tools.demo.main:main", "the paper's three-vehicle crossing, live, as local processes"),
-    "vehicle": ("tools.containers.vehicle:main", "a vehicle's containers: status, swap"),
+    "vehicle": ("tools.containers.vehicle:main", "a vehicle's containers (status, swap) and its pre-flight check"),
     "fleet": ("tools.containers.fleet:main", "bring a fleet scenario up or down with Docker"),
 }
 

@@ -1,10 +1,14 @@
-"""``cic vehicle status|swap``: a vehicle's containers through the docker SDK.
+"""``cic vehicle status|swap|check``: a vehicle's containers through the docker SDK, and its pre-flight check.
 
 ``cic vehicle status`` lists the vehicle's containers (the ``cic.service`` label), their state, health,
 restarts, and each service's OD4 message rates, measured from the service runtime's health record (the
 counters of its OD4 session) sampled twice, ``--interval`` s apart.  Images that keep no cic health record
 (an OpenDLV device image) show ``-``; ``--listen ADDR`` also joins the vehicle's OD4 session on the
 interface address ADDR and counts what each sender puts on the LAN.
+
+``cic vehicle check --cid N --intersection FILE`` is the pre-flight check (see :mod:`tools.preflight`): it
+listens on the vehicle LAN for ``--seconds`` and prints one ok/FAIL line per check (GNSS fix, on a path,
+CAN vs GNSS speed, actuation, 5G link, Hermes subscription, clock offset); it needs no Docker.
 
 ``cic vehicle swap SERVICE IMAGE [--command ARG...]`` replaces one service's container (see
 :mod:`tools.containers.swap`); the vehicle's other containers keep running.  ``--command`` takes every
@@ -51,7 +55,11 @@ RATE_KEYS = ("sent", "received")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cic vehicle", description="a vehicle's containers: status, swap")
+    from tools.preflight import add_arguments as add_check_arguments
+
+    p = argparse.ArgumentParser(
+        prog="cic vehicle", description="a vehicle's containers: status, swap; its pre-flight check on the LAN"
+    )
     p.add_argument("--project", default=None, help="compose project (default: $COMPOSE_PROJECT_NAME or the only one)")
     p.add_argument("--vehicle", default=None, help="whoami of the vehicle (needed in a fleet project)")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -81,6 +89,10 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="new command: every argument after --command",
     )
+    ck = sub.add_parser(
+        "check", help="pre-flight check on the vehicle LAN (no Docker): one ok/FAIL line per check, exit 0 if all pass"
+    )
+    add_check_arguments(ck)
     return p
 
 
@@ -264,6 +276,13 @@ def _swap(cl: DockerClient, args: argparse.Namespace) -> int:
 
 def main(argv: Sequence[str]) -> int:
     args = build_parser().parse_args(_normalise(list(argv)))
+    if args.cmd == "check":
+        from tools.preflight import run as run_check
+
+        try:
+            return run_check(args)
+        except KeyboardInterrupt:
+            return 130
     try:
         cl = connect()
         return _status(cl, args) if args.cmd == "status" else _swap(cl, args)

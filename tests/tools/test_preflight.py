@@ -1,0 +1,251 @@
+"""``cic vehicle check``'s pure core: recorded LAN messages and the time in, one result per check out (no sockets).
+
+A healthy vehicle is recorded first (XC90 on west_east at 9.7 m/s, every service talking at its rate); each
+case then breaks one thing and expects that check to fail with its reason while the others keep passing.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from odvd import default_message_set
+from services.common.geometry import Intersection
+from tools.containers.vehicle import main as vehicle_main
+from tools.preflight import (
+    ACTUATION_MAX_AGE_S,
+    FIX_MAX_AGE_S,
+    LanRecord,
+    Limits,
+    format_results,
+    run_checks,
+)
+
+REPO = Path(__file__).resolve().parents[2]
+INTERSECTION_FILE = REPO / "scenarios" / "astazero-intersection.yaml"
+INTER = Intersection.load(INTERSECTION_FILE)
+MS = default_message_set()
+NOW = 1_800_000_000.0
+WINDOW = 3.0
+NAMES = ["gnss fix", "on path", "speed", "actuation", "5g link", "subscription", "clock"]
+
+
+def link_status(**kw: Any) -> Any:
+    fields: dict[str, Any] = dict(
+        status=1,
+        stateRtt=3.2,
+        stateRttP50=3.0,
+        stateRttP99=5.5,
+        activeLinks=1,
+        serverEpoch=77,
+        clockOffset=12_345,
+        clockUncertainty=1.5,
+        clockStatus=1,
+        nodeId=2,
+    )
+    fields.update(kw)
+    return MS.new("cic.LinkStatus", **fields)
+
+
+def record(
+    *,
+    p0: float = -200.0,
+    speed: float = 9.7,
+    can_speed: float | None = None,
+    fix: Callable[[float, float], tuple[float, float]] | None = None,
+    fix_lag: float = 0.05,
+    gnss_until: float = NOW,
+    can_until: float = NOW,
+    actuation_until: float = NOW,
+    actuation: tuple[int, str] = (0, ""),
+    link: Any = None,
+    link_at: float = NOW - 0.02,
+) -> LanRecord:
+    """What a healthy vehicle sends over WINDOW s up to NOW; the arguments break one part of it."""
+    rec = LanRecord()
+    t0 = NOW - WINDOW
+    for k in range(int(WINDOW * 10)):  # gnss_proxy: 10 Hz fixes and speeds
+        at = t0 + 0.1 * k + 0.01
+        if at > gnss_until:
+            break
+        p = p0 + speed * (at - t0)
+        lat, lon = INTER.wgs84_at("west_east", p) if fix is None else fix(at, p)
+        rec.observe(
+            "opendlv.proxy.GeodeticWgs84Reading",
+            0,
+            MS.new("opendlv.proxy.GeodeticWgs84Reading", latitude=lat, longitude=lon),
+            at=at,
+            sample=at - fix_lag,
+        )
+        rec.observe(
+            "opendlv.proxy.GroundSpeedReading",
+            0,
+            MS.new("opendlv.proxy.GroundSpeedReading", groundSpeed=speed),
+            at=at,
+            sample=at - fix_lag,
+        )
+    for k in range(int(WINDOW * 50)):  # can_proxy and actuation: 50 Hz
+        at = t0 + 0.02 * k + 0.005
+        if at <= can_until:
+            v = speed + 0.02 if can_speed is None else can_speed
+            msg = MS.new("opendlv.proxy.GroundSpeedReading", groundSpeed=v)
+            rec.observe("opendlv.proxy.GroundSpeedReading", 1, msg, at=at, sample=at)
+        if at <= actuation_until:
+            st = MS.new("cic.ActuationStatus", state=actuation[0], fault=actuation[1])
+            rec.observe("cic.ActuationStatus", 2, st, at=at, sample=at)
+    rec.observe("cic.LinkStatus", 4, link if link is not None else link_status(), at=link_at, sample=link_at)
+    return rec
+
+
+def results(rec: LanRecord, **kw: Any) -> dict[str, Any]:
+    out = run_checks(rec, NOW, INTER, window=WINDOW, **kw)
+    assert [r.name for r in out] == NAMES
+    return {r.name: r for r in out}
+
+
+def test_a_healthy_vehicle_passes_every_check_and_each_line_says_why() -> None:
+    got = results(record())
+    assert all(r.ok for r in got.values()), [r for r in got.values() if not r.ok]
+    assert "10 fixes/s" in got["gnss fix"].reason
+    assert got["on path"].reason.startswith("0.0 m from west_east, path position -171")
+    assert "CAN 9.72 m/s, GNSS 9.70 m/s: median difference 0.02 m/s over 30 pairs (limit 0.97)" in got["speed"].reason
+    assert got["actuation"].reason == "armed, watchdog fed, 50 statuses/s"
+    assert got["5g link"].reason == "up, 1 active link, state RTT 3.2 ms (p50 3.0, p99 5.5 ms)"
+    assert got["subscription"].reason == "Hermes accepted: nodeId 2, serverEpoch 77"
+    assert got["clock"].reason == "offset to Hermes +12.345 ms +- 1.5 ms (limit 120 ms)"
+    lines = format_results(list(got.values()))
+    assert all(line.startswith("ok    ") for line in lines) and len(lines) == 7
+
+
+def _jump(at: float, p: float) -> tuple[float, float]:
+    return INTER.wgs84_at("west_east", p + (300.0 if at > NOW - 1.0 else 0.0))
+
+
+CASES: list[tuple[str, dict[str, Any], str, str]] = [
+    # (id, how the record is broken, the check that fails, what its reason says)
+    ("gnss-silent", dict(gnss_until=NOW - WINDOW), "gnss fix", "no GeodeticWgs84Reading from gnss_proxy"),
+    ("gnss-stale", dict(gnss_until=NOW - 1.5), "gnss fix", f"ago (limit {FIX_MAX_AGE_S:g} s)"),
+    ("gnss-null-island", dict(fix=lambda at, p: (0.0, 0.0)), "gnss fix", "0, 0"),
+    ("gnss-out-of-range", dict(fix=lambda at, p: (91.0, 12.0)), "gnss fix", "out of range"),
+    ("gnss-lag", dict(fix_lag=5.0), "gnss fix", "5.0 s after its fix time"),
+    ("gnss-jump", dict(fix=_jump), "gnss fix", "position jumped 300 m"),
+    (
+        "off-path",
+        dict(fix=lambda at, p: INTER.to_wgs84(20.0, -100.0)),
+        "on path",
+        "20.0 m from the nearest path south_north",
+    ),
+    ("beyond-the-end", dict(p0=430.0), "on path", "from the nearest path"),
+    ("can-silent", dict(can_until=NOW - WINDOW), "speed", "no CAN GroundSpeedReading (senderStamp 1)"),
+    ("can-stale", dict(can_until=NOW - 2.0), "speed", "latest CAN GroundSpeedReading (senderStamp 1) arrived 2.0"),
+    ("speeds-disagree", dict(can_speed=8.0), "speed", "CAN 8.00 m/s, GNSS 9.70 m/s disagree: median difference 1.70"),
+    ("actuation-silent", dict(actuation_until=NOW - WINDOW), "actuation", "no cic.ActuationStatus"),
+    ("actuation-stopped", dict(actuation_until=NOW - 1.0), "actuation", "stopped: latest ActuationStatus 1.0 s ago"),
+    ("watchdog", dict(actuation=(2, "watchdog: no acceleration request")), "actuation", "watchdog tripped: watchdog:"),
+    ("disarmed", dict(actuation=(1, "driver override")), "actuation", "disarmed: driver override"),
+    ("dry-run-watchdog", dict(actuation=(3, "watchdog: no acceleration request")), "actuation", "dry run, but"),
+    ("actuation-unknown", dict(actuation=(9, "")), "actuation", "unknown state 9"),
+    ("link-down", dict(link=link_status(status=0, activeLinks=0)), "5g link", "down (0 active links"),
+    ("no-rtt", dict(link=link_status(stateRtt=0.0)), "5g link", "up (1 active link), but no state RTT measured yet"),
+    (
+        "refused",
+        dict(link=link_status(status=0, nodeId=0, subscriptionError="rejected (4401): bad token")),
+        "subscription",
+        "not subscribed: rejected (4401): bad token",
+    ),
+    ("no-attempt-yet", dict(link=link_status(status=0, nodeId=0)), "subscription", "no attempt has ended yet"),
+    ("clock-unknown", dict(link=link_status(clockStatus=0)), "clock", "unknown: no round trip yet"),
+    (
+        "clock-uncertain",
+        dict(link=link_status(clockStatus=2, clockUncertainty=150.0, clockReason="round trips too slow")),
+        "clock",
+        "uncertain: offset to Hermes +12.345 ms +- 150.0 ms (round trips too slow)",
+    ),
+    ("clock-jumped", dict(link=link_status(clockStatus=3, clockReason="stepped 50 ms")), "clock", "jumped:"),
+]
+
+
+@pytest.mark.parametrize(("broken", "check", "reason"), [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+def test_each_fault_fails_its_check_with_the_reason(broken: dict[str, Any], check: str, reason: str) -> None:
+    got = results(record(**broken))
+    assert not got[check].ok, got[check]
+    assert reason in got[check].reason, got[check].reason
+
+
+@pytest.mark.parametrize(
+    "broken",
+    [dict(can_until=NOW - 2.0), dict(actuation=(1, "driver override")), dict(link=link_status(clockStatus=0))],
+    ids=["can", "actuation", "clock"],
+)
+def test_one_fault_leaves_the_gnss_and_path_checks_passing(broken: dict[str, Any]) -> None:
+    got = results(record(**broken))
+    assert got["gnss fix"].ok and got["on path"].ok
+
+
+def test_the_link_checks_without_a_fresh_link_status_all_fail_and_say_so() -> None:
+    for rec in (record(link_at=NOW - 2.0), LanRecord()):
+        got = results(rec)
+        for name in ("5g link", "subscription", "clock"):
+            assert not got[name].ok
+        assert "cic.LinkStatus" in got["clock"].reason
+    assert "no cic.LinkStatus from comm_5g (senderStamp 4) in 3.0 s" == results(LanRecord())["5g link"].reason
+
+
+def test_a_dry_run_actuation_with_a_fed_watchdog_passes() -> None:
+    got = results(record(actuation=(3, "")))["actuation"]
+    assert got.ok and got.reason.startswith("dry run, watchdog fed")
+    # a human-driven vehicle's dry run may be disarmed: nothing is sent either way
+    got = results(record(actuation=(3, "driver override")))["actuation"]
+    assert got.ok and "(driver override)" in got.reason
+    assert ACTUATION_MAX_AGE_S < FIX_MAX_AGE_S
+
+
+def test_speed_tolerance_grows_with_speed_and_old_comm_5g_counts_as_subscribed() -> None:
+    fast = results(record(speed=30.0, can_speed=32.5))["speed"]  # 10 % of 32.5 m/s: 3.25 m/s
+    assert fast.ok and "limit 3.25" in fast.reason
+    old = results(record(link=link_status(nodeId=0)))["subscription"]
+    assert old.ok and "does not say its nodeId" in old.reason
+
+
+def test_a_given_path_is_the_only_one_checked() -> None:
+    assert results(record(), path="west_east")["on path"].ok
+    got = results(record(), path="south_north")["on path"]
+    assert not got.ok and "from the path south_north" in got.reason
+
+
+def test_a_stricter_clock_limit_fails_an_ok_clock() -> None:
+    got = results(record(), limits=Limits(clock_max_uncertainty_ms=1.0))["clock"]
+    assert not got.ok and "over the 1 ms limit" in got.reason
+
+
+def test_other_senders_and_types_are_ignored() -> None:
+    rec = LanRecord()
+    speed = MS.new("opendlv.proxy.GroundSpeedReading", groundSpeed=3.0)
+    rec.observe("opendlv.proxy.GroundSpeedReading", 7, speed, at=NOW, sample=NOW)
+    rec.observe("cic.ActuationStatus", 3, MS.new("cic.ActuationStatus"), at=NOW, sample=NOW)
+    rec.observe("cic.LinkStatus", 12, link_status(), at=NOW, sample=NOW)  # a neighbour's nodeId, not comm_5g
+    rec.observe(
+        "opendlv.proxy.GeodeticHeadingReading", 0, MS.new("opendlv.proxy.GeodeticHeadingReading"), at=NOW, sample=NOW
+    )
+    assert not rec.can_speeds and not rec.gnss_speeds and not rec.actuation and rec.link is None and not rec.fixes
+
+
+@pytest.mark.parametrize(
+    ("argv", "says"),
+    [
+        (["--intersection", "/nonexistent/x.yaml"], "x.yaml"),
+        (["--intersection", str(INTERSECTION_FILE), "--path", "nowhere"], "no path 'nowhere'"),
+        (["--intersection", str(INTERSECTION_FILE), "--cid", "0"], "--cid must be in 1..254"),
+    ],
+    ids=["missing-file", "unknown-path", "cid"],
+)
+def test_usage_errors_exit_2_with_a_message_and_no_traceback(
+    argv: list[str], says: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["check", "--cid", "217", *argv] if "--cid" not in argv else ["check", *argv]
+    assert vehicle_main(args) == 2
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err and err.startswith("cic vehicle check: ")
