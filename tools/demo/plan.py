@@ -231,6 +231,8 @@ def child_commands(
             *can,
             "--start-delay",
             delay,
+            "--control-port",  # fault injection on 127.0.0.1; its port is in the health record
+            "0",
             "--health-file",
             str(plan.health_file(f"{w}-vehicle_sim")),
         ]

@@ -45,6 +45,7 @@ def test_every_vehicle_gets_its_own_cid_can_bus_and_nmea_port_and_the_six_childr
         assert _flag(cmds[f"{w}-comm_5g"], "--hermes") == f"{urls[w]}/v1/vehicles"  # through its own link
         assert ("--dry-run" in cmds[f"{w}-actuation"]) == (w == "FH16")  # nothing may command the human's truck
         assert _flag(cmds[f"{w}-vehicle_sim"], "--start-delay") == "6"  # 3 real seconds, warped by 2
+        assert _flag(cmds[f"{w}-vehicle_sim"], "--control-port") == "0"  # fault injection, on 127.0.0.1
         assert _flag(cmds[f"{w}-recorder"], "-o") == str(tmp_path.resolve() / f"{w}.rec")
 
 
