@@ -448,8 +448,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=CLOCK_MAX_UNCERTAINTY_MS,
         help=f"the clock offset's error bound must be at most this (default {CLOCK_MAX_UNCERTAINTY_MS:g}, comm_5g's)",
     )
-    for svc, default in (("gnss", lan.GNSS), ("can", lan.CAN), ("actuation", lan.ACTUATION), ("comm-5g", lan.COMM_5G)):
-        p.add_argument(f"--{svc}-id", type=int, default=default, help=f"senderStamp of {svc} (default {default})")
+    for flag, svc in (("gnss", "gnss_proxy"), ("can", "can_proxy"), ("actuation", "actuation"), ("comm-5g", "comm_5g")):
+        default = lan.SENDER_STAMPS[svc]
+        p.add_argument(f"--{flag}-id", type=int, default=default, help=f"senderStamp of {svc} (default {default})")
 
 
 def run(args: argparse.Namespace, out: Any = None) -> int:
