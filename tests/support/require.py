@@ -50,3 +50,16 @@ def require_netns() -> None:
             f"no private network namespace here ({why}); multicast that cannot pin 127.0.0.1 must not "
             "run on the host network"
         )
+
+
+def require_opendlv_gps_nmea() -> Path:
+    """The real OpenDLV GNSS proxy, built from ../shared/opendlv/ by scripts/build-opendlv-gps-nmea (cached)."""
+    import subprocess
+
+    r = subprocess.run([str(REPO / "scripts" / "build-opendlv-gps-nmea")], capture_output=True, text=True, timeout=900)
+    if r.returncode in (2, 3):  # no source tarball / no cmake, g++ or make
+        skip_or_fail(f"cannot build opendlv-device-gps-nmea: {r.stderr.strip()}")
+    assert r.returncode == 0, f"scripts/build-opendlv-gps-nmea failed:\n{r.stderr}"
+    path = Path(r.stdout.strip().splitlines()[-1])
+    assert path.is_file() and os.access(path, os.X_OK), path
+    return path

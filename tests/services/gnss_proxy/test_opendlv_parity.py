@@ -21,10 +21,8 @@ from __future__ import annotations
 import datetime as dt
 import json
 import math
-import os
 import signal
 import struct
-import subprocess
 import sys
 import time
 from collections import defaultdict
@@ -36,10 +34,9 @@ from typing import Any
 import pytest
 
 from tests.support.netns import run_in_netns
-from tests.support.require import require_netns, skip_or_fail
+from tests.support.require import require_netns, require_opendlv_gps_nmea
 
 REPO = Path(__file__).resolve().parents[3]
-BUILD = REPO / "scripts" / "build-opendlv-gps-nmea"
 PEER = Path(__file__).resolve().parent / "parity_peer.py"
 
 CID = 111  # OpenDLV's usual session: nothing outside the private namespace can see it
@@ -212,13 +209,7 @@ def build_stream(fix0_cs: int) -> list[Epoch]:
 @pytest.fixture(scope="module")
 def opendlv_gps_nmea() -> Path:
     """The real binary, built once and cached (scripts/build-opendlv-gps-nmea)."""
-    r = subprocess.run([str(BUILD)], capture_output=True, text=True, timeout=900)
-    if r.returncode in (2, 3):  # no source tarball / no cmake, g++ or make
-        skip_or_fail(f"cannot build opendlv-device-gps-nmea: {r.stderr.strip()}")
-    assert r.returncode == 0, f"scripts/build-opendlv-gps-nmea failed:\n{r.stderr}"
-    path = Path(r.stdout.strip().splitlines()[-1])
-    assert path.is_file() and os.access(path, os.X_OK), path
-    return path
+    return require_opendlv_gps_nmea()
 
 
 @dataclass

@@ -195,3 +195,40 @@ def test_ctrl_c_stops_every_child(tmp_path: Path) -> None:
     assert rc == 130
     assert "every child process has exited" in (proc.stderr.read() if proc.stderr else "")
     assert not _processes_naming(str(out)), "children outlived the demo"
+
+
+@pytest.mark.timeout(300)
+def test_the_demo_with_the_real_opendlv_gnss_proxy_in_every_vehicle(tmp_path: Path) -> None:
+    """``--gnss opendlv-device-gps-nmea``: the real OpenDLV microservice, built from ../shared/opendlv/, in
+    place of ``cic gnss-proxy``, fed by each simulator's NMEA over TCP.  The demo runs itself inside a private
+    network namespace (the binary's OD4 session joins on the default interface); the paper's claim must hold
+    as with ours, and the recordings must show the real binary's signature, not ours: a position for each
+    GGA and each RMC (20 a second at the simulator's 10 Hz; ours sends one per epoch)."""
+    from odvd.rec import read_recording
+    from services.common import lan
+    from tests.support.require import require_netns, require_opendlv_gps_nmea
+
+    binary = require_opendlv_gps_nmea()
+    require_netns()
+    out = tmp_path / "demo"
+    proc = _demo(
+        out, 214, "--no-monitor", "--gnss", "opendlv-device-gps-nmea", "--gnss-binary", str(binary), time_scale=1
+    )
+    stdout, stderr = proc.communicate(timeout=240)
+    assert proc.returncode == 0, f"exit {proc.returncode}\n{stdout[-3000:]}\n{stderr[-3000:]}"
+    assert "inside a private network namespace" in stdout
+    assert "vehicles up (opendlv-device-gps-nmea)" in stdout
+    assert "PASS" in stdout and "settled before the conflict area" in stdout
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["gnss_proxy"] == "opendlv-device-gps-nmea"
+    assert metrics["crossing_order"] == EXPECTED and metrics["ca_conflicts"] == 0 and metrics["settled_before_ca"]
+    assert metrics["min_gap_at_ca_entry_m"] >= metrics["law"]["r"]
+    for v in SCENARIO.vehicles:
+        times = [
+            e.sample.to_micros() / 1e6
+            for e in read_recording(out / f"{v.whoami}.rec")
+            if e.data_type == 19 and e.sender_stamp == lan.GNSS
+        ]
+        rate = (len(times) - 1) / (times[-1] - times[0])
+        assert 18.0 <= rate <= 22.0, f"{v.whoami}: {rate:.1f} positions/s, not the real binary's two per epoch"
+    assert not _processes_naming(str(out)), "children outlived the demo"
