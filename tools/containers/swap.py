@@ -10,6 +10,7 @@ start the new one under the same name, wait until it is healthy, and roll back i
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -22,11 +23,22 @@ if TYPE_CHECKING:
     from docker import DockerClient
     from docker.models.containers import Container
 
-__all__ = ["LABEL_SWAPPED_FROM", "SwapResult", "replacement_config", "swap_container"]
+__all__ = [
+    "LABEL_SWAPPED_FROM",
+    "ORIGINAL_LABELS",
+    "Original",
+    "SwapResult",
+    "original_of",
+    "replacement_config",
+    "swap_container",
+]
 
 log = logging.getLogger(__name__)
 
-LABEL_SWAPPED_FROM = "cic.swapped-from"
+LABEL_SWAPPED_FROM = "cic.swapped-from"  # the image compose ran before the first swap
+LABEL_SWAPPED_FROM_CMD = "cic.swapped-from.cmd"  # its command (JSON; null: that image's own)
+LABEL_SWAPPED_FROM_ENTRYPOINT = "cic.swapped-from.entrypoint"  # its entrypoint (JSON; null: the image's own)
+ORIGINAL_LABELS = (LABEL_SWAPPED_FROM, LABEL_SWAPPED_FROM_CMD, LABEL_SWAPPED_FROM_ENTRYPOINT)
 STOP_TIMEOUT_S = 10
 _SPECIAL_NETWORK_MODES = ("host", "none", "default", "bridge")
 
@@ -48,6 +60,11 @@ def _endpoint(settings: dict[str, Any], old_id: str) -> dict[str, Any]:
     return ep
 
 
+def _set_by_compose(cfg: dict[str, Any], img: dict[str, Any], key: str) -> Any:
+    """The container's ``key`` (Cmd, Entrypoint) if compose or the operator set it, None if it is the image's."""
+    return cfg.get(key) if (cfg.get(key) or None) != (img.get(key) or None) else None
+
+
 def replacement_config(
     old: dict[str, Any],
     old_image: dict[str, Any],
@@ -55,12 +72,15 @@ def replacement_config(
     *,
     command: Sequence[str] | None = None,
     entrypoint: Sequence[str] | None = None,
+    restore: bool = False,
 ) -> Replacement:
     """The create-container body that puts ``new_image`` in the place of the container ``old``.
 
     ``old`` and ``old_image`` are the engine's inspect data of the running container and of its image.
     ``command`` replaces the command (default: the old one if compose or the operator set it, else the new
-    image's own); ``entrypoint`` likewise.
+    image's own); ``entrypoint`` likewise.  The first swap of a container records what compose made (its
+    image, command and entrypoint: :data:`ORIGINAL_LABELS`), later swaps keep that record, and ``restore``
+    (see :func:`original_of`) drops it.
     """
     cfg = old.get("Config") or {}
     img = old_image.get("Config") or {}
@@ -69,15 +89,21 @@ def replacement_config(
     body["Env"] = [e for e in cfg.get("Env") or [] if e not in image_env]
     if command is not None:
         body["Cmd"] = list(command)
-    elif (cfg.get("Cmd") or None) != (img.get("Cmd") or None):
+    elif not restore and (cfg.get("Cmd") or None) != (img.get("Cmd") or None):
         body["Cmd"] = cfg.get("Cmd")
     if entrypoint is not None:
         body["Entrypoint"] = list(entrypoint)
-    elif (cfg.get("Entrypoint") or None) != (img.get("Entrypoint") or None):
+    elif not restore and (cfg.get("Entrypoint") or None) != (img.get("Entrypoint") or None):
         body["Entrypoint"] = cfg.get("Entrypoint")
     image_labels = img.get("Labels") or {}
     labels = {k: v for k, v in (cfg.get("Labels") or {}).items() if image_labels.get(k) != v}
-    labels[LABEL_SWAPPED_FROM] = str(cfg.get("Image") or old.get("Image") or "")
+    if restore:  # back to what compose made: no trace of the swaps
+        for key in ORIGINAL_LABELS:
+            labels.pop(key, None)
+    elif LABEL_SWAPPED_FROM not in labels:  # the first swap: remember what compose made, for swap --back
+        labels[LABEL_SWAPPED_FROM] = str(cfg.get("Image") or old.get("Image") or "")
+        labels[LABEL_SWAPPED_FROM_CMD] = json.dumps(_set_by_compose(cfg, img, "Cmd"))
+        labels[LABEL_SWAPPED_FROM_ENTRYPOINT] = json.dumps(_set_by_compose(cfg, img, "Entrypoint"))
     body["Labels"] = labels
     for key in ("User", "WorkingDir", "StopSignal"):
         if cfg.get(key) and cfg.get(key) != img.get(key):
@@ -104,6 +130,31 @@ def replacement_config(
     body["NetworkingConfig"] = {"EndpointsConfig": {first_name: _endpoint(first, old_id)}}
     out.extra_networks = [(name, _endpoint(s, old_id)) for name, s in nets[1:]]
     return out
+
+
+@dataclass(frozen=True)
+class Original:
+    """What compose ran before a container was first swapped: where ``swap --back`` returns."""
+
+    image: str
+    command: list[str] | None
+    entrypoint: list[str] | None
+
+
+def original_of(labels: dict[str, str]) -> Original:
+    """The record of :func:`replacement_config` in a swapped container's labels; DeployError if it has none."""
+    image = labels.get(LABEL_SWAPPED_FROM)
+    if not image:
+        raise DeployError("this container was never swapped (no cic.swapped-from label): nothing to go back to")
+    try:
+        cmd = json.loads(labels.get(LABEL_SWAPPED_FROM_CMD, "null"))
+        ep = json.loads(labels.get(LABEL_SWAPPED_FROM_ENTRYPOINT, "null"))
+    except ValueError as exc:
+        raise DeployError(f"the swap record in the container's labels is damaged: {exc}") from exc
+    for name, value in (("command", cmd), ("entrypoint", ep)):
+        if value is not None and not (isinstance(value, list) and all(isinstance(a, str) for a in value)):
+            raise DeployError(f"the swap record's {name} is not a list of strings: {value!r}")
+    return Original(image, cmd, ep)
 
 
 @dataclass
@@ -147,6 +198,7 @@ def swap_container(
     settle: float = 5.0,
     keep_old: bool = False,
     pull: bool = False,
+    restore: bool = False,
     say: Callable[[str], None] = print,
 ) -> SwapResult:
     """Stop ``old``, start ``image`` in its place under the same name, keep it if it becomes healthy in
@@ -160,7 +212,7 @@ def swap_container(
     old_image_ref = str((attrs.get("Config") or {}).get("Image") or attrs.get("Image"))
     old_image = _image_attrs(cl, str(attrs.get("Image")), pull=False)
     _image_attrs(cl, image, pull=pull)
-    rep = replacement_config(attrs, old_image, image, command=command, entrypoint=entrypoint)
+    rep = replacement_config(attrs, old_image, image, command=command, entrypoint=entrypoint, restore=restore)
     result = SwapResult(False, service, name, old_image_ref, image, None)
     parked = f"{name}-swapped-{int(time.time())}"
 

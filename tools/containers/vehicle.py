@@ -12,7 +12,9 @@ CAN vs GNSS speed, actuation, 5G link, Hermes subscription, clock offset); it ne
 
 ``cic vehicle swap SERVICE IMAGE [--command ARG...]`` replaces one service's container (see
 :mod:`tools.containers.swap`); the vehicle's other containers keep running.  ``--command`` takes every
-argument after it as the new command (for an OpenDLV image: its flags).
+argument after it as the new command (for an OpenDLV image: its flags).  ``cic vehicle swap SERVICE --back``
+returns to what compose ran before the first swap (its image, command and entrypoint, recorded in the
+swapped container's labels).
 
 Which containers: ``--project`` (compose project; default ``$COMPOSE_PROJECT_NAME``, else the only project
 with cic containers) and ``--vehicle`` (whoami; needed when the project holds several vehicles, as a fleet
@@ -43,7 +45,7 @@ from tools.containers.engine import (
     health_of,
     read_health_record,
 )
-from tools.containers.swap import swap_container
+from tools.containers.swap import original_of, swap_container
 
 if TYPE_CHECKING:
     from docker import DockerClient
@@ -72,7 +74,14 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--json", action="store_true", help="one JSON document instead of a table")
     sw = sub.add_parser("swap", help="replace one service's container with another image; roll back if unhealthy")
     sw.add_argument("service", help="service name (gnss_proxy, can_proxy, comm_5g, controller, actuation, ...)")
-    sw.add_argument("image", help="image to run in its place (must be on this machine unless --pull)")
+    sw.add_argument(
+        "image", nargs="?", default=None, help="image to run in its place (must be on this machine unless --pull)"
+    )
+    sw.add_argument(
+        "--back",
+        action="store_true",
+        help="instead of an image: back to what compose ran before the first swap (its image, command, entrypoint)",
+    )
     sw.add_argument("--timeout", type=float, default=60.0, help="seconds the new container has to become healthy")
     sw.add_argument(
         "--settle",
@@ -259,12 +268,21 @@ def _swap(cl: DockerClient, args: argparse.Namespace) -> int:
             f"{len(found)} containers of service {args.service!r} ({', '.join(vehicles)}): give --vehicle"
         )
     entry = [args.entrypoint] if args.entrypoint else None
+    image, command = args.image, args.command
+    if args.back == (image is not None):
+        raise DeployError("swap takes an IMAGE or --back, one of the two")
+    if args.back:
+        if command is not None or entry is not None:
+            raise DeployError("swap --back restores compose's own command and entrypoint: no --command/--entrypoint")
+        orig = original_of(dict(found[0].labels))
+        image, command, entry = orig.image, orig.command, orig.entrypoint
     res = swap_container(
         cl,
         found[0],
-        args.image,
-        command=args.command,
+        image,
+        command=command,
         entrypoint=entry,
+        restore=args.back,
         timeout=args.timeout,
         settle=args.settle,
         keep_old=args.keep_old,

@@ -91,3 +91,18 @@ def _prune_old_test_images(cl: object, keep: str) -> None:
                     cl.images.remove(t)  # type: ignore[attr-defined]
                 except Exception:  # in use by a container, or already gone: leave it
                     pass
+
+
+@pytest.fixture(scope="session")
+def opendlv_gnss_image(docker_client: object) -> str:
+    """The real OpenDLV GNSS proxy's image (scripts/build-opendlv-image: the binary built from ../shared/opendlv/
+    on the project's base image), built once; its tag names the binary's hash."""
+    from tests.support.require import require_opendlv_gps_nmea
+
+    require_opendlv_gps_nmea()  # skip (or fail under CI=true) without the source or a compiler
+    r = subprocess.run(
+        [str(REPO / "scripts" / "build-opendlv-image")], cwd=REPO, capture_output=True, text=True, timeout=900
+    )
+    if r.returncode != 0:
+        pytest.fail(f"scripts/build-opendlv-image failed:\n{r.stderr[-3000:]}")
+    return r.stdout.strip().splitlines()[-1]

@@ -155,3 +155,33 @@ def test_status_listen_counts_the_lan_traffic_per_sender() -> None:
     rates = asyncio.run(run())
     assert rates[(1, "opendlv.proxy.GroundSpeedReading")] == pytest.approx(20.0)
     assert rates[(4, "cic.LinkStatus")] == pytest.approx(20.0)
+
+
+def test_the_first_swap_records_what_compose_ran_and_back_restores_it() -> None:
+    from tools.containers.swap import ORIGINAL_LABELS, original_of
+
+    first = replacement_config(_container(), IMAGE, "opendlv:1", command=["--cid=111", "--id=0"])
+    labels = first.config["Labels"]
+    orig = original_of(labels)
+    assert orig.image == "cic:latest"
+    assert orig.command == ["gnss-proxy", "--id", "0", "--nmea-tcp", "vehicle-sim:5000"]  # compose's
+    assert orig.entrypoint is None  # the cic image's own
+    # a second swap (from the OpenDLV container) keeps the record of the first, not of the OpenDLV one
+    swapped = _container()
+    swapped["Config"] = {**swapped["Config"], "Image": "opendlv:1", "Cmd": ["--cid=111"], "Labels": labels}
+    second = replacement_config(swapped, {"Config": {"Labels": {}}}, "opendlv:2")
+    assert original_of(second.config["Labels"]) == orig
+    # back: compose's image and command, and no trace of the swaps
+    back = replacement_config(swapped, {"Config": {}}, orig.image, command=orig.command, restore=True)
+    assert back.config["Cmd"] == orig.command and back.config["Image"] == "cic:latest"
+    assert not set(ORIGINAL_LABELS) & set(back.config["Labels"])
+    assert back.config["Labels"]["com.docker.compose.service"] == "xc90-gnss_proxy"
+    # compose had left the image's own command: back gives the image's own, not the swapped one's flags
+    own = replacement_config(swapped, {"Config": {}}, "cic:latest", restore=True).config
+    assert "Cmd" not in own and "Entrypoint" not in own
+    with pytest.raises(DeployError, match="never swapped"):
+        original_of(back.config["Labels"])
+    with pytest.raises(DeployError, match="damaged"):
+        original_of({**labels, "cic.swapped-from.cmd": "[not json"})
+    with pytest.raises(DeployError, match="list of strings"):
+        original_of({**labels, "cic.swapped-from.cmd": '{"a": 1}'})
