@@ -348,7 +348,7 @@ class Comm5GCore:
     def on_speed(self, sender: int, speed: float, now: float) -> None:
         if self._wants(self.config.speed_id, sender):
             try:
-                self.builder.on_speed(speed, now)
+                self.builder.on_speed(speed, now, wheels=self.config.gnss_id is None or sender != self.config.gnss_id)
             except ValueError as exc:
                 self._bad_input("speed", exc)
 

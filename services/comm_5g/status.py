@@ -9,6 +9,7 @@ from odvd import typed
 from odvd.messages import MessageSet
 from odvd.types.cic import VehicleStatus
 from services.common.geometry import Intersection, Path
+from services.common.odometry import OdometryCheck
 
 __all__ = ["AUTOMATION", "VEHICLE_TYPES", "InputFreshness", "StatusBuilder", "VehicleIdentity"]
 
@@ -29,13 +30,16 @@ class InputFreshness:
     position_age: float  # s since the last position input (inf if none yet)
     speed_age: float
     stale: bool
+    fault: str | None = None  # why fresh inputs are not believed (the GNSS track against the wheel speed)
 
 
 class StatusBuilder:
     """The vehicle's own ``cic.VehicleStatus`` from its latest LAN inputs.
 
     Inputs carry the monotonic time they were received (``now``), which decides their freshness: a status
-    whose position or speed input is older than ``input_max_age`` seconds has ``inputsStale`` set.
+    whose position or speed input is older than ``input_max_age`` seconds has ``inputsStale`` set, and so
+    does one whose GNSS track disagrees with the speed (:class:`services.common.odometry.OdometryCheck`: a
+    proxy that publishes without a fix sends a position that is fresh but stands still or jumps).
 
     Every kinematic field is valid at the status' sampleTimestamp, the sample time of the latest position
     (the GNSS fix time): the path position is that fix projected on the path the vehicle drives --
@@ -79,6 +83,7 @@ class StatusBuilder:
         self.controller_path: str | None = None  # the path the controller drives (ControllerState.path)
         self.controller_at = -math.inf
         self._enu: tuple[float, float] = (math.inf, math.inf)  # ENU of the last position
+        self.odometry = OdometryCheck()
 
     # inputs -------------------------------------------------------------------------------------
     def on_position(self, lat: float, lon: float, sample_us: int, now: float) -> None:
@@ -88,6 +93,7 @@ class StatusBuilder:
         self.position_sample_us = sample_us
         self.position_at = now
         self._enu = self.intersection.to_enu(lat, lon)
+        self.odometry.on_fix(now, *self._enu)
 
     def on_heading(self, north_heading: float, now: float) -> None:
         if not math.isfinite(north_heading):
@@ -95,11 +101,15 @@ class StatusBuilder:
         self.heading = north_heading
         self.heading_at = now
 
-    def on_speed(self, speed: float, now: float) -> None:
+    def on_speed(self, speed: float, now: float, *, wheels: bool = True) -> None:
+        """The vehicle's speed; ``wheels``: from the wheels (CAN), not from the GNSS proxy, and so a check of
+        the GNSS track (the odometry check takes only these)."""
         if not math.isfinite(speed):
             raise ValueError(f"speed not finite: {speed}")
         self.speed = speed
         self.speed_at = now
+        if wheels:
+            self.odometry.on_speed(now, speed)
 
     def on_acceleration(self, acceleration: float, now: float) -> None:
         if not math.isfinite(acceleration):
@@ -150,7 +160,9 @@ class StatusBuilder:
     # output -------------------------------------------------------------------------------------
     def freshness(self, now: float) -> InputFreshness:
         pa, sa = now - self.position_at, now - self.speed_at
-        return InputFreshness(pa, sa, not (pa <= self.input_max_age and sa <= self.input_max_age))
+        fault = self.odometry.fault()
+        old = not (pa <= self.input_max_age and sa <= self.input_max_age)
+        return InputFreshness(pa, sa, old or fault is not None, fault)
 
     @property
     def has_position(self) -> bool:

@@ -57,6 +57,7 @@ import numpy as np
 from odvd.types.cic import LinkStatus, NeighbourState, TrafficUpdate
 from services.common.counters import counter_dict
 from services.common.geometry import Intersection, Path
+from services.common.odometry import OdometryCheck
 from services.controller import law
 from services.controller.law import LawConfig, LawError
 from services.controller.platoon import MemberInfo, PlatoonControl, VirtualPlatoon, has_crossed
@@ -280,6 +281,7 @@ COUNTER_NAMES = (
     "gnss_readings",
     "speed_readings",
     "dropped_invalid_own",
+    "dropped_disagrees_odometry",  # own fixes dropped: the track and the wheel speed disagree (see odometry)
     "law_errors",
     "mode_changes",
     "forgotten",
@@ -333,6 +335,8 @@ class ControllerCore:
         self._graph_key: tuple[int, bytes, bytes] | None = None
         self._graph_cache: law.PlatoonGraph | None = None
         self._fix_prox = math.nan
+        self._odometry = OdometryCheck()
+        self._gnss_fault: str | None = None  # why the own fixes are not believed now (None: they are)
         self._motion_anchor: tuple[float, float] | None = None
         self._motion_heading: float | None = None
         self.reason = "starting"
@@ -356,6 +360,18 @@ class ControllerCore:
             self.counters["dropped_invalid_own"] += 1
             return False
         e, n = self.inter.to_enu(lat, lon)
+        t_valid = self._valid_time(t_sample, t_recv)
+        self._odometry.on_fix(t_valid, e, n)
+        fault = self._odometry.fault()
+        if fault is not None:  # fresh but wrong (a proxy that publishes without a fix): dead-reckon instead
+            if self._gnss_fault is None:
+                log.warning("%s: own GNSS fixes dropped: %s", self.cfg.whoami, fault)
+            self._gnss_fault = fault
+            self.counters["dropped_disagrees_odometry"] += 1
+            return False
+        if self._gnss_fault is not None:
+            log.info("%s: own GNSS track agrees with the wheel speed again", self.cfg.whoami)
+            self._gnss_fault = None
         if self._path_locked and self.cfg.path is None and math.hypot(e, n) > self.r_cz:
             self._path_locked = False  # out of the zone: the next approach may be on another road
         if not self._path_locked and not self._choose_path(e, n, t_recv):
@@ -368,7 +384,7 @@ class ControllerCore:
             return False
         self._fix_p = p
         self._fix_prox = math.hypot(e, n)
-        self._fix_t = self._valid_time(t_sample, t_recv)
+        self._fix_t = t_valid
         self._fix_new = True
         self.counters["gnss_readings"] += 1
         return True
@@ -410,7 +426,10 @@ class ControllerCore:
         if not (math.isfinite(v) and -1.0 <= v <= MAX_SPEED_MPS):
             self.counters["dropped_invalid_own"] += 1
             return False
-        self._speed[source] = _Reading(max(0.0, v), self._valid_time(t_sample, t_recv), t_recv)
+        t_valid = self._valid_time(t_sample, t_recv)
+        self._speed[source] = _Reading(max(0.0, v), t_valid, t_recv)
+        if source == "can":
+            self._odometry.on_speed(t_valid, max(0.0, v))
         self.counters["speed_readings"] += 1
         return True
 
@@ -669,6 +688,7 @@ class ControllerCore:
                 human=cfg.human,
                 link_active=link_active,
                 clock_fault=self._clock_fault,
+                own_fault=self._gnss_fault,
                 member_ages_ms=own_ages,
                 link_ages_ms=ages,
                 link_delay_ms=self._link_delay_ms,

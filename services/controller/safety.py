@@ -118,6 +118,7 @@ class SafetyInputs:
     human: bool = False
     link_active: bool = True
     clock_fault: str | None = None  # why this vehicle's clock offset to Hermes is not ok (None: it is)
+    own_fault: str | None = None  # why an own input is fresh but not believed (the GNSS track vs the wheels)
     member_ages_ms: Mapping[str, float] = field(default_factory=dict)  # age of each own input (bound: stale_ms)
     # of what comes over the 5G link: each neighbour's latest state, and comm_5g's LinkStatus (which goes out
     # with every traffic update)
@@ -222,6 +223,8 @@ def _stop_decel(v: float, d_stop: float, to_entry: float) -> float:
 def _trigger(inp: SafetyInputs, cfg: SafetyConfig) -> str | None:
     if not inp.link_active:
         return "link inactive"
+    if inp.own_fault is not None:
+        return inp.own_fault
     if inp.clock_fault is not None:
         return inp.clock_fault
     delay = inp.link_delay_ms if inp.link_delay_ms > 0.0 else 0.0  # NaN or <= 0: not measured, no allowance

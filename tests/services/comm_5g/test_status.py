@@ -141,3 +141,27 @@ def test_bad_inputs_are_refused(inter: Intersection) -> None:
         with pytest.raises(ValueError):
             call()
     assert not b.has_position
+
+
+def test_a_fresh_but_frozen_track_is_flagged_stale_so_that_nobody_trusts_it(inter: Intersection) -> None:
+    """A GNSS proxy that publishes without a fix (the real opendlv-device-gps-nmea does) sends the same
+    position again with fresh times: the other vehicles must not take it for a vehicle standing there."""
+    b = builder(inter, input_max_age=0.5)
+    t = 0.0
+    while t < 3.0:  # driving at 10 m/s: fixes at 10 Hz, wheel speeds at 50 Hz
+        b.on_speed(10.0, now=t)
+        if round(t * 50) % 5 == 0:
+            lat, lon = inter.wgs84_at("west_east", -200.0 + 10.0 * min(t, 2.0))  # the track freezes at 2 s
+            b.on_position(lat, lon, int(t * 1e6), now=t)
+        s = b.build(t, int(t * 1e6), latency_ms=0, connection_status=1)
+        if t < 2.0:
+            assert not s.inputsStale, t
+        t = round(t + 0.02, 2)
+    assert s.inputsStale and "disagrees with the wheel speed" in (b.freshness(t).fault or "")
+    # the GNSS proxy's own speed is no check of its own track: only the wheels' count
+    g = builder(inter, input_max_age=0.5)
+    for k in range(30):
+        lat, lon = inter.wgs84_at("west_east", -200.0)
+        g.on_speed(10.0, now=k / 10, wheels=False)
+        g.on_position(lat, lon, k * 100_000, now=k / 10)
+    assert g.freshness(2.9).fault is None and not g.build(2.9, 1, latency_ms=0, connection_status=1).inputsStale

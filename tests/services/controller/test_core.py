@@ -201,7 +201,9 @@ def test_silent_member_is_forgotten_after_forget_s() -> None:
     while t < T0 + 2.5:  # S90 falls silent
         t += 0.05
         seq += 1
-        feed(core, t, ("west_east", -235.0, 9.7), {"FH16": ("south_north", -220.0, 10.0)}, seq)
+        # every vehicle drives on (a track that stood still while the wheels turn is a GNSS fault of its own)
+        own = ("west_east", -235.0 + 9.7 * (t - T0), 9.7)
+        feed(core, t, own, {"FH16": ("south_north", -220.0 + 10.0 * (t - T0), 10.0)}, seq)
         res = core.step(t)
         modes.append((round(t - T0, 2), res.mode, res.platoon_size))
     stale = [m for m in modes if m[1] == Mode.FALLBACK]
@@ -432,3 +434,44 @@ def test_a_vehicle_that_could_stop_only_near_b_max_does_not_yield_but_clears_fir
     assert res.mode == Mode.COOPERATIVE and res.order == ("XC90", "FH16")
     assert core.counters["yielded"] == 0 and core.counters["rear_clearance_steps"] == 1
     assert res.u == pytest.approx(2.0)  # a_max
+
+
+def test_a_fresh_but_frozen_gnss_track_is_not_believed_the_controller_dead_reckons_and_falls_back() -> None:
+    """What the real opendlv-device-gps-nmea sends when the receiver loses its fix: the same position again
+    and again, each with the fresh time it read the bytes (then a made-up one at the end of the path).  The
+    controller must see that the track stopped while the wheels turn, drop those fixes, keep its own estimate
+    moving, and fall back, naming why."""
+    cfg = ControllerConfig(whoami="XC90", path="west_east")
+    core = ControllerCore(cfg, INTER)
+    others = {"FH16": ("south_north", -220.0, 10.0), "S90": ("north_south", -250.0, 9.8)}
+    t, seq = T0, 0
+    while t < T0 + 3.0:  # cooperating, every vehicle on its track
+        seq += 1
+        dt = t - T0
+        feed(
+            core,
+            t,
+            ("west_east", -235.0 + 9.7 * dt, 9.7),
+            {w: (pa, p + v * dt, v) for w, (pa, p, v) in others.items()},
+            seq,
+        )
+        res = core.step(t)
+        t += 0.1
+    assert res.mode == Mode.COOPERATIVE and core.counters["dropped_disagrees_odometry"] == 0
+    frozen_p = -235.0 + 9.7 * (t - 0.1 - T0)
+    modes = []
+    while t < T0 + 5.0:  # the GNSS track freezes at its last position, with fresh times
+        seq += 1
+        dt = t - T0
+        feed(core, t, ("west_east", frozen_p, 9.7), {w: (pa, p + v * dt, v) for w, (pa, p, v) in others.items()}, seq)
+        res = core.step(t)
+        modes.append((round(dt, 1), res.mode))
+        t += 0.1
+    first = next(m for m in modes if m[1] == Mode.FALLBACK)
+    assert first[0] <= 4.0  # named within a second of the freeze
+    assert "disagrees with the wheel speed" in core.reason
+    assert core.counters["dropped_disagrees_odometry"] > 5
+    truth = -235.0 + 9.7 * (t - 0.1 - T0)
+    assert abs(res.p - frozen_p) > 10.0 and abs(res.p - truth) < 12.0  # its estimate went on, not frozen
+    # a made-up position far away (the u-blox form's 0 N, 1.67 E) is dropped as well
+    assert not core.on_wgs84(0.0, 1.6665, t, t) and core.path_name == "west_east"
