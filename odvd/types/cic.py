@@ -359,7 +359,9 @@ class LinkStatus(Protocol):
     """uint32 [id = 14]: the nodeId of Hermes' SubscribeAck on a subscribed link (0: none is)"""
 
     subscriptionError: str
-    """string [id = 15]: why no link is subscribed: Hermes' refusal, no SubscribeAck, cannot"""
+    """string [id = 15]: why no link is subscribed ("" while one is): a refusal, no SubscribeAck, no connection, a
+    close
+    """
 
     def __init__(
         self,

@@ -438,6 +438,8 @@ class Comm5GCore:
         if error is not None:
             info.last_error = error
         code = info.last_close_code
+        if error is None and info.state == "subscribed":  # closed without an error of ours: say how it ended
+            info.last_error = f"closed ({code if code is not None else 'no close frame'})"
         if info.rejected is not None:
             self._rejected(info, code)
         if code is not None:
@@ -473,6 +475,7 @@ class Comm5GCore:
 
     def _subscribed(self, info: LinkInfo, ack: SubscribeAck, now: float, now_ts: TimeStamp) -> Output:
         info.state = "subscribed"
+        info.last_error = ""  # what ended an earlier connection is no longer why the link is down
         info.awaiting_ack = False
         info.node_id = ack.nodeId
         info.server_epoch = ack.serverEpoch

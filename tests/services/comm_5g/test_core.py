@@ -311,3 +311,20 @@ def test_the_health_line_says_why_each_link_is_down_and_which_url_it_tried() -> 
     # subscribed but silent
     rig.clock.t += 2.0
     assert "ws://a/v1/vehicles: subscribed, no TrafficUpdate for 2.0 s" in core.describe_links(rig.clock.t)
+
+
+def test_an_old_error_is_not_the_reason_once_the_link_came_up_again() -> None:
+    rig = Rig()
+    core = Comm5GCore(config("XC90"), message_set=MS)
+    rig.add(core)
+    core.link_connecting(0, rig.clock.t)
+    core.link_connect_failed(0, "OSError: [Errno 111] Connection refused")
+    core.link_down(0, rig.clock.t, rig.clock.ts())
+    assert "Connection refused" in core.describe_links(rig.clock.t)
+    rig.connect(core)  # subscribed now: the refusal is history
+    assert core.links[0].last_error == ""
+    _, out = core.link_down(0, rig.clock.t, rig.clock.ts(), close_code=1001)  # Hermes went away
+    ls = link_status(out)
+    assert core.links[0].last_error == "closed (1001)"
+    assert "ws://hermes/v1/vehicles: closed (1001)" in core.describe_links(rig.clock.t)
+    assert [m.subscriptionError for m in ls] == ["closed (1001)"]
