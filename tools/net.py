@@ -8,6 +8,7 @@ udp_multicast) reaches the others inside, and nothing leaves the host.
 
 from __future__ import annotations
 
+import os
 import shutil
 import socket
 import subprocess
@@ -20,6 +21,7 @@ __all__ = [
     "net_devices",
     "netns_argv",
     "netns_available",
+    "netns_id",
     "port_free",
 ]
 
@@ -49,6 +51,11 @@ def net_devices(proc_net_dev: str = "/proc/self/net/dev") -> list[str]:
     mounted outside it, ``/sys/class/net``, does not)."""
     with open(proc_net_dev, encoding="ascii") as fh:
         return [line.split(":", 1)[0].strip() for line in fh.readlines()[2:] if ":" in line]
+
+
+def netns_id() -> int:
+    """This process's network namespace (the inode of ``/proc/self/ns/net``): another one has another id."""
+    return os.stat("/proc/self/ns/net").st_ino
 
 
 def in_private_netns() -> bool:

@@ -54,12 +54,11 @@ def require_netns() -> None:
 
 def require_opendlv_gps_nmea() -> Path:
     """The real OpenDLV GNSS proxy, built from ../shared/opendlv/ by scripts/build-opendlv-gps-nmea (cached)."""
-    import subprocess
+    from tools.opendlv import OpendlvUnavailable, build_gps_nmea
 
-    r = subprocess.run([str(REPO / "scripts" / "build-opendlv-gps-nmea")], capture_output=True, text=True, timeout=900)
-    if r.returncode in (2, 3):  # no source tarball / no cmake, g++ or make
-        skip_or_fail(f"cannot build opendlv-device-gps-nmea: {r.stderr.strip()}")
-    assert r.returncode == 0, f"scripts/build-opendlv-gps-nmea failed:\n{r.stderr}"
-    path = Path(r.stdout.strip().splitlines()[-1])
-    assert path.is_file() and os.access(path, os.X_OK), path
-    return path
+    try:
+        return build_gps_nmea()
+    except OpendlvUnavailable as exc:
+        if exc.code in (2, 3):  # no source tarball / no cmake, g++ or make
+            skip_or_fail(str(exc))
+        raise AssertionError(str(exc)) from exc

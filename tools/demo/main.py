@@ -48,7 +48,6 @@ import os
 import re
 import shutil
 import signal
-import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -59,14 +58,16 @@ from odvd import Envelope
 from odvd.flags import normalise_flags
 from services.common import lan
 from services.controller.law import ROBUST_LAW
-from tools.demo.plan import OPENDLV_GNSS, SIM_START_DELAY_S, DemoPlan, LinkShape, child_commands, plan_demo
+from tools.demo.plan import SIM_START_DELAY_S, DemoPlan, LinkShape, child_commands, plan_demo
 from tools.demo.procs import ProcessGroup
 from tools.demo.report import analyse, verdict
 from tools.demo.timewarp import ENV as WARP_ENV
 from tools.demo.timewarp import PREIMPORT_ENV, START_ENV, START_FILE_ENV, WarpSpec
 from tools.demo.timewarp import release as release_start
 from tools.linkemu import LinkEmulator
-from tools.net import in_private_netns, net_devices, netns_argv, netns_available, port_free
+from tools.net import in_private_netns, netns_argv, netns_available, netns_id, port_free
+from tools.opendlv import PROGRAM as OPENDLV_GNSS
+from tools.opendlv import OpendlvUnavailable, find_gps_nmea
 
 __all__ = ["Demo", "build_parser", "main"]
 
@@ -77,7 +78,7 @@ STARTUP_TIMEOUT_S = 60.0  # real seconds for every child to come up
 SIM_RELEASE_S = 0.3  # real seconds from the simulators' readiness (imports done) to their release
 CROSSED_MARGIN_S = 3.0  # scenario seconds recorded after the last vehicle has crossed
 MONITOR_DEFAULT_PORT = 8080
-NETNS_ENV = "CIC_DEMO_NETNS"  # set in the demo that re-ran itself inside a private network namespace
+NETNS_ENV = "CIC_DEMO_NETNS"  # the host's network namespace (inode), in the demo that re-ran itself in another
 # what vehicle-sim imports only when it runs: imported before the start barrier
 SIM_PREIMPORT = "services.common.scenario,services.common.geometry,services.common.canbus.loopback,cantools,yaml"
 
@@ -132,33 +133,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def find_opendlv_gnss(given: Path | None) -> Path:
-    """The real GNSS proxy's program: ``given``, else on PATH, else built from the source beside the
-    checkout (scripts/build-opendlv-gps-nmea, cached); ValueError says what is missing."""
-    if given is not None:
-        if not (given.is_file() and os.access(given, os.X_OK)):
-            raise ValueError(f"--gnss-binary {given}: not an executable file")
-        return given.resolve()
-    found = shutil.which(OPENDLV_GNSS)
-    if found:
-        return Path(found)
-    build = Path(__file__).resolve().parents[2] / "scripts" / "build-opendlv-gps-nmea"
-    if not build.exists():
-        raise ValueError(f"{OPENDLV_GNSS} is not on PATH (give --gnss-binary, or run from a checkout to build it)")
-    print(f"building {OPENDLV_GNSS} (scripts/build-opendlv-gps-nmea, cached) ...", flush=True)
-    r = subprocess.run([str(build)], capture_output=True, text=True, timeout=900)
-    if r.returncode != 0:
-        raise ValueError(f"cannot build {OPENDLV_GNSS}: {r.stderr.strip().splitlines()[-1:] or r.returncode}")
-    return Path(r.stdout.strip().splitlines()[-1])
-
-
 def _reexec_in_private_netns(argv: Sequence[str], binary: Path) -> int:
     """Run this demo again inside a new network namespace whose only device is loopback: the real GNSS
     proxy joins its OD4 group on the default interface, which there is loopback, so nothing leaves the host.
     Returns only on failure (exit code 2)."""
-    if os.environ.get(NETNS_ENV):  # already re-run once, and still not alone on loopback: never loop
-        print(f"cic demo: inside the network namespace, devices other than lo remain: {net_devices()}", file=sys.stderr)
-        return 2
     ok, why = netns_available()
     if not ok:
         print(
@@ -168,7 +146,7 @@ def _reexec_in_private_netns(argv: Sequence[str], binary: Path) -> int:
         )
         return 2
     env = dict(os.environ)
-    env[NETNS_ENV] = "1"
+    env[NETNS_ENV] = str(netns_id())  # the host's: the re-run checks that it is in another one
     root = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     args = list(argv)
@@ -505,13 +483,24 @@ def main(argv: Sequence[str]) -> int:
         return 2
     binary: Path | None = None
     if args.gnss == OPENDLV_GNSS:
+        if args.time_scale != 1.0:
+            print(f"cic demo: {OPENDLV_GNSS} runs on the real clock: it needs --time-scale 1", file=sys.stderr)
+            return 2
         try:
-            binary = find_opendlv_gnss(args.gnss_binary)
-        except ValueError as exc:
+            if args.gnss_binary is None and shutil.which(OPENDLV_GNSS) is None:
+                print(f"building {OPENDLV_GNSS} (scripts/build-opendlv-gps-nmea, cached) ...", flush=True)
+            binary = find_gps_nmea(args.gnss_binary)
+        except OpendlvUnavailable as exc:
             print(f"cic demo: {exc}", file=sys.stderr)
             return 2
-        if not in_private_netns():
+        except KeyboardInterrupt:
+            return 130
+        host_netns = os.environ.get(NETNS_ENV)
+        if host_netns is None and not in_private_netns():
             return _reexec_in_private_netns(argv, binary)
+        if host_netns == str(netns_id()):  # the re-run is still where it started: never loop, never go on
+            print("cic demo: the re-run is still in the host's network namespace", file=sys.stderr)
+            return 2
     try:
         scenario = Scenario.load(scenario_file)
         overrides = dict(ROBUST_LAW) if args.law == "robust" else {}

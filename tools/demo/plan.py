@@ -13,6 +13,7 @@ from typing import Any
 
 from services.common import lan
 from tools.net import free_port
+from tools.opendlv import PROGRAM as OPENDLV_GNSS
 
 __all__ = [
     "CAN_GROUP",
@@ -27,7 +28,6 @@ __all__ = [
 
 CAN_GROUP = "239.74.163.2"
 CAN_PORT_BASE = 43100  # + CID: each vehicle its own CAN bus
-OPENDLV_GNSS = "opendlv-device-gps-nmea"
 SIM_START_DELAY_S = 3.0  # real seconds from the simulators' release to the vehicles' start (gnss_proxy connects)
 
 

@@ -99,3 +99,16 @@ def test_the_real_opendlv_gnss_proxy_in_place_of_ours(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="--time-scale 1"):
         plan_demo(sc, SCENARIO_FILE, tmp_path, cid_base=111, time_scale=2.0, port=0, gnss_binary=binary)
     assert plan_demo(sc, SCENARIO_FILE, tmp_path, cid_base=111, time_scale=1.0, port=0).gnss == "cic gnss-proxy"
+
+
+def test_the_real_gnss_proxys_configuration_errors_come_before_any_build_or_namespace(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from tools.demo.main import main
+
+    out = tmp_path / "out"
+    assert main(["--gnss", "opendlv-device-gps-nmea", "--time-scale", "2", "--out", str(out)]) == 2
+    assert "--time-scale 1" in capsys.readouterr().err and not out.exists()
+    missing = tmp_path / "no-such-program"
+    assert main(["--gnss", "opendlv-device-gps-nmea", "--gnss-binary", str(missing), "--out", str(out)]) == 2
+    assert f"{missing}: not an executable file" in capsys.readouterr().err and not out.exists()
