@@ -146,6 +146,10 @@ def original_of(labels: dict[str, str]) -> Original:
     image = labels.get(LABEL_SWAPPED_FROM)
     if not image:
         raise DeployError("this container was never swapped (no cic.swapped-from label): nothing to go back to")
+    if LABEL_SWAPPED_FROM_CMD not in labels:  # swapped by a cic that kept no command: do not guess it
+        raise DeployError(
+            f"the swap record names {image} but not its command: `docker compose up -d SERVICE` recreates it"
+        )
     try:
         cmd = json.loads(labels.get(LABEL_SWAPPED_FROM_CMD, "null"))
         ep = json.loads(labels.get(LABEL_SWAPPED_FROM_ENTRYPOINT, "null"))

@@ -181,6 +181,8 @@ def test_the_first_swap_records_what_compose_ran_and_back_restores_it() -> None:
     assert "Cmd" not in own and "Entrypoint" not in own
     with pytest.raises(DeployError, match="never swapped"):
         original_of(back.config["Labels"])
+    with pytest.raises(DeployError, match="docker compose up -d SERVICE"):
+        original_of({LABEL_SWAPPED_FROM: "cic:latest"})  # an older record, without the command
     with pytest.raises(DeployError, match="damaged"):
         original_of({**labels, "cic.swapped-from.cmd": "[not json"})
     with pytest.raises(DeployError, match="list of strings"):

@@ -1,10 +1,14 @@
 """One vehicle as a lab runs it: ``docker compose up`` of docker-compose.yml with the simulated hardware.
 
 The repo's docker-compose.yml and deploy/compose.sim.yml, the .env of .env.example (the XC90) with only
-the image, the project name and Hermes' host port changed, and the override's local Hermes
+the image, the project name, Hermes' host port and the simulator's start delay changed (and, in the
+vehicle's own copy of the scenario, XC90 farther out and slower, so that it is still approaching through
+the swaps), and the override's local Hermes
 (``--profile hermes``), which is comm_5g's Hermes with the example as it is: every service comes up
 healthy, gnss_proxy has a fix from the simulator, comm_5g's link is active, and Hermes' monitor shows the
-XC90 driving.  Torn down at the end, also on failure.
+XC90 driving.  Then gnss_proxy is swapped for the real OpenDLV one (scripts/build-opendlv-image) and back
+with ``cic vehicle swap``, with Hermes' monitor followed throughout: XC90 stays fresh and moving, with no
+stale stretch longer than the swap.  Torn down at the end, also on failure.
 """
 
 from __future__ import annotations
