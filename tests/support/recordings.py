@@ -10,12 +10,12 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from odvd import Envelope, TimeStamp, default_message_set
-from odvd.rec import RecordingWriter
+from odvd.rec import RecordingWriter, read_recording
 from services.common import lan
 from services.common.scenario import Scenario
 from tools.analysis.metrics import SimResult
@@ -97,6 +97,22 @@ def write_fleet(
                 w.write(_env("cic.LinkStatus", lan.COMM_5G, ts, status=1, stateRtt=rtt_ms(i, t)))
         files.append(f)
     return files
+
+
+def rewrite_recording(src: Path, dst: Path, edit: Callable[[str, Any, int], bool | None]) -> None:
+    """``src`` written to ``dst`` with each message edited in place by ``edit(name, msg, k)`` (``k``: how many
+    of that message came before it; it returns False to leave the message out), times and stamps kept."""
+    seen: dict[str, int] = {}
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    with RecordingWriter(dst) as w:
+        for env in read_recording(src):
+            name = MS.name_of(env.data_type)
+            k = seen.get(name, 0)
+            seen[name] = k + 1
+            msg = MS.unpack(env)
+            if edit(name, msg, k) is False:
+                continue
+            w.write(MS.envelope(msg, sender_stamp=env.sender_stamp, sent=env.sent, sample=env.sample))
 
 
 #: keys only ``cic report`` writes (what it read), and the scenario's name, which it knows only from a scenario

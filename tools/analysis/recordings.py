@@ -39,6 +39,7 @@ __all__ = [
     "order_from_ranks",
     "read_track",
     "resample",
+    "valid_fix",
 ]
 
 log = logging.getLogger(__name__)
@@ -49,6 +50,18 @@ GRID_HZ = 20.0
 
 class RecordingError(ValueError):
     """A file that is not an OD4 recording (its first frame does not decode)."""
+
+
+def valid_fix(lat: float, lon: float) -> bool:
+    """A WGS84 fix that can be a position: finite, in range, and not exactly 0, 0 (what a receiver without
+    a fix, or a proxy that never had one, publishes)."""
+    return (
+        math.isfinite(lat)
+        and math.isfinite(lon)
+        and -90.0 <= lat <= 90.0
+        and -180.0 <= lon <= 180.0
+        and (lat, lon) != (0.0, 0.0)
+    )
 
 
 @dataclass
@@ -85,6 +98,9 @@ class Track:
     neighbours: dict[str, Neighbour] = field(default_factory=dict)  # by whoami
     envelopes: int = 0
     undecodable: int = 0
+    dropped_fixes: int = 0  # own GNSS fixes left out: not a position (:func:`valid_fix`)
+    dropped_readings: int = 0  # speed and acceleration readings left out: not a finite number
+    dropped_statuses: int = 0  # relayed statuses left out: their position is not one (:func:`valid_fix`)
     by_type: dict[str, int] = field(default_factory=dict)
     stopped: str | None = None  # where and why reading stopped before the end of the file (a cut-off last frame)
 
@@ -124,7 +140,9 @@ def read_track(
 
     Raises RecordingError if the file does not start with an OD4 frame, OSError if it cannot be read.  A frame
     that does not decode further on ends the reading there (``Track.stopped`` says where), as cluon-replay
-    does with a file whose last write was interrupted.
+    does with a file whose last write was interrupted.  A GNSS fix or a relayed status whose position is not
+    one (:func:`valid_fix`), and a speed or acceleration that is not a finite number, are left out and
+    counted (``Track.dropped_*``): nothing read is NaN.
     """
     ms = default_message_set()
     ids = {
@@ -176,18 +194,29 @@ def read_track(
             continue
         t = env.sample.to_float()
         if dt == ids["opendlv.proxy.GeodeticWgs84Reading"] and env.sender_stamp == gnss_id:
+            la, lo = float(msg.latitude), float(msg.longitude)
+            if not valid_fix(la, lo):
+                tr.dropped_fixes += 1
+                continue
             tr.pos_t.append(t)
-            lat.append(float(msg.latitude))
-            lon.append(float(msg.longitude))
-        elif dt == ids["opendlv.proxy.GroundSpeedReading"]:
-            if env.sender_stamp == can_id:
+            lat.append(la)
+            lon.append(lo)
+        elif dt == ids["opendlv.proxy.GroundSpeedReading"] and env.sender_stamp in (can_id, gnss_id):
+            v = float(msg.groundSpeed)
+            if not math.isfinite(v):
+                tr.dropped_readings += 1
+            elif env.sender_stamp == can_id:
                 tr.speed_t.append(t)
-                tr.speed_v.append(float(msg.groundSpeed))
-            elif env.sender_stamp == gnss_id:
-                gnss_speed.append((t, float(msg.groundSpeed)))
+                tr.speed_v.append(v)
+            else:
+                gnss_speed.append((t, v))
         elif dt == ids["opendlv.proxy.AccelerationReading"] and env.sender_stamp == can_id:
+            acc = float(msg.accelerationX)
+            if not math.isfinite(acc):
+                tr.dropped_readings += 1
+                continue
             tr.accel_t.append(t)
-            tr.accel_a.append(float(msg.accelerationX))
+            tr.accel_a.append(acc)
         elif dt == ids["cic.ControllerState"] and (controller_id is None or env.sender_stamp == controller_id):
             tr.rank_t.append(t)
             tr.rank.append(int(msg.platoonRank))
@@ -204,6 +233,9 @@ def read_track(
         elif dt == ids["cic.NeighbourState"]:
             st = msg.status
             if st.whoami and st.sampleTimestamp > 0:
+                if not valid_fix(float(st.latitude), float(st.longitude)):
+                    tr.dropped_statuses += 1
+                    continue
                 nb = tr.neighbours.setdefault(str(st.whoami), Neighbour())
                 nb.t.append(st.sampleTimestamp * 1e-6)
                 nb.lat.append(float(st.latitude))

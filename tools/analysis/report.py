@@ -19,11 +19,17 @@ Without it the law is :class:`~services.controller.law.LawConfig`'s defaults, an
 * its length: what it published to Hermes (``VehicleStatus.length`` in the others' recordings), else
   :data:`DEFAULT_LENGTH_M`; human-driven if it said so (``automation`` 2) or its controller was passive (mode 4).
 
-``metrics.json`` names, for every vehicle, where each of these came from.  The analysis is
-:func:`analyse_recordings`, which ``cic demo`` runs on its own recordings too (one code path).
+A GNSS fix that is not a position (not finite, out of range, or exactly 0, 0: a receiver without a fix), a
+speed or acceleration that is not finite and a relayed status at no position are left out as the recording is
+read; ``metrics.json`` is strict JSON (what is undefined is ``null``, never ``NaN``).
 
-Exit code 0; 2 for input it cannot analyse (a file that is no recording, a recording with no GNSS fix, a path
-the intersection does not have), with a message that names the file and the problem.
+``metrics.json`` names, for every vehicle, where each of these came from, and how many fixes, readings and
+relayed statuses its recording had that were left out (``dropped_fixes``, ``dropped_readings``,
+``dropped_statuses``).  The analysis is :func:`analyse_recordings`, which ``cic demo`` runs on its own
+recordings too (one code path).
+
+Exit code 0; 2 for input it cannot analyse (a file that is no recording, a recording with no GNSS fix that is a
+position, a path the intersection does not have), with a message that names the file and the problem.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import time
 from collections import Counter
@@ -117,7 +124,8 @@ def read_tracks(
     recordings: Sequence[Path], *, gnss_id: int = lan.GNSS, can_id: int = lan.CAN, controller_id: int | None = None
 ) -> list[Track]:
     """Every recording's track (no whoami, no path positions yet).  ReportError for a file that is not a
-    recording, cannot be read, or has no GNSS fix from ``gnss_id``."""
+    recording, cannot be read, or has no GNSS fix from ``gnss_id`` that is a position (the others are left
+    out and counted: ``Track.dropped_fixes``)."""
     tracks = []
     for rec in recordings:
         try:
@@ -128,12 +136,20 @@ def read_tracks(
             raise ReportError(f"{rec}: cannot read it: {exc.strerror or exc}") from exc
         if tr.envelopes == 0:
             raise ReportError(f"{rec}: empty (no OD4 frame)")
+        if not tr.pos_t and tr.dropped_fixes:
+            raise ReportError(
+                f"{rec}: no valid GNSS fix: all {tr.dropped_fixes} fixes from senderStamp {gnss_id} are not a "
+                "position (not a finite number, out of range, or 0, 0: a receiver without a fix), so the vehicle "
+                "cannot be placed on the intersection"
+            )
         if not tr.pos_t:
             seen = ", ".join(f"{k} x{n}" for k, n in sorted(tr.by_type.items())) or "nothing it can decode"
             raise ReportError(
                 f"{rec}: no GNSS fix (opendlv.proxy.GeodeticWgs84Reading from senderStamp {gnss_id}), so the "
                 f"vehicle cannot be placed on the intersection; it holds {seen}"
             )
+        if tr.dropped_fixes:
+            log.warning("recording %s: %d GNSS fixes that are not a position left out", rec, tr.dropped_fixes)
         tracks.append(tr)
     return tracks
 
@@ -226,7 +242,7 @@ def identify(
             length, human = DEFAULT_LENGTH_M, False
             found["length"], found["human"] = "default", "default"
             statuses = [o.neighbours[whoami] for o in tracks if o is not tr and whoami in o.neighbours]
-            lengths = [x for nb in statuses for x in nb.length if x > 0]
+            lengths = [x for nb in statuses for x in nb.length if math.isfinite(x) and x > 0]
             if lengths:
                 length, found["length"] = round(float(np.median(lengths)), 3), "neighbour states"
             automations = [a for nb in statuses for a in nb.automation]
@@ -317,6 +333,9 @@ def analyse_recordings(
                 "undecodable": tr.undecodable,
                 "stopped": tr.stopped,
                 "positions": len(tr.pos_t),
+                "dropped_fixes": tr.dropped_fixes,
+                "dropped_readings": tr.dropped_readings,
+                "dropped_statuses": tr.dropped_statuses,
                 "state_rtt_ms": rtts[tr.whoami],
                 "update_rate_hz": rates[tr.whoami],
                 "modes": [{"t": round(t - crossing.t0, 3), "mode": m} for t, m in tr.modes][:50],
@@ -406,8 +425,11 @@ def report(
         raise ReportError(f"cannot analyse these recordings together: {exc}") from exc
     metrics["intersection"] = str(intersection_file)
     metrics["recordings"] = [str(p) for p in recordings]
-    with open(out / "metrics.json", "w", encoding="utf-8") as fh:
-        json.dump(metrics, fh, indent=2)
+    try:
+        text = json.dumps(metrics, indent=2, allow_nan=False)  # strict JSON: what can be undefined is null
+    except ValueError as exc:
+        raise ReportError(f"a metric is not a finite number ({exc}); metrics.json is not written") from exc
+    (out / "metrics.json").write_text(text, encoding="utf-8")
     return metrics
 
 

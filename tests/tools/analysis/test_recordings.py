@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ from odvd import TimeStamp, default_message_set
 from odvd.rec import RecordingWriter
 from services.common.scenario import Scenario
 from tools.analysis.metrics import SimResult, compute_metrics
-from tools.analysis.recordings import crossing_metrics, load_track
+from tools.analysis.recordings import crossing_metrics, load_track, read_track
 from tools.sim.ideal import simulate
 
 MS = default_message_set()
@@ -112,3 +113,30 @@ def test_a_cut_off_recording_still_reads_and_a_missing_vehicle_is_an_error(tmp_p
     assert 0 < len(xc90.pos_t) <= len(tracks[1].pos_t)
     with pytest.raises(ValueError, match="S90"):
         crossing_metrics(SCENARIO, [tracks[0], tracks[1]])
+
+
+def test_what_is_not_a_position_or_a_number_is_left_out_and_counted(tmp_path: Path) -> None:
+    """A fix that is NaN, infinite, out of range or exactly 0, 0 (a receiver without a fix), a NaN speed or
+    acceleration and a relayed status at no position are left out, each counted; nothing read is NaN."""
+    f = tmp_path / "x.rec"
+    good = (57.78, 12.77)
+    bad = [(math.nan, 12.77), (57.78, math.inf), (91.0, 12.77), (57.78, -180.5), (0.0, 0.0)]
+    with RecordingWriter(f) as w:
+        for k, (lat, lon) in enumerate([good, *bad, good]):
+            ts = TimeStamp.from_float(T0 + k)
+            w.write(_env("opendlv.proxy.GeodeticWgs84Reading", 0, ts, latitude=lat, longitude=lon))
+            w.write(_env("opendlv.proxy.GroundSpeedReading", 1, ts, groundSpeed=math.nan if k == 1 else 5.0))
+            w.write(_env("opendlv.proxy.AccelerationReading", 1, ts, accelerationX=math.inf if k == 2 else 0.1))
+            status = {
+                "whoami": "FH16",
+                "latitude": lat,
+                "longitude": lon,
+                "length": 7.8,
+                "sampleTimestamp": ts.to_micros(),
+            }
+            w.write(MS.envelope(MS.new("cic.NeighbourState", status=status, nodeId=1), sender_stamp=1, sample=ts))
+    tr = read_track(f)
+    assert (tr.dropped_fixes, tr.dropped_readings, tr.dropped_statuses) == (len(bad), 2, len(bad))
+    assert tr.pos_t == [T0, T0 + len(bad) + 1] and (tr.lat, tr.lon) == ([good[0]] * 2, [good[1]] * 2)
+    assert len(tr.speed_v) == len(tr.accel_a) == len(bad) + 1 and tr.neighbours["FH16"].lat == [good[0]] * 2
+    assert all(math.isfinite(x) for x in [*tr.speed_v, *tr.accel_a])

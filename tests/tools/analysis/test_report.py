@@ -8,6 +8,7 @@ import json
 import shutil
 import subprocess
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -19,6 +20,7 @@ from tests.support.recordings import (
     SCENARIO,
     SCENARIO_FILE,
     differences_from_demo,
+    rewrite_recording,
     rtt_ms,
     simulated_run,
     write_fleet,
@@ -195,3 +197,53 @@ def test_a_cut_off_recording_is_read_up_to_the_cut_and_says_so(
     full = sum(1 for _ in read_recording(files[1]))  # the same number of envelopes per vehicle
     assert s90["envelopes"] == full - 1
     assert got["crossing_order"] == ["FH16", "XC90", "S90"]
+
+
+GNSS = "opendlv.proxy.GeodeticWgs84Reading"
+
+
+def test_a_fix_that_is_not_a_position_is_left_out_and_counted(tmp_path: Path) -> None:
+    """One NaN fix among XC90's many: the report is the one of the recordings without it, but for the count
+    that says it was left out; metrics.json is strict JSON (no NaN)."""
+    files = write_fleet(tmp_path / "src", controller_path=False)
+    bad_k = 120  # a fix in the middle of the crossing
+
+    def nan_fix(name: str, msg: Any, k: int) -> bool:
+        if name == GNSS and k == bad_k:
+            msg.latitude = float("nan")
+        return True
+
+    def no_fix(name: str, msg: Any, k: int) -> bool:
+        return not (name == GNSS and k == bad_k)
+
+    got = {}
+    for label, edit in (("nan", nan_fix), ("without", no_fix)):
+        for f in files:
+            rewrite_recording(f, tmp_path / label / f.name, edit if f.stem == "XC90" else lambda *_: True)
+        report([tmp_path / label], INTERSECTION_FILE, tmp_path / f"report-{label}", plots=False)
+        text = (tmp_path / f"report-{label}" / "metrics.json").read_text()
+        got[label] = json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in metrics.json"))
+    nan, without = got["nan"], got["without"]
+    assert nan["vehicles"]["XC90"]["dropped_fixes"] == 1 and without["vehicles"]["XC90"]["dropped_fixes"] == 0
+    assert nan["vehicles"]["XC90"]["positions"] == without["vehicles"]["XC90"]["positions"]
+    assert nan["vehicles"]["XC90"]["found"]["whoami"] == "neighbour states"
+    assert nan["vehicles"]["XC90"]["envelopes"] == without["vehicles"]["XC90"]["envelopes"] + 1
+    nan["vehicles"]["XC90"] |= {"dropped_fixes": 0, "envelopes": without["vehicles"]["XC90"]["envelopes"]}
+    nan.pop("recordings"), without.pop("recordings")
+    assert nan == without
+    assert nan["crossing_order"] == ["FH16", "XC90", "S90"]
+
+
+def test_a_recording_whose_every_fix_is_not_a_position_is_exit_code_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (f,) = write_fleet(tmp_path / "src")[1:2]
+
+    def nan_fixes(name: str, msg: Any, k: int) -> None:
+        if name == GNSS:
+            msg.latitude = msg.longitude = float("nan")
+
+    rewrite_recording(f, tmp_path / "nan" / f.name, nan_fixes)
+    err = _bad(tmp_path, capsys, tmp_path / "nan" / f.name)
+    assert "XC90.rec: no valid GNSS fix: all 351 fixes from senderStamp 0 are not a position" in err
+    assert not (tmp_path / "out" / "metrics.json").exists()
