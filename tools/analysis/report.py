@@ -13,8 +13,9 @@ Without it the law is :class:`~services.controller.law.LawConfig`'s defaults, an
 * its vehicle's whoami: the other vehicles' recordings carry its status as Hermes relayed it
   (``cic.NeighbourState``, never replayed on its own LAN); the one whose positions lie on this recording's GNSS
   track (median within :data:`SAME_VEHICLE_MAX_M`) is it.  With no such status: the file's name;
-* its path: the one its controller drove (``cic.ControllerState.path``), else the intersection's path nearest
-  to its GNSS track along which it moved forward; either way that track must lie within
+* its path: the one its controller drove (``cic.ControllerState.path``), else the one the controller's own
+  matching (:func:`~services.controller.core.match_path`, with the track's direction of motion as the heading)
+  gives along its GNSS track: the nearest path it moved forward along; either way that track must lie within
   :data:`NEAREST_PATH_MAX_M` of it;
 * its length: what it published to Hermes (``VehicleStatus.length`` in the others' recordings), else
   :data:`DEFAULT_LENGTH_M`; human-driven if it said so (``automation`` 2) or its controller was passive (mode 4).
@@ -225,8 +226,6 @@ def identify(
                 "relays a status that lies on its GNSS track, and its file name is none of theirs"
             )
         e, n = _enu_of_track(intersection, tr)
-        k = max(1, len(e) // _TRACK_POINTS)
-        e, n = e[::k], n[::k]
         if whoami in in_scenario:
             vs = in_scenario[whoami]
             path, found["path"] = vs.path, "scenario"
@@ -250,7 +249,8 @@ def identify(
                 human, found["human"] = Counter(automations).most_common(1)[0][0] == HUMAN, "neighbour states"
             elif any(m == PASSIVE for _, m in tr.modes):
                 human, found["human"] = True, "controller"
-        dist = _path_distance(intersection, path, e, n)
+        k = max(1, len(e) // _TRACK_POINTS)
+        dist = _path_distance(intersection, path, e[::k], n[::k])
         if dist > NEAREST_PATH_MAX_M:
             raise ReportError(
                 f"{rec}: its GNSS track is on none of {intersection.source}'s paths: median {dist:.0f} m from "
@@ -267,8 +267,13 @@ def identify(
 
 
 def _path_of(rec: Path, tr: Track, intersection: Any, e: FloatArray, n: FloatArray) -> tuple[str, str]:
-    """The path the controller said it drove, else the nearest one along which the vehicle moved forward
-    (two directions of one road are two paths on the same line; only one of them has the track's direction)."""
+    """The path the controller said it drove, else the one the controller's own matching
+    (:func:`~services.controller.core.match_path`) gives most often along the GNSS track, driving in its
+    direction of motion: a path it moved forward along (two directions of one road are two paths on one line;
+    only one of them has the track's direction).  A track that never moved far enough to have a direction
+    gets the nearest path, ``"nearest path (ambiguous)"`` when another one fits as well."""
+    from services.controller.core import match_path
+
     if tr.controller_paths:
         name = max(tr.controller_paths.items(), key=lambda kv: kv[1])[0]
         if name not in intersection.paths:
@@ -277,13 +282,35 @@ def _path_of(rec: Path, tr: Track, intersection: Any, e: FloatArray, n: FloatArr
                 f"(its paths: {', '.join(intersection.paths)})"
             )
         return name, "controller"
-    scored = []
-    for name in intersection.paths:
-        s = np.asarray(intersection.path(name).project(e, n), dtype=float)
-        forward = bool(s[-1] - s[0] > 0.0)
-        dist = _path_distance(intersection, name, e, n)
-        scored.append((dist > NEAREST_PATH_MAX_M, not forward, dist, name))
-    return min(scored)[3], "nearest path"
+    headings = _motion_headings(e, n)
+    k = max(1, len(e) // _TRACK_POINTS)
+    clear: Counter[str] = Counter()  # matches no other path explains about as well
+    ambiguous: Counter[str] = Counter()
+    for i in range(0, len(e), k):
+        m = match_path(intersection, float(e[i]), float(n[i]), headings[i])
+        if m is not None:
+            (ambiguous if m.ambiguous else clear)[m.name] += 1
+    votes = clear or ambiguous
+    if not votes:
+        raise ReportError(f"{rec}: {intersection.source} has no paths")
+    name = min(votes, key=lambda nm: (-votes[nm], nm))
+    return name, "nearest path" if clear else "nearest path (ambiguous)"
+
+
+def _motion_headings(e: FloatArray, n: FloatArray) -> list[float | None]:
+    """The direction of motion at each ENU point (rad clockwise from north), as the controller takes it
+    without a GNSS heading: over the last :data:`~services.controller.core.MOTION_HEADING_M` moved (None
+    until the track has moved that far)."""
+    from services.controller.core import MOTION_HEADING_M
+
+    out: list[float | None] = []
+    heading: float | None = None
+    ae, an = (float(e[0]), float(n[0])) if len(e) else (0.0, 0.0)
+    for x, y in zip(e.tolist(), n.tolist(), strict=True):
+        if math.hypot(x - ae, y - an) >= MOTION_HEADING_M:
+            heading, ae, an = math.atan2(x - ae, y - an), x, y
+        out.append(heading)
+    return out
 
 
 # --- the analysis ----------------------------------------------------------------------------------

@@ -10,6 +10,7 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from odvd.rec import RecordingWriter, read_recording
@@ -26,8 +27,8 @@ from tests.support.recordings import (
     write_fleet,
 )
 from tools.analysis.metrics import compute_metrics
-from tools.analysis.recordings import crossing_metrics, load_track
-from tools.analysis.report import DEFAULT_LENGTH_M, main, report
+from tools.analysis.recordings import Track, crossing_metrics, load_track
+from tools.analysis.report import DEFAULT_LENGTH_M, identify, main, report
 from tools.demo.plan import plan_demo
 from tools.demo.report import analyse
 
@@ -247,3 +248,22 @@ def test_a_recording_whose_every_fix_is_not_a_position_is_exit_code_2(
     err = _bad(tmp_path, capsys, tmp_path / "nan" / f.name)
     assert "XC90.rec: no valid GNSS fix: all 351 fixes from senderStamp 0 are not a position" in err
     assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("p", "path", "found"),
+    [
+        (np.linspace(-150.0, 60.0, 300), "north_south", "nearest path"),  # moving south: p grows on north_south
+        (np.linspace(60.0, -150.0, 300), "south_north", "nearest path"),  # the same line, the other way
+        (np.linspace(-40.0, -20.0, 300), "north_south", "nearest path"),  # slowly: 20 m in 300 fixes
+        (np.full(300, -40.0), "north_south", "nearest path (ambiguous)"),  # standing: no direction of motion
+    ],
+)
+def test_the_path_is_the_one_it_moved_forward_along(p: np.ndarray, path: str, found: str) -> None:
+    """Without a controller's path, the controller's own matching along the track in its direction of motion:
+    north_south and south_north lie on one line, only the direction tells them apart."""
+    lat, lon = SCENARIO.intersection.wgs84_at("north_south", p)
+    tr = Track("", pos_t=[float(t) for t in range(len(p))], lat=list(lat), lon=list(lon))
+    (rv,) = identify([Path("A.rec")], [tr], SCENARIO.intersection)
+    assert (rv.vehicle.path, rv.found["path"]) == (path, found)
+    assert rv.path_distance_m is not None and rv.path_distance_m < 0.01
