@@ -1,13 +1,15 @@
 """``cic report``: ``metrics.json`` and the figures of a crossing from its recordings, ours or a vehicle's.
 
-    cic report RUN_DIR | FILE.rec... --intersection FILE [--scenario FILE] [--out DIR] [--no-plots]
+    cic report RUN_DIR | FILE.rec... (--intersection FILE | --scenario FILE | both) [--out DIR] [--no-plots]
                [--gnss-id N] [--can-id N] [--controller-id N]
 
 A RUN_DIR means every ``*.rec`` in it (``cic demo`` writes ``<WHOAMI>.rec`` per vehicle).  A .rec is OD4
 frames back to back, as ``cic od4 record`` and libcluon's ``cluon-OD4toStdout --cid=N > F.rec`` both write it
 (libcluon's recorder fills in ``received`` with its own receive time; nothing here reads ``received``).
 
-With ``--scenario`` the law settings and every vehicle's path, length and automation are the scenario's.
+With ``--scenario`` the law settings and every vehicle's path, length and automation are the scenario's, and
+so is the intersection: ``--intersection`` may be left out, and if given it must be the scenario's (the same
+name, centre, conflict area and paths; exit code 2 otherwise).
 Without it the law is :class:`~services.controller.law.LawConfig`'s defaults, and each recording tells:
 
 * its vehicle's whoami: the other vehicles' recordings carry its status as Hermes relayed it
@@ -422,7 +424,7 @@ def _rtt_summary(values: Sequence[float]) -> dict[str, float | int | None]:
 
 def report(
     inputs: Sequence[str | Path],
-    intersection_file: str | Path,
+    intersection_file: str | Path | None,
     out: Path,
     *,
     scenario_file: str | Path | None = None,
@@ -432,12 +434,26 @@ def report(
     controller_id: int | None = None,
 ) -> dict[str, Any]:
     """``cic report``: read, identify, analyse; writes ``out/metrics.json`` (and the figures) and returns it.
-    ReportError (and the intersection's or scenario's own errors, both ValueErrors) for bad input."""
+    ``intersection_file`` may be None with a ``scenario_file`` (its intersection); given both, they must be
+    one intersection.  ReportError (and the intersection's or scenario's own errors, both ValueErrors) for
+    bad input."""
     from services.common.geometry import Intersection
     from services.common.scenario import Scenario
 
-    intersection = Intersection.load(intersection_file)
     scenario = Scenario.load(scenario_file) if scenario_file is not None else None
+    if intersection_file is not None:
+        intersection = Intersection.load(intersection_file)
+    elif scenario is not None:
+        intersection = scenario.intersection
+    else:
+        raise ReportError("which intersection? Give --intersection FILE, or --scenario FILE (its intersection)")
+    if scenario is not None:
+        diff = _intersection_difference(intersection, scenario.intersection)
+        if diff:
+            raise ReportError(
+                f"--intersection {intersection.source} is not the intersection of --scenario {scenario.source} "
+                f"({scenario.intersection.source}): {diff}; leave --intersection out to use the scenario's"
+            )
     law = LawConfig.from_mapping(scenario.law, source=scenario.source) if scenario is not None else LawConfig()
     recordings = find_recordings(inputs)
     tracks = read_tracks(recordings, gnss_id=gnss_id, can_id=can_id, controller_id=controller_id)
@@ -450,7 +466,7 @@ def report(
         )
     except ValueError as exc:  # the recordings do not overlap in time, ...
         raise ReportError(f"cannot analyse these recordings together: {exc}") from exc
-    metrics["intersection"] = str(intersection_file)
+    metrics["intersection"] = str(intersection_file) if intersection_file is not None else intersection.source
     metrics["recordings"] = [str(p) for p in recordings]
     try:
         text = json.dumps(metrics, indent=2, allow_nan=False)  # strict JSON: what can be undefined is null
@@ -458,6 +474,24 @@ def report(
         raise ReportError(f"a metric is not a finite number ({exc}); metrics.json is not written") from exc
     (out / "metrics.json").write_text(text, encoding="utf-8")
     return metrics
+
+
+def _intersection_difference(a: Any, b: Any) -> str | None:
+    """How intersection ``b`` differs from ``a`` in what the analysis reads (its name, centre, conflict area
+    and paths); None: it does not."""
+    if a.name != b.name:
+        return f"named {a.name!r}, not {b.name!r}"
+    if not np.allclose(tuple(a.centre), tuple(b.centre), rtol=0.0, atol=1e-9):
+        return f"centred at {tuple(a.centre)}, not {tuple(b.centre)}"
+    if a.conflict_area.shape != b.conflict_area.shape or not np.allclose(a.conflict_area, b.conflict_area):
+        return "another conflict area"
+    if set(a.paths) != set(b.paths):
+        return f"paths {', '.join(a.paths)}, not {', '.join(b.paths)}"
+    for name, pth in a.paths.items():
+        other = b.paths[name].points
+        if pth.points.shape != other.shape or not np.allclose(pth.points, other):
+            return f"another path {name!r}"
+    return None
 
 
 def _in_order(
@@ -482,8 +516,15 @@ def _in_order(
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cic report", description=__doc__.split("\n\n")[0].replace("``", ""))
     p.add_argument("inputs", nargs="+", metavar="RUN_DIR | FILE.rec", help="a run folder (its *.rec) or recordings")
-    p.add_argument("--intersection", type=Path, required=True, help="the intersection file the vehicles crossed")
-    p.add_argument("--scenario", type=Path, default=None, help="scenario file: law settings and the vehicles")
+    p.add_argument(
+        "--intersection",
+        type=Path,
+        default=None,
+        help="the intersection file the vehicles crossed (default: the scenario's; without --scenario: needed)",
+    )
+    p.add_argument(
+        "--scenario", type=Path, default=None, help="scenario file: law settings, the vehicles, the intersection"
+    )
     p.add_argument("--out", type=Path, default=None, help="output folder (default out/report-<date>-<time>)")
     p.add_argument("--no-plots", action="store_true", help="metrics.json only")
     p.add_argument("--gnss-id", type=int, default=lan.GNSS, help=f"senderStamp of the GNSS fixes (default {lan.GNSS})")
@@ -493,7 +534,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str]) -> int:
-    args = build_parser().parse_args(normalise_flags(list(argv)))
+    parser = build_parser()
+    args = parser.parse_args(normalise_flags(list(argv)))
+    if args.intersection is None and args.scenario is None:
+        parser.error("--intersection FILE is needed without --scenario FILE")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out = args.out or Path("out") / time.strftime("report-%Y%m%d-%H%M%S")
     try:

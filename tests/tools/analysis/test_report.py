@@ -267,3 +267,37 @@ def test_the_path_is_the_one_it_moved_forward_along(p: np.ndarray, path: str, fo
     (rv,) = identify([Path("A.rec")], [tr], SCENARIO.intersection)
     assert (rv.vehicle.path, rv.found["path"]) == (path, found)
     assert rv.path_distance_m is not None and rv.path_distance_m < 0.01
+
+
+def test_with_a_scenario_the_intersection_is_the_scenarios(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--scenario alone: its intersection, vehicles and law; --intersection besides it must be the same
+    intersection (a copy of its file is), or it is exit code 2 naming the difference."""
+    run = tmp_path / "run"
+    files = write_fleet(run, names=VEHICLE_VIEW[::-1])  # the names do not matter: the statuses tell
+    out = tmp_path / "r"
+    assert main([str(run), "--scenario", str(SCENARIO_FILE), "--out", str(out), "--no-plots"]) == 0
+    got = json.loads((out / "metrics.json").read_text())
+    assert got["scenario"] == SCENARIO.name and got["intersection"] == str(INTERSECTION_FILE)
+    assert {w: v["found"]["path"] for w, v in got["vehicles"].items()} == dict.fromkeys(WHERE, "scenario")
+    want = _known_metrics(files)
+    assert {k: got[k] for k in want} == want
+    copy = tmp_path / "copy.yaml"
+    shutil.copy(INTERSECTION_FILE, copy)
+    argv = [str(run), "--scenario", str(SCENARIO_FILE), "--intersection", str(copy), "--out", str(out)]
+    assert main([*argv, "--no-plots"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["intersection"] == str(copy)
+    text = INTERSECTION_FILE.read_text()
+    for change, why in (
+        (("name: astazero", "name: elsewhere"), "named 'elsewhere', not 'astazero'"),
+        (("lon: 12.7800", "lon: 12.7900"), "centred at"),
+        (("length: 15.33", "length: 12.0"), "another conflict area"),
+        (("[[-400, 0], [400, 0]]", "[[-400, 2], [400, 2]]"), "another path 'west_east'"),
+    ):
+        other = tmp_path / "other.yaml"
+        other.write_text(text.replace(*change))
+        err = _bad(tmp_path, capsys, run, "--scenario", str(SCENARIO_FILE), intersection=str(other))
+        assert f"--intersection {other} is not the intersection of --scenario {SCENARIO_FILE}" in err
+        assert why in err and "leave --intersection out" in err
+    with pytest.raises(SystemExit) as exc:  # neither: argparse's usage error
+        main([str(run), "--out", str(out)])
+    assert exc.value.code == 2 and "--intersection FILE is needed without --scenario" in capsys.readouterr().err
