@@ -117,16 +117,19 @@ def rewrite_recording(src: Path, dst: Path, edit: Callable[[str, Any, int], bool
 
 #: keys only ``cic report`` writes (what it read), and the scenario's name, which it knows only from a scenario
 REPORT_ONLY = frozenset({"intersection", "recordings", "scenario"})
+#: keys only ``cic demo`` writes: its own run's facts, which no recording holds
+DEMO_ONLY = frozenset({"wall_time_s", "time_scale", "expected_order", "hermes_log", "gnss_proxy"})
 
 
 def differences_from_demo(
     report: Mapping[str, Any], demo: Mapping[str, Any], *, law_keys_differ: Iterable[str] = ()
 ) -> list[str]:
     """Where ``cic report``'s metrics.json (no scenario) and ``cic demo``'s of the same run folder differ,
-    beyond what only one of them knows: the demo's run facts (link, wall time, CIDs, ...), where ``cic report``
+    beyond what only one of them knows: the demo's run facts (:data:`DEMO_ONLY`, the link, CIDs), where ``cic report``
     found each vehicle's facts, and the law settings in ``law_keys_differ`` (the demo's overrides, which no
     recording holds and which the metrics do not read).  Empty: they agree."""
     out = [f"{k}: only in cic report" for k in set(report) - REPORT_ONLY - set(demo)]
+    out += [f"{k}: only in cic demo" for k in set(demo) - DEMO_ONLY - set(report)]
     skip = set(law_keys_differ)
     for key in set(report) - REPORT_ONLY - {"vehicles", "comm", "law"}:
         if key in demo and report[key] != demo[key]:

@@ -16,6 +16,7 @@ import pytest
 from odvd.rec import RecordingWriter, read_recording
 from services.common import lan
 from tests.support.recordings import (
+    DEMO_ONLY,
     INTERSECTION_FILE,
     MS,
     SCENARIO,
@@ -111,13 +112,7 @@ def test_cic_report_gives_the_demos_metrics_for_the_demos_recordings(tmp_path: P
     got = json.loads((out / "metrics.json").read_text())
     assert differences_from_demo(got, demo) == []
     assert got["scenario"] is None and demo["scenario"] == SCENARIO.name
-    assert {k for k in set(demo) - set(got)} == {
-        "wall_time_s",
-        "time_scale",
-        "expected_order",
-        "hermes_log",
-        "gnss_proxy",
-    }
+    assert set(demo) - set(got) == DEMO_ONLY
     for who, v in got["vehicles"].items():
         assert demo["vehicles"][who]["found"]["path"] == "scenario" and v["found"]["path"] == "controller"
         assert demo["vehicles"][who]["cid"] == next(p.cid for p in plan.vehicles if p.whoami == who)
