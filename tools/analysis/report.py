@@ -1,29 +1,38 @@
 """``cic report``: ``metrics.json`` and the figures of a crossing from its recordings, ours or a vehicle's.
 
-    cic report RUN_DIR | FILE.rec... --intersection FILE [--scenario FILE] [--out DIR] [--no-plots]
+    cic report RUN_DIR | FILE.rec... (--intersection FILE | --scenario FILE | both) [--out DIR] [--no-plots]
                [--gnss-id N] [--can-id N] [--controller-id N]
 
 A RUN_DIR means every ``*.rec`` in it (``cic demo`` writes ``<WHOAMI>.rec`` per vehicle).  A .rec is OD4
 frames back to back, as ``cic od4 record`` and libcluon's ``cluon-OD4toStdout --cid=N > F.rec`` both write it
 (libcluon's recorder fills in ``received`` with its own receive time; nothing here reads ``received``).
 
-With ``--scenario`` the law settings and every vehicle's path, length and automation are the scenario's.
+With ``--scenario`` the law settings and every vehicle's path, length and automation are the scenario's, and
+so is the intersection: ``--intersection`` may be left out, and if given it must be the scenario's (the same
+name, centre, conflict area and paths; exit code 2 otherwise).
 Without it the law is :class:`~services.controller.law.LawConfig`'s defaults, and each recording tells:
 
 * its vehicle's whoami: the other vehicles' recordings carry its status as Hermes relayed it
   (``cic.NeighbourState``, never replayed on its own LAN); the one whose positions lie on this recording's GNSS
   track (median within :data:`SAME_VEHICLE_MAX_M`) is it.  With no such status: the file's name;
-* its path: the one its controller drove (``cic.ControllerState.path``), else the intersection's path nearest
-  to its GNSS track along which it moved forward; either way that track must lie within
+* its path: the one its controller drove (``cic.ControllerState.path``), else the one the controller's own
+  matching (:func:`~services.controller.core.match_path`, with the track's direction of motion as the heading)
+  gives along its GNSS track: the nearest path it moved forward along; either way that track must lie within
   :data:`NEAREST_PATH_MAX_M` of it;
 * its length: what it published to Hermes (``VehicleStatus.length`` in the others' recordings), else
   :data:`DEFAULT_LENGTH_M`; human-driven if it said so (``automation`` 2) or its controller was passive (mode 4).
 
-``metrics.json`` names, for every vehicle, where each of these came from.  The analysis is
-:func:`analyse_recordings`, which ``cic demo`` runs on its own recordings too (one code path).
+A GNSS fix that is not a position (not finite, out of range, or exactly 0, 0: a receiver without a fix), a
+speed or acceleration that is not finite and a relayed status at no position are left out as the recording is
+read; ``metrics.json`` is strict JSON (what is undefined is ``null``, never ``NaN``).
 
-Exit code 0; 2 for input it cannot analyse (a file that is no recording, a recording with no GNSS fix, a path
-the intersection does not have), with a message that names the file and the problem.
+``metrics.json`` names, for every vehicle, where each of these came from, and how many fixes, readings and
+relayed statuses its recording had that were left out (``dropped_fixes``, ``dropped_readings``,
+``dropped_statuses``).  The analysis is :func:`analyse_recordings`, which ``cic demo`` runs on its own
+recordings too (one code path).
+
+Exit code 0; 2 for input it cannot analyse (a file that is no recording, a recording with no GNSS fix that is a
+position, a path the intersection does not have), with a message that names the file and the problem.
 """
 
 from __future__ import annotations
@@ -31,6 +40,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 import time
 from collections import Counter
@@ -117,7 +127,8 @@ def read_tracks(
     recordings: Sequence[Path], *, gnss_id: int = lan.GNSS, can_id: int = lan.CAN, controller_id: int | None = None
 ) -> list[Track]:
     """Every recording's track (no whoami, no path positions yet).  ReportError for a file that is not a
-    recording, cannot be read, or has no GNSS fix from ``gnss_id``."""
+    recording, cannot be read, or has no GNSS fix from ``gnss_id`` that is a position (the others are left
+    out and counted: ``Track.dropped_fixes``)."""
     tracks = []
     for rec in recordings:
         try:
@@ -128,12 +139,20 @@ def read_tracks(
             raise ReportError(f"{rec}: cannot read it: {exc.strerror or exc}") from exc
         if tr.envelopes == 0:
             raise ReportError(f"{rec}: empty (no OD4 frame)")
+        if not tr.pos_t and tr.dropped_fixes:
+            raise ReportError(
+                f"{rec}: no valid GNSS fix: all {tr.dropped_fixes} fixes from senderStamp {gnss_id} are not a "
+                "position (not a finite number, out of range, or 0, 0: a receiver without a fix), so the vehicle "
+                "cannot be placed on the intersection"
+            )
         if not tr.pos_t:
             seen = ", ".join(f"{k} x{n}" for k, n in sorted(tr.by_type.items())) or "nothing it can decode"
             raise ReportError(
                 f"{rec}: no GNSS fix (opendlv.proxy.GeodeticWgs84Reading from senderStamp {gnss_id}), so the "
                 f"vehicle cannot be placed on the intersection; it holds {seen}"
             )
+        if tr.dropped_fixes:
+            log.warning("recording %s: %d GNSS fixes that are not a position left out", rec, tr.dropped_fixes)
         tracks.append(tr)
     return tracks
 
@@ -209,8 +228,6 @@ def identify(
                 "relays a status that lies on its GNSS track, and its file name is none of theirs"
             )
         e, n = _enu_of_track(intersection, tr)
-        k = max(1, len(e) // _TRACK_POINTS)
-        e, n = e[::k], n[::k]
         if whoami in in_scenario:
             vs = in_scenario[whoami]
             path, found["path"] = vs.path, "scenario"
@@ -226,7 +243,7 @@ def identify(
             length, human = DEFAULT_LENGTH_M, False
             found["length"], found["human"] = "default", "default"
             statuses = [o.neighbours[whoami] for o in tracks if o is not tr and whoami in o.neighbours]
-            lengths = [x for nb in statuses for x in nb.length if x > 0]
+            lengths = [x for nb in statuses for x in nb.length if math.isfinite(x) and x > 0]
             if lengths:
                 length, found["length"] = round(float(np.median(lengths)), 3), "neighbour states"
             automations = [a for nb in statuses for a in nb.automation]
@@ -234,7 +251,8 @@ def identify(
                 human, found["human"] = Counter(automations).most_common(1)[0][0] == HUMAN, "neighbour states"
             elif any(m == PASSIVE for _, m in tr.modes):
                 human, found["human"] = True, "controller"
-        dist = _path_distance(intersection, path, e, n)
+        k = max(1, len(e) // _TRACK_POINTS)
+        dist = _path_distance(intersection, path, e[::k], n[::k])
         if dist > NEAREST_PATH_MAX_M:
             raise ReportError(
                 f"{rec}: its GNSS track is on none of {intersection.source}'s paths: median {dist:.0f} m from "
@@ -251,8 +269,13 @@ def identify(
 
 
 def _path_of(rec: Path, tr: Track, intersection: Any, e: FloatArray, n: FloatArray) -> tuple[str, str]:
-    """The path the controller said it drove, else the nearest one along which the vehicle moved forward
-    (two directions of one road are two paths on the same line; only one of them has the track's direction)."""
+    """The path the controller said it drove, else the one the controller's own matching
+    (:func:`~services.controller.core.match_path`) gives most often along the GNSS track, driving in its
+    direction of motion: a path it moved forward along (two directions of one road are two paths on one line;
+    only one of them has the track's direction).  A track that never moved far enough to have a direction
+    gets the nearest path, ``"nearest path (ambiguous)"`` when another one fits as well."""
+    from services.controller.core import match_path
+
     if tr.controller_paths:
         name = max(tr.controller_paths.items(), key=lambda kv: kv[1])[0]
         if name not in intersection.paths:
@@ -261,13 +284,35 @@ def _path_of(rec: Path, tr: Track, intersection: Any, e: FloatArray, n: FloatArr
                 f"(its paths: {', '.join(intersection.paths)})"
             )
         return name, "controller"
-    scored = []
-    for name in intersection.paths:
-        s = np.asarray(intersection.path(name).project(e, n), dtype=float)
-        forward = bool(s[-1] - s[0] > 0.0)
-        dist = _path_distance(intersection, name, e, n)
-        scored.append((dist > NEAREST_PATH_MAX_M, not forward, dist, name))
-    return min(scored)[3], "nearest path"
+    headings = _motion_headings(e, n)
+    k = max(1, len(e) // _TRACK_POINTS)
+    clear: Counter[str] = Counter()  # matches no other path explains about as well
+    ambiguous: Counter[str] = Counter()
+    for i in range(0, len(e), k):
+        m = match_path(intersection, float(e[i]), float(n[i]), headings[i])
+        if m is not None:
+            (ambiguous if m.ambiguous else clear)[m.name] += 1
+    votes = clear or ambiguous
+    if not votes:
+        raise ReportError(f"{rec}: {intersection.source} has no paths")
+    name = min(votes, key=lambda nm: (-votes[nm], nm))
+    return name, "nearest path" if clear else "nearest path (ambiguous)"
+
+
+def _motion_headings(e: FloatArray, n: FloatArray) -> list[float | None]:
+    """The direction of motion at each ENU point (rad clockwise from north), as the controller takes it
+    without a GNSS heading: over the last :data:`~services.controller.core.MOTION_HEADING_M` moved (None
+    until the track has moved that far)."""
+    from services.controller.core import MOTION_HEADING_M
+
+    out: list[float | None] = []
+    heading: float | None = None
+    ae, an = (float(e[0]), float(n[0])) if len(e) else (0.0, 0.0)
+    for x, y in zip(e.tolist(), n.tolist(), strict=True):
+        if math.hypot(x - ae, y - an) >= MOTION_HEADING_M:
+            heading, ae, an = math.atan2(x - ae, y - an), x, y
+        out.append(heading)
+    return out
 
 
 # --- the analysis ----------------------------------------------------------------------------------
@@ -317,6 +362,9 @@ def analyse_recordings(
                 "undecodable": tr.undecodable,
                 "stopped": tr.stopped,
                 "positions": len(tr.pos_t),
+                "dropped_fixes": tr.dropped_fixes,
+                "dropped_readings": tr.dropped_readings,
+                "dropped_statuses": tr.dropped_statuses,
                 "state_rtt_ms": rtts[tr.whoami],
                 "update_rate_hz": rates[tr.whoami],
                 "modes": [{"t": round(t - crossing.t0, 3), "mode": m} for t, m in tr.modes][:50],
@@ -376,7 +424,7 @@ def _rtt_summary(values: Sequence[float]) -> dict[str, float | int | None]:
 
 def report(
     inputs: Sequence[str | Path],
-    intersection_file: str | Path,
+    intersection_file: str | Path | None,
     out: Path,
     *,
     scenario_file: str | Path | None = None,
@@ -386,12 +434,26 @@ def report(
     controller_id: int | None = None,
 ) -> dict[str, Any]:
     """``cic report``: read, identify, analyse; writes ``out/metrics.json`` (and the figures) and returns it.
-    ReportError (and the intersection's or scenario's own errors, both ValueErrors) for bad input."""
+    ``intersection_file`` may be None with a ``scenario_file`` (its intersection); given both, they must be
+    one intersection.  ReportError (and the intersection's or scenario's own errors, both ValueErrors) for
+    bad input."""
     from services.common.geometry import Intersection
     from services.common.scenario import Scenario
 
-    intersection = Intersection.load(intersection_file)
     scenario = Scenario.load(scenario_file) if scenario_file is not None else None
+    if intersection_file is not None:
+        intersection = Intersection.load(intersection_file)
+    elif scenario is not None:
+        intersection = scenario.intersection
+    else:
+        raise ReportError("which intersection? Give --intersection FILE, or --scenario FILE (its intersection)")
+    if scenario is not None:
+        diff = _intersection_difference(intersection, scenario.intersection)
+        if diff:
+            raise ReportError(
+                f"--intersection {intersection.source} is not the intersection of --scenario {scenario.source} "
+                f"({scenario.intersection.source}): {diff}; leave --intersection out to use the scenario's"
+            )
     law = LawConfig.from_mapping(scenario.law, source=scenario.source) if scenario is not None else LawConfig()
     recordings = find_recordings(inputs)
     tracks = read_tracks(recordings, gnss_id=gnss_id, can_id=can_id, controller_id=controller_id)
@@ -404,11 +466,32 @@ def report(
         )
     except ValueError as exc:  # the recordings do not overlap in time, ...
         raise ReportError(f"cannot analyse these recordings together: {exc}") from exc
-    metrics["intersection"] = str(intersection_file)
+    metrics["intersection"] = str(intersection_file) if intersection_file is not None else intersection.source
     metrics["recordings"] = [str(p) for p in recordings]
-    with open(out / "metrics.json", "w", encoding="utf-8") as fh:
-        json.dump(metrics, fh, indent=2)
+    try:
+        text = json.dumps(metrics, indent=2, allow_nan=False)  # strict JSON: what can be undefined is null
+    except ValueError as exc:
+        raise ReportError(f"a metric is not a finite number ({exc}); metrics.json is not written") from exc
+    (out / "metrics.json").write_text(text, encoding="utf-8")
     return metrics
+
+
+def _intersection_difference(a: Any, b: Any) -> str | None:
+    """How intersection ``b`` differs from ``a`` in what the analysis reads (its name, centre, conflict area
+    and paths); None: it does not."""
+    if a.name != b.name:
+        return f"named {a.name!r}, not {b.name!r}"
+    if not np.allclose(tuple(a.centre), tuple(b.centre), rtol=0.0, atol=1e-9):
+        return f"centred at {tuple(a.centre)}, not {tuple(b.centre)}"
+    if a.conflict_area.shape != b.conflict_area.shape or not np.allclose(a.conflict_area, b.conflict_area):
+        return "another conflict area"
+    if set(a.paths) != set(b.paths):
+        return f"paths {', '.join(a.paths)}, not {', '.join(b.paths)}"
+    for name, pth in a.paths.items():
+        other = b.paths[name].points
+        if pth.points.shape != other.shape or not np.allclose(pth.points, other):
+            return f"another path {name!r}"
+    return None
 
 
 def _in_order(
@@ -433,8 +516,15 @@ def _in_order(
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cic report", description=__doc__.split("\n\n")[0].replace("``", ""))
     p.add_argument("inputs", nargs="+", metavar="RUN_DIR | FILE.rec", help="a run folder (its *.rec) or recordings")
-    p.add_argument("--intersection", type=Path, required=True, help="the intersection file the vehicles crossed")
-    p.add_argument("--scenario", type=Path, default=None, help="scenario file: law settings and the vehicles")
+    p.add_argument(
+        "--intersection",
+        type=Path,
+        default=None,
+        help="the intersection file the vehicles crossed (default: the scenario's; without --scenario: needed)",
+    )
+    p.add_argument(
+        "--scenario", type=Path, default=None, help="scenario file: law settings, the vehicles, the intersection"
+    )
     p.add_argument("--out", type=Path, default=None, help="output folder (default out/report-<date>-<time>)")
     p.add_argument("--no-plots", action="store_true", help="metrics.json only")
     p.add_argument("--gnss-id", type=int, default=lan.GNSS, help=f"senderStamp of the GNSS fixes (default {lan.GNSS})")
@@ -444,7 +534,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str]) -> int:
-    args = build_parser().parse_args(normalise_flags(list(argv)))
+    parser = build_parser()
+    args = parser.parse_args(normalise_flags(list(argv)))
+    if args.intersection is None and args.scenario is None:
+        parser.error("--intersection FILE is needed without --scenario FILE")
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out = args.out or Path("out") / time.strftime("report-%Y%m%d-%H%M%S")
     try:

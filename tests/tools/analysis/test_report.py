@@ -8,24 +8,28 @@ import json
 import shutil
 import subprocess
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import pytest
 
 from odvd.rec import RecordingWriter, read_recording
 from services.common import lan
 from tests.support.recordings import (
+    DEMO_ONLY,
     INTERSECTION_FILE,
     MS,
     SCENARIO,
     SCENARIO_FILE,
     differences_from_demo,
+    rewrite_recording,
     rtt_ms,
     simulated_run,
     write_fleet,
 )
 from tools.analysis.metrics import compute_metrics
-from tools.analysis.recordings import crossing_metrics, load_track
-from tools.analysis.report import DEFAULT_LENGTH_M, main, report
+from tools.analysis.recordings import Track, crossing_metrics, load_track
+from tools.analysis.report import DEFAULT_LENGTH_M, identify, main, report
 from tools.demo.plan import plan_demo
 from tools.demo.report import analyse
 
@@ -108,13 +112,7 @@ def test_cic_report_gives_the_demos_metrics_for_the_demos_recordings(tmp_path: P
     got = json.loads((out / "metrics.json").read_text())
     assert differences_from_demo(got, demo) == []
     assert got["scenario"] is None and demo["scenario"] == SCENARIO.name
-    assert {k for k in set(demo) - set(got)} == {
-        "wall_time_s",
-        "time_scale",
-        "expected_order",
-        "hermes_log",
-        "gnss_proxy",
-    }
+    assert set(demo) - set(got) == DEMO_ONLY
     for who, v in got["vehicles"].items():
         assert demo["vehicles"][who]["found"]["path"] == "scenario" and v["found"]["path"] == "controller"
         assert demo["vehicles"][who]["cid"] == next(p.cid for p in plan.vehicles if p.whoami == who)
@@ -195,3 +193,106 @@ def test_a_cut_off_recording_is_read_up_to_the_cut_and_says_so(
     full = sum(1 for _ in read_recording(files[1]))  # the same number of envelopes per vehicle
     assert s90["envelopes"] == full - 1
     assert got["crossing_order"] == ["FH16", "XC90", "S90"]
+
+
+GNSS = "opendlv.proxy.GeodeticWgs84Reading"
+
+
+def test_a_fix_that_is_not_a_position_is_left_out_and_counted(tmp_path: Path) -> None:
+    """One NaN fix among XC90's many: the report is the one of the recordings without it, but for the count
+    that says it was left out; metrics.json is strict JSON (no NaN)."""
+    files = write_fleet(tmp_path / "src", controller_path=False)
+    bad_k = 120  # a fix in the middle of the crossing
+
+    def nan_fix(name: str, msg: Any, k: int) -> bool:
+        if name == GNSS and k == bad_k:
+            msg.latitude = float("nan")
+        return True
+
+    def no_fix(name: str, msg: Any, k: int) -> bool:
+        return not (name == GNSS and k == bad_k)
+
+    got = {}
+    for label, edit in (("nan", nan_fix), ("without", no_fix)):
+        for f in files:
+            rewrite_recording(f, tmp_path / label / f.name, edit if f.stem == "XC90" else lambda *_: True)
+        report([tmp_path / label], INTERSECTION_FILE, tmp_path / f"report-{label}", plots=False)
+        text = (tmp_path / f"report-{label}" / "metrics.json").read_text()
+        got[label] = json.loads(text, parse_constant=lambda c: pytest.fail(f"{c} in metrics.json"))
+    nan, without = got["nan"], got["without"]
+    assert nan["vehicles"]["XC90"]["dropped_fixes"] == 1 and without["vehicles"]["XC90"]["dropped_fixes"] == 0
+    assert nan["vehicles"]["XC90"]["positions"] == without["vehicles"]["XC90"]["positions"]
+    assert nan["vehicles"]["XC90"]["found"]["whoami"] == "neighbour states"
+    assert nan["vehicles"]["XC90"]["envelopes"] == without["vehicles"]["XC90"]["envelopes"] + 1
+    nan["vehicles"]["XC90"] |= {"dropped_fixes": 0, "envelopes": without["vehicles"]["XC90"]["envelopes"]}
+    nan.pop("recordings"), without.pop("recordings")
+    assert nan == without
+    assert nan["crossing_order"] == ["FH16", "XC90", "S90"]
+
+
+def test_a_recording_whose_every_fix_is_not_a_position_is_exit_code_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (f,) = write_fleet(tmp_path / "src")[1:2]
+
+    def nan_fixes(name: str, msg: Any, k: int) -> None:
+        if name == GNSS:
+            msg.latitude = msg.longitude = float("nan")
+
+    rewrite_recording(f, tmp_path / "nan" / f.name, nan_fixes)
+    err = _bad(tmp_path, capsys, tmp_path / "nan" / f.name)
+    assert "XC90.rec: no valid GNSS fix: all 351 fixes from senderStamp 0 are not a position" in err
+    assert not (tmp_path / "out" / "metrics.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("p", "path", "found"),
+    [
+        (np.linspace(-150.0, 60.0, 300), "north_south", "nearest path"),  # moving south: p grows on north_south
+        (np.linspace(60.0, -150.0, 300), "south_north", "nearest path"),  # the same line, the other way
+        (np.linspace(-40.0, -20.0, 300), "north_south", "nearest path"),  # slowly: 20 m in 300 fixes
+        (np.full(300, -40.0), "north_south", "nearest path (ambiguous)"),  # standing: no direction of motion
+    ],
+)
+def test_the_path_is_the_one_it_moved_forward_along(p: np.ndarray, path: str, found: str) -> None:
+    """Without a controller's path, the controller's own matching along the track in its direction of motion:
+    north_south and south_north lie on one line, only the direction tells them apart."""
+    lat, lon = SCENARIO.intersection.wgs84_at("north_south", p)
+    tr = Track("", pos_t=[float(t) for t in range(len(p))], lat=list(lat), lon=list(lon))
+    (rv,) = identify([Path("A.rec")], [tr], SCENARIO.intersection)
+    assert (rv.vehicle.path, rv.found["path"]) == (path, found)
+    assert rv.path_distance_m is not None and rv.path_distance_m < 0.01
+
+
+def test_with_a_scenario_the_intersection_is_the_scenarios(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """--scenario alone: its intersection, vehicles and law; --intersection besides it must be the same
+    intersection (a copy of its file is), or it is exit code 2 naming the difference."""
+    run = tmp_path / "run"
+    files = write_fleet(run, names=VEHICLE_VIEW[::-1])  # the names do not matter: the statuses tell
+    out = tmp_path / "r"
+    assert main([str(run), "--scenario", str(SCENARIO_FILE), "--out", str(out), "--no-plots"]) == 0
+    got = json.loads((out / "metrics.json").read_text())
+    assert got["scenario"] == SCENARIO.name and got["intersection"] == str(INTERSECTION_FILE)
+    assert {w: v["found"]["path"] for w, v in got["vehicles"].items()} == dict.fromkeys(WHERE, "scenario")
+    want = _known_metrics(files)
+    assert {k: got[k] for k in want} == want
+    copy = tmp_path / "copy.yaml"
+    shutil.copy(INTERSECTION_FILE, copy)
+    argv = [str(run), "--scenario", str(SCENARIO_FILE), "--intersection", str(copy), "--out", str(out)]
+    assert main([*argv, "--no-plots"]) == 0
+    assert json.loads((out / "metrics.json").read_text())["intersection"] == str(copy)
+    text = INTERSECTION_FILE.read_text()
+    for change, why in (
+        (("name: astazero", "name: elsewhere"), "named 'elsewhere', not 'astazero'"),
+        (("lon: 12.7800", "lon: 12.7900"), "centred at"),
+        (("length: 15.33", "length: 12.0"), "another conflict area"),
+        (("[[-400, 0], [400, 0]]", "[[-400, 2], [400, 2]]"), "another path 'west_east'"),
+    ):
+        other = tmp_path / "other.yaml"
+        other.write_text(text.replace(*change))
+        err = _bad(tmp_path, capsys, run, "--scenario", str(SCENARIO_FILE), intersection=str(other))
+        assert f"--intersection {other} is not the intersection of --scenario {SCENARIO_FILE}" in err
+        assert why in err and "leave --intersection out" in err
+    with pytest.raises(SystemExit) as exc:  # neither: argparse's usage error
+        main([str(run), "--out", str(out)])
+    assert exc.value.code == 2 and "--intersection FILE is needed without --scenario" in capsys.readouterr().err
