@@ -59,8 +59,8 @@ def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True)
     }
     for v in plan.vehicles:
         metrics["vehicles"][v.whoami] = {"cid": v.cid, **metrics["vehicles"][v.whoami]}
-    with open(plan.out / "metrics.json", "w", encoding="utf-8") as fh:
-        json.dump(metrics, fh, indent=2)
+    text = json.dumps(metrics, indent=2, allow_nan=False)  # strict JSON, as cic report writes it
+    (plan.out / "metrics.json").write_text(text, encoding="utf-8")
     return metrics
 
 
