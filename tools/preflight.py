@@ -10,7 +10,8 @@ check            passes when
 gnss fix         gnss_proxy's latest ``GeodeticWgs84Reading`` arrived within :data:`FIX_MAX_AGE_S`, its fix
                  time is within :data:`FIX_MAX_LAG_S` of its arrival, its latitude/longitude are in range
                  (and not 0, 0), and no two consecutive fixes are further apart than
-                 :data:`MAX_PLAUSIBLE_SPEED` allows
+                 :data:`MAX_PLAUSIBLE_SPEED` allows over their fix times, plus :data:`JUMP_SLACK_M` (a
+                 receiver's two positions of one epoch, GGA and RMC, come microseconds apart)
 on path          that fix is within :data:`ON_PATH_MAX_M` of a path of the intersection file (``--path``:
                  of that one), between its ends
 speed            can_proxy's and gnss_proxy's ``GroundSpeedReading`` both arrived within
@@ -59,6 +60,7 @@ __all__ = [
     "CLOCK_MAX_UNCERTAINTY_MS",
     "FIX_MAX_AGE_S",
     "FIX_MAX_LAG_S",
+    "JUMP_SLACK_M",
     "LINK_MAX_AGE_S",
     "MAX_PLAUSIBLE_SPEED",
     "ON_PATH_MAX_M",
@@ -80,7 +82,8 @@ __all__ = [
 # -- thresholds ---------------------------------------------------------------------------------------------
 FIX_MAX_AGE_S = 1.0  # the latest GNSS fix arrived within this (a receiver sends 10-20 Hz)
 FIX_MAX_LAG_S = 1.0  # the fix time within this of the fix's arrival (a late receiver or a wrong clock)
-MAX_PLAUSIBLE_SPEED = 70.0  # m/s: consecutive fixes further apart than this implies are a jump
+MAX_PLAUSIBLE_SPEED = 70.0  # m/s: consecutive fixes further apart than this implies (plus the slack) jumped
+JUMP_SLACK_M = 1.0  # m: ... plus this (two positions of one epoch, microseconds apart, may differ a little)
 ON_PATH_MAX_M = 5.0  # m from the path's polyline (a lane's centre line: half a lane plus GNSS error)
 SPEED_MAX_AGE_S = 1.0  # both speeds arrived within this
 SPEED_TOLERANCE_MPS = 0.5  # CAN and GNSS speed agree within this ...
@@ -187,7 +190,7 @@ def _plausible(lat: float, lon: float) -> str | None:
     return None
 
 
-def check_gnss(rec: LanRecord, now: float, window: float) -> CheckResult:
+def check_gnss(rec: LanRecord, now: float, window: float, inter: Intersection) -> CheckResult:
     name = "gnss fix"
     what = f"GeodeticWgs84Reading from gnss_proxy (senderStamp {rec.senders.gnss})"
     if not rec.fixes:
@@ -210,25 +213,21 @@ def check_gnss(rec: LanRecord, now: float, window: float) -> CheckResult:
     fixes = list(rec.fixes)
     for a, b in zip(fixes, fixes[1:], strict=False):
         dt = b.sample - a.sample
-        if dt <= 0 or _plausible(a.lat, a.lon) or _plausible(b.lat, b.lon):
+        if dt < 0 or _plausible(a.lat, a.lon) or _plausible(b.lat, b.lon):
             continue
-        d = _ground_distance(a.lat, a.lon, b.lat, b.lon)
-        if d / dt > MAX_PLAUSIBLE_SPEED:
+        # local ENU metres of the intersection's frame (exact near it, and a jump is no subtle distance)
+        (ea, na), (eb, nb) = inter.to_enu(a.lat, a.lon), inter.to_enu(b.lat, b.lon)
+        d = math.hypot(eb - ea, nb - na)
+        if d > MAX_PLAUSIBLE_SPEED * dt + JUMP_SLACK_M:
             return CheckResult(
-                name, False, f"position jumped {d:.0f} m in {dt:.2f} s (over {MAX_PLAUSIBLE_SPEED:g} m/s)"
+                name,
+                False,
+                f"position jumped {d:.0f} m in {dt:.2f} s (over {MAX_PLAUSIBLE_SPEED:g} m/s + {JUMP_SLACK_M:g} m)",
             )
     rate = len(fixes) / window if window > 0 else 0.0
     return CheckResult(
         name, True, f"{last.lat:.6f}, {last.lon:.6f}, {age:.2f} s old, fix time lag {lag:.2f} s, {rate:.0f} fixes/s"
     )
-
-
-def _ground_distance(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
-    """Metres between two nearby WGS84 points (equirectangular; good to well under 1 % over a few km)."""
-    r = 6371008.8
-    x = math.radians(lon2 - lon1) * math.cos(math.radians((lat1 + lat2) / 2))
-    y = math.radians(lat2 - lat1)
-    return r * math.hypot(x, y)
 
 
 def check_path(rec: LanRecord, now: float, inter: Intersection, path: str | None) -> CheckResult:
@@ -392,7 +391,7 @@ def run_checks(
     """Every check, in the order printed, of what was recorded over the last ``window`` s up to ``now``."""
     lim = limits or Limits()
     return [
-        check_gnss(rec, now, window),
+        check_gnss(rec, now, window, intersection),
         check_path(rec, now, intersection, path),
         check_speed(rec, now, window),
         check_actuation(rec, now, window),

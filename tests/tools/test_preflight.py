@@ -18,6 +18,7 @@ from tools.containers.vehicle import main as vehicle_main
 from tools.preflight import (
     ACTUATION_MAX_AGE_S,
     FIX_MAX_AGE_S,
+    MAX_PLAUSIBLE_SPEED,
     LanRecord,
     Limits,
     format_results,
@@ -131,7 +132,7 @@ CASES: list[tuple[str, dict[str, Any], str, str]] = [
     ("gnss-null-island", dict(fix=lambda at, p: (0.0, 0.0)), "gnss fix", "0, 0"),
     ("gnss-out-of-range", dict(fix=lambda at, p: (91.0, 12.0)), "gnss fix", "out of range"),
     ("gnss-lag", dict(fix_lag=5.0), "gnss fix", "5.0 s after its fix time"),
-    ("gnss-jump", dict(fix=_jump), "gnss fix", "position jumped 300 m"),
+    ("gnss-jump", dict(fix=_jump), "gnss fix", "position jumped 301 m in 0.10 s"),  # 300 m + 0.1 s of 9.7 m/s
     (
         "off-path",
         dict(fix=lambda at, p: INTER.to_wgs84(20.0, -100.0)),
@@ -201,6 +202,27 @@ def test_a_dry_run_actuation_with_a_fed_watchdog_passes() -> None:
     got = results(record(actuation=(3, "driver override")))["actuation"]
     assert got.ok and "(driver override)" in got.reason
     assert ACTUATION_MAX_AGE_S < FIX_MAX_AGE_S
+
+
+def test_two_positions_of_one_epoch_are_no_jump_but_a_jump_between_them_is() -> None:
+    """The real OpenDLV GNSS proxy publishes a position per GGA and per RMC, stamped microseconds apart: 0.3 m
+    in 1 ms is 300 m/s, but no jump; 50 m in 1 ms is one."""
+
+    def twins(offset_m: float) -> LanRecord:
+        rec = LanRecord()
+        for f in record().fixes:
+            for dt, dn in ((0.0, 0.0), (0.001, offset_m)):
+                e, n = INTER.to_enu(f.lat, f.lon)
+                lat, lon = INTER.to_wgs84(e, n + dn)
+                msg = MS.new("opendlv.proxy.GeodeticWgs84Reading", latitude=lat, longitude=lon)
+                rec.observe("opendlv.proxy.GeodeticWgs84Reading", 0, msg, at=f.at + dt, sample=f.sample + dt)
+        return rec
+
+    assert 0.3 / 0.001 > MAX_PLAUSIBLE_SPEED
+    got = results(twins(0.3))["gnss fix"]
+    assert got.ok and "20 fixes/s" in got.reason, got
+    got = results(twins(50.0))["gnss fix"]
+    assert not got.ok and "position jumped 50 m in 0.00 s" in got.reason, got
 
 
 def test_speed_tolerance_grows_with_speed_and_old_comm_5g_counts_as_subscribed() -> None:
