@@ -12,8 +12,12 @@ gnss fix         gnss_proxy's latest ``GeodeticWgs84Reading`` arrived within :da
                  (and not 0, 0), and no two consecutive fixes are further apart than
                  :data:`MAX_PLAUSIBLE_SPEED` allows over their fix times, plus :data:`JUMP_SLACK_M` (a
                  receiver's two positions of one epoch, GGA and RMC, come microseconds apart)
-on path          that fix is within :data:`ON_PATH_MAX_M` of a path of the intersection file (``--path``:
-                 of that one), between its ends
+on path          that fix is within :data:`ON_PATH_MAX_M` of the polyline of a path of the intersection
+                 file: of ``--path``, else of the one the controller would choose
+                 (:func:`services.controller.core.match_path`, with gnss_proxy's
+                 ``GeodeticHeadingReading`` when one arrived within ``HEADING_FRESH_S``, so the two
+                 directions of one road are told apart).  The polyline ends at the path's ends: a fix
+                 beyond an end is measured to that end, so it passes only within the same distance of it
 speed            can_proxy's and gnss_proxy's ``GroundSpeedReading`` both arrived within
                  :data:`SPEED_MAX_AGE_S`, and the median difference of each GNSS speed and the CAN speed
                  that arrived nearest to it (within :data:`SPEED_PAIR_MAX_DT_S`) is at most
@@ -51,6 +55,7 @@ from typing import TYPE_CHECKING, Any
 from services.comm_5g.clock import ClockStatus
 from services.comm_5g.config import Comm5GConfig
 from services.common import lan
+from services.controller.core import HEADING_FRESH_S, match_path
 
 if TYPE_CHECKING:
     from services.common.geometry import Intersection
@@ -128,6 +133,12 @@ class Speed:
 
 
 @dataclass(frozen=True)
+class Heading:
+    at: float
+    heading: float  # rad clockwise from north (GeodeticHeadingReading.northHeading)
+
+
+@dataclass(frozen=True)
 class ActuationReading:
     at: float
     state: int
@@ -148,6 +159,7 @@ class LanRecord:
     fixes: deque[Fix] = field(default_factory=lambda: deque(maxlen=HISTORY))
     gnss_speeds: deque[Speed] = field(default_factory=lambda: deque(maxlen=HISTORY))
     can_speeds: deque[Speed] = field(default_factory=lambda: deque(maxlen=HISTORY))
+    heading: Heading | None = None
     actuation: deque[ActuationReading] = field(default_factory=lambda: deque(maxlen=HISTORY))
     actuation_count: int = 0
     link: LinkReading | None = None
@@ -158,6 +170,8 @@ class LanRecord:
         s = self.senders
         if name == "opendlv.proxy.GeodeticWgs84Reading" and sender == s.gnss:
             self.fixes.append(Fix(at, sample, float(msg.latitude), float(msg.longitude)))
+        elif name == "opendlv.proxy.GeodeticHeadingReading" and sender == s.gnss:
+            self.heading = Heading(at, float(msg.northHeading))
         elif name == "opendlv.proxy.GroundSpeedReading" and sender == s.gnss:
             self.gnss_speeds.append(Speed(at, float(msg.groundSpeed)))
         elif name == "opendlv.proxy.GroundSpeedReading" and sender == s.can:
@@ -230,29 +244,41 @@ def check_gnss(rec: LanRecord, now: float, window: float, inter: Intersection) -
     )
 
 
+def _fresh_heading(rec: LanRecord, now: float) -> float | None:
+    """gnss_proxy's heading if it arrived within ``HEADING_FRESH_S`` (the controller's own limit)."""
+    h = rec.heading
+    if h is None or now - h.at > HEADING_FRESH_S or not math.isfinite(h.heading):
+        return None
+    return h.heading
+
+
 def check_path(rec: LanRecord, now: float, inter: Intersection, path: str | None) -> CheckResult:
     name = "on path"
     if not rec.fixes or now - rec.fixes[-1].at > FIX_MAX_AGE_S or _plausible(rec.fixes[-1].lat, rec.fixes[-1].lon):
         return CheckResult(name, False, "no fresh, plausible GNSS fix to place the vehicle")
     fix = rec.fixes[-1]
     e, n = inter.to_enu(fix.lat, fix.lon)
-    best: tuple[float, float, str] | None = None  # (distance to the polyline, path position, name)
-    for pname, p in inter.paths.items():
-        if path is not None and pname != path:
-            continue
-        pos = float(p.project(e, n))
-        on = min(max(pos, p.start), p.end)
-        pe, pn = p.position_at(on)
-        d = math.hypot(e - pe, n - pn)
-        if best is None or d < best[0]:
-            best = (d, pos, pname)
-    assert best is not None  # the path was checked to exist
-    d, pos, pname = best
-    which = f"path {pname}" if path is not None else f"nearest path {pname}"
+    how = ""
+    if path is None:  # the path the controller would choose: by projection and heading
+        heading = _fresh_heading(rec, now)
+        m = match_path(inter, e, n, heading)
+        if m is None:
+            return CheckResult(name, False, f"{inter.name} has no paths")
+        which, pname = f"nearest path {m.name}", m.name
+        if m.ambiguous:
+            how = " (another path fits about as well" + ("" if heading is not None else ": no fresh GNSS heading") + ")"
+        elif heading is not None:
+            how = " (by position and GNSS heading)"
+    else:
+        which, pname = f"path {path}", path
+    p = inter.paths[pname]
+    pos = float(p.project(e, n))
+    pe, pn = p.position_at(min(max(pos, p.start), p.end))  # the polyline ends at the path's ends
+    d = math.hypot(e - pe, n - pn)
     where = f"path position {pos:.1f} m, {math.hypot(e, n):.0f} m from the centre of {inter.name}"
     if d > ON_PATH_MAX_M:
-        return CheckResult(name, False, f"{d:.1f} m from the {which} (limit {ON_PATH_MAX_M:g} m); {where}")
-    return CheckResult(name, True, f"{d:.1f} m from {pname}, {where}")
+        return CheckResult(name, False, f"{d:.1f} m from the {which}{how} (limit {ON_PATH_MAX_M:g} m); {where}")
+    return CheckResult(name, True, f"{d:.1f} m from {pname}, {where}{how}")
 
 
 def check_speed(rec: LanRecord, now: float, window: float) -> CheckResult:

@@ -53,11 +53,13 @@ def link_status(**kw: Any) -> Any:
 
 def record(
     *,
+    path: str = "west_east",
     p0: float = -200.0,
     speed: float = 9.7,
     can_speed: float | None = None,
     fix: Callable[[float, float], tuple[float, float]] | None = None,
     fix_lag: float = 0.05,
+    heading: float | str | None = "path",
     gnss_until: float = NOW,
     can_until: float = NOW,
     actuation_until: float = NOW,
@@ -65,15 +67,18 @@ def record(
     link: Any = None,
     link_at: float = NOW - 0.02,
 ) -> LanRecord:
-    """What a healthy vehicle sends over WINDOW s up to NOW; the arguments break one part of it."""
+    """What a healthy vehicle sends over WINDOW s up to NOW; the arguments break one part of it.
+
+    ``heading``: gnss_proxy's GeodeticHeadingReading ("path": the path's heading; None: none sent).
+    """
     rec = LanRecord()
     t0 = NOW - WINDOW
-    for k in range(int(WINDOW * 10)):  # gnss_proxy: 10 Hz fixes and speeds
+    for k in range(int(WINDOW * 10)):  # gnss_proxy: 10 Hz fixes, headings and speeds
         at = t0 + 0.1 * k + 0.01
         if at > gnss_until:
             break
         p = p0 + speed * (at - t0)
-        lat, lon = INTER.wgs84_at("west_east", p) if fix is None else fix(at, p)
+        lat, lon = INTER.wgs84_at(path, p) if fix is None else fix(at, p)
         rec.observe(
             "opendlv.proxy.GeodeticWgs84Reading",
             0,
@@ -81,6 +86,10 @@ def record(
             at=at,
             sample=at - fix_lag,
         )
+        if heading is not None:
+            h = INTER.path(path).heading_at(p) if heading == "path" else float(heading)
+            msg = MS.new("opendlv.proxy.GeodeticHeadingReading", northHeading=h)
+            rec.observe("opendlv.proxy.GeodeticHeadingReading", 0, msg, at=at, sample=at - fix_lag)
         rec.observe(
             "opendlv.proxy.GroundSpeedReading",
             0,
@@ -135,11 +144,11 @@ CASES: list[tuple[str, dict[str, Any], str, str]] = [
     ("gnss-jump", dict(fix=_jump), "gnss fix", "position jumped 301 m in 0.10 s"),  # 300 m + 0.1 s of 9.7 m/s
     (
         "off-path",
-        dict(fix=lambda at, p: INTER.to_wgs84(20.0, -100.0)),
+        dict(fix=lambda at, p: INTER.to_wgs84(20.0, -100.0), heading=0.0),  # northbound, 20 m east of the road
         "on path",
         "20.0 m from the nearest path south_north",
     ),
-    ("beyond-the-end", dict(p0=430.0), "on path", "from the nearest path"),
+    ("beyond-the-end", dict(p0=430.0), "on path", "from the nearest path west_east (by position and GNSS heading)"),
     ("can-silent", dict(can_until=NOW - WINDOW), "speed", "no CAN GroundSpeedReading (senderStamp 1)"),
     ("can-stale", dict(can_until=NOW - 2.0), "speed", "latest CAN GroundSpeedReading (senderStamp 1) arrived 2.0"),
     ("speeds-disagree", dict(can_speed=8.0), "speed", "CAN 8.00 m/s, GNSS 9.70 m/s disagree: median difference 1.70"),
@@ -225,6 +234,30 @@ def test_two_positions_of_one_epoch_are_no_jump_but_a_jump_between_them_is() -> 
     assert not got.ok and "position jumped 50 m in 0.00 s" in got.reason, got
 
 
+@pytest.mark.parametrize(
+    ("path", "heading", "says"),
+    [
+        ("south_north", "path", "0.0 m from south_north, path position -171.8 m, 172 m from the centre of astazero"),
+        ("north_south", "path", "0.0 m from north_south, path position -171.8 m"),
+        ("south_north", None, "(another path fits about as well: no fresh GNSS heading)"),
+    ],
+    ids=["northbound", "southbound", "no-heading"],
+)
+def test_the_nearest_path_is_told_by_the_heading(path: str, heading: str | None, says: str) -> None:
+    """south_north and north_south are one road: the position alone cannot tell them apart, the heading can."""
+    got = results(record(path=path, heading=heading))["on path"]
+    assert got.ok and says in got.reason, got
+    if heading is not None:
+        assert got.reason.endswith("(by position and GNSS heading)")
+
+
+def test_a_stale_heading_is_not_used() -> None:
+    rec = record(path="north_south")
+    assert rec.heading is not None
+    rec.heading = type(rec.heading)(NOW - 2.0, rec.heading.heading)
+    assert "no fresh GNSS heading" in results(rec)["on path"].reason
+
+
 def test_speed_tolerance_grows_with_speed_and_old_comm_5g_counts_as_subscribed() -> None:
     fast = results(record(speed=30.0, can_speed=32.5))["speed"]  # 10 % of 32.5 m/s: 3.25 m/s
     assert fast.ok and "limit 3.25" in fast.reason
@@ -236,6 +269,9 @@ def test_a_given_path_is_the_only_one_checked() -> None:
     assert results(record(), path="west_east")["on path"].ok
     got = results(record(), path="south_north")["on path"]
     assert not got.ok and "from the path south_north" in got.reason
+    # beyond the path's end: measured to the end, not to the polyline's extension
+    got = results(record(p0=430.0), path="west_east")["on path"]
+    assert not got.ok and got.reason.startswith("58.2 m from the path west_east (limit 5 m); path position 458.2 m")
 
 
 def test_a_stricter_clock_limit_fails_an_ok_clock() -> None:
@@ -249,10 +285,10 @@ def test_other_senders_and_types_are_ignored() -> None:
     rec.observe("opendlv.proxy.GroundSpeedReading", 7, speed, at=NOW, sample=NOW)
     rec.observe("cic.ActuationStatus", 3, MS.new("cic.ActuationStatus"), at=NOW, sample=NOW)
     rec.observe("cic.LinkStatus", 12, link_status(), at=NOW, sample=NOW)  # a neighbour's nodeId, not comm_5g
-    rec.observe(
-        "opendlv.proxy.GeodeticHeadingReading", 0, MS.new("opendlv.proxy.GeodeticHeadingReading"), at=NOW, sample=NOW
-    )
+    heading = MS.new("opendlv.proxy.GeodeticHeadingReading")
+    rec.observe("opendlv.proxy.GeodeticHeadingReading", 1, heading, at=NOW, sample=NOW)
     assert not rec.can_speeds and not rec.gnss_speeds and not rec.actuation and rec.link is None and not rec.fixes
+    assert rec.heading is None
 
 
 @pytest.mark.parametrize(
