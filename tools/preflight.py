@@ -23,7 +23,12 @@ speed            can_proxy's and gnss_proxy's ``GroundSpeedReading`` both arrive
                  that arrived nearest to it (within :data:`SPEED_PAIR_MAX_DT_S`) is at most
                  :data:`SPEED_TOLERANCE_MPS` or :data:`SPEED_TOLERANCE_FRACTION` of the speed, the larger
 actuation        ``cic.ActuationStatus`` arrives (the latest within :data:`ACTUATION_MAX_AGE_S`: its loop
-                 and watchdog run), it says armed or dry run, and its watchdog has not tripped
+                 and watchdog run), it says armed or dry run, and its watchdog tripped in none of the
+                 window's statuses (a flapping watchdog fails as well as a tripped one) -- unless the
+                 vehicle is human-driven and the actuation in dry run: the controller's latest
+                 ``cic.ControllerState`` (within :data:`CONTROLLER_MAX_AGE_S`) says passive, or idle or
+                 crossed while it sent no acceleration/deceleration request in the window (an
+                 autonomous controller requests in every mode but passive), so no request is expected
 5g link          comm_5g's latest ``cic.LinkStatus`` arrived within :data:`LINK_MAX_AGE_S`, says the link is
                  up, and a state RTT has been measured (printed either way)
 subscription     that LinkStatus names the nodeId Hermes gave in its SubscribeAck (else: why not)
@@ -52,10 +57,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from services.actuation.core import ActuationState
 from services.comm_5g.clock import ClockStatus
 from services.comm_5g.config import Comm5GConfig
 from services.common import lan
-from services.controller.core import HEADING_FRESH_S, match_path
+from services.controller.core import HEADING_FRESH_S, REQ_ACCEL, REQ_DECEL, match_path
+from services.controller.safety import Mode
 
 if TYPE_CHECKING:
     from services.common.geometry import Intersection
@@ -63,6 +70,7 @@ if TYPE_CHECKING:
 __all__ = [
     "ACTUATION_MAX_AGE_S",
     "CLOCK_MAX_UNCERTAINTY_MS",
+    "CONTROLLER_MAX_AGE_S",
     "FIX_MAX_AGE_S",
     "FIX_MAX_LAG_S",
     "JUMP_SLACK_M",
@@ -95,12 +103,14 @@ SPEED_TOLERANCE_MPS = 0.5  # CAN and GNSS speed agree within this ...
 SPEED_TOLERANCE_FRACTION = 0.10  # ... or this fraction of the speed, whichever is larger
 SPEED_PAIR_MAX_DT_S = 0.2  # a GNSS speed is compared with the CAN speed that arrived nearest, within this
 ACTUATION_MAX_AGE_S = 0.5  # the actuation publishes at 50 Hz; its watchdog trips after 200 ms
+CONTROLLER_MAX_AGE_S = 1.0  # the controller publishes cic.ControllerState at its rate (10-100 Hz)
 LINK_MAX_AGE_S = 1.0  # comm_5g publishes LinkStatus at every update (20 Hz) and every 0.1 s while down
 CLOCK_MAX_UNCERTAINTY_MS = Comm5GConfig.clock_max_uncertainty_ms  # comm_5g's own bound (ms)
 HISTORY = 512  # readings of each kind kept (a few seconds at 50 Hz)
 
-#: cic.ActuationStatus.state
-ACTUATION_STATES = {0: "armed", 1: "disarmed", 2: "watchdog", 3: "dry run"}
+#: the modes of a human-driven vehicle's controller (it requests in none; an autonomous one requests in all of
+#: them, and is never passive)
+_QUIET_MODES = (Mode.PASSIVE, Mode.IDLE, Mode.CROSSED)
 
 
 @dataclass(frozen=True)
@@ -110,6 +120,7 @@ class Senders:
     gnss: int = lan.GNSS
     can: int = lan.CAN
     actuation: int = lan.ACTUATION
+    controller: int = lan.CONTROLLER
     comm_5g: int = lan.COMM_5G
 
 
@@ -139,6 +150,12 @@ class Heading:
 
 
 @dataclass(frozen=True)
+class ControllerReading:
+    at: float
+    mode: int  # cic.ControllerState.mode (services.controller.safety.Mode)
+
+
+@dataclass(frozen=True)
 class ActuationReading:
     at: float
     state: int
@@ -162,6 +179,8 @@ class LanRecord:
     heading: Heading | None = None
     actuation: deque[ActuationReading] = field(default_factory=lambda: deque(maxlen=HISTORY))
     actuation_count: int = 0
+    controller: ControllerReading | None = None
+    requests: int = 0  # the controller's acceleration/deceleration requests
     link: LinkReading | None = None
     undecodable: int = 0
 
@@ -179,6 +198,10 @@ class LanRecord:
         elif name == "cic.ActuationStatus" and sender == s.actuation:
             self.actuation.append(ActuationReading(at, int(msg.state), str(msg.fault)))
             self.actuation_count += 1
+        elif name == "cic.ControllerState" and sender == s.controller:
+            self.controller = ControllerReading(at, int(msg.mode))
+        elif name in (REQ_ACCEL, REQ_DECEL) and sender == s.controller:
+            self.requests += 1
         elif name == "cic.LinkStatus" and sender == s.comm_5g:
             self.link = LinkReading(at, msg)
 
@@ -311,6 +334,30 @@ def _nearest(readings: Sequence[Speed] | deque[Speed], at: float) -> Speed:
     return min(readings, key=lambda r: abs(r.at - at))
 
 
+def _tripped(r: ActuationReading) -> bool:
+    """The watchdog had tripped when ``r`` was sent (in dry run the fault says so)."""
+    return r.state == ActuationState.WATCHDOG or (r.state == ActuationState.DRY_RUN and r.fault.startswith("watchdog"))
+
+
+def _mode_name(mode: int) -> str:
+    try:
+        return Mode(mode).name.lower().replace("_", "-")
+    except ValueError:
+        return f"mode {mode}"
+
+
+def _human_driven(rec: LanRecord, now: float) -> str | None:
+    """Why the controller's own messages say it sends no requests (a human-driven vehicle), or None."""
+    c = rec.controller
+    if c is None or now - c.at > CONTROLLER_MAX_AGE_S:
+        return None
+    if c.mode == Mode.PASSIVE:
+        return "controller passive"
+    if c.mode in _QUIET_MODES and rec.requests == 0:
+        return f"controller {_mode_name(c.mode)}, no requests sent"
+    return None
+
+
 def check_actuation(rec: LanRecord, now: float, window: float) -> CheckResult:
     name = "actuation"
     if not rec.actuation:
@@ -322,21 +369,37 @@ def check_actuation(rec: LanRecord, now: float, window: float) -> CheckResult:
         return CheckResult(
             name, False, f"stopped: latest ActuationStatus {age:.1f} s ago (limit {ACTUATION_MAX_AGE_S:g} s)"
         )
-    state = ACTUATION_STATES.get(last.state)
     fault = f": {last.fault}" if last.fault else ""
     alive = f"{rate:.0f} statuses/s"
-    if state is None:
+    try:
+        state = ActuationState(last.state)
+    except ValueError:
         return CheckResult(name, False, f"unknown state {last.state}{fault}")
-    if last.state == 0:
-        return CheckResult(name, True, f"armed, watchdog fed, {alive}")
-    if last.state == 2:
+    if state == ActuationState.WATCHDOG:
         return CheckResult(name, False, f"watchdog tripped{fault}")
-    if last.state == 1:
+    if state == ActuationState.DISARMED:
         return CheckResult(name, False, f"disarmed{fault}")
-    # dry run: commands are computed and logged, nothing is sent; the fault says whether the watchdog tripped
-    if last.fault.startswith("watchdog"):
-        return CheckResult(name, False, f"dry run, but watchdog tripped{fault}")
-    return CheckResult(name, True, f"dry run{f' ({last.fault})' if last.fault else ''}, watchdog fed, {alive}")
+    if state == ActuationState.DRY_RUN:
+        human = _human_driven(rec, now)
+        if human is not None:  # its watchdog trips, by design: nothing requests, nothing is sent
+            return CheckResult(name, True, f"dry run, human-driven ({human}): no requests expected, {alive}")
+        if _tripped(last):
+            c = rec.controller
+            says = (
+                f"the controller is {_mode_name(c.mode)} and sent {rec.requests} requests"
+                if c is not None and now - c.at <= CONTROLLER_MAX_AGE_S
+                else f"no fresh cic.ControllerState (senderStamp {rec.senders.controller}) says human-driven"
+            )
+            return CheckResult(name, False, f"dry run, but watchdog tripped{fault} ({says})")
+    tripped = sum(1 for r in rec.actuation if _tripped(r))
+    label = "armed" if state == ActuationState.ARMED else f"dry run{f' ({last.fault})' if last.fault else ''}"
+    if tripped:
+        return CheckResult(
+            name, False, f"{label}, but the watchdog tripped in {tripped} of the {len(rec.actuation)} statuses"
+        )
+    if state == ActuationState.DRY_RUN and last.fault:  # disarmed in dry run: the fault hides the watchdog
+        return CheckResult(name, True, f"{label}, {alive}")
+    return CheckResult(name, True, f"{label}, watchdog fed, {alive}")
 
 
 def _link(rec: LanRecord, now: float, window: float) -> tuple[Any, str | None]:
@@ -473,7 +536,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=CLOCK_MAX_UNCERTAINTY_MS,
         help=f"the clock offset's error bound must be at most this (default {CLOCK_MAX_UNCERTAINTY_MS:g}, comm_5g's)",
     )
-    for flag, svc in (("gnss", "gnss_proxy"), ("can", "can_proxy"), ("actuation", "actuation"), ("comm-5g", "comm_5g")):
+    for flag, svc in (
+        ("gnss", "gnss_proxy"),
+        ("can", "can_proxy"),
+        ("actuation", "actuation"),
+        ("controller", "controller"),
+        ("comm-5g", "comm_5g"),
+    ):
         default = lan.SENDER_STAMPS[svc]
         p.add_argument(f"--{flag}-id", type=int, default=default, help=f"senderStamp of {svc} (default {default})")
 
@@ -498,7 +567,13 @@ def run(args: argparse.Namespace, out: Any = None) -> int:
             file=err,
         )
         return 2
-    senders = Senders(gnss=args.gnss_id, can=args.can_id, actuation=args.actuation_id, comm_5g=args.comm_5g_id)
+    senders = Senders(
+        gnss=args.gnss_id,
+        can=args.can_id,
+        actuation=args.actuation_id,
+        controller=args.controller_id,
+        comm_5g=args.comm_5g_id,
+    )
     try:
         rec = asyncio.run(listen(args.cid, seconds=args.seconds, mcast_if=args.mcast_if, senders=senders))
     except OSError as exc:

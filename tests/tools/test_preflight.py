@@ -1,7 +1,8 @@
 """``cic vehicle check``'s pure core: recorded LAN messages and the time in, one result per check out (no sockets).
 
-A healthy vehicle is recorded first (XC90 on west_east at 9.7 m/s, every service talking at its rate); each
-case then breaks one thing and expects that check to fail with its reason while the others keep passing.
+A healthy vehicle is recorded first (XC90, autonomous, on west_east at 9.7 m/s, every service talking at its
+rate); each case then breaks one thing and expects that check to fail with its reason while the others keep
+passing.
 """
 
 from __future__ import annotations
@@ -13,7 +14,10 @@ from typing import Any
 import pytest
 
 from odvd import default_message_set
+from services.actuation.core import ActuationState
 from services.common.geometry import Intersection
+from services.controller.core import REQ_ACCEL
+from services.controller.safety import Mode
 from tools.containers.vehicle import main as vehicle_main
 from tools.preflight import (
     ACTUATION_MAX_AGE_S,
@@ -32,6 +36,8 @@ MS = default_message_set()
 NOW = 1_800_000_000.0
 WINDOW = 3.0
 NAMES = ["gnss fix", "on path", "speed", "actuation", "5g link", "subscription", "clock"]
+ARMED, DISARMED, WATCHDOG, DRY_RUN = (int(s) for s in ActuationState)
+NO_REQUEST = "watchdog: no acceleration request"  # the actuation's fault while its watchdog has tripped
 
 
 def link_status(**kw: Any) -> Any:
@@ -63,13 +69,17 @@ def record(
     gnss_until: float = NOW,
     can_until: float = NOW,
     actuation_until: float = NOW,
-    actuation: tuple[int, str] = (0, ""),
+    actuation: tuple[int, str] | Callable[[float], tuple[int, str]] = (ARMED, ""),
+    controller: tuple[int, bool] | None = (Mode.COOPERATIVE, True),
+    controller_until: float = NOW,
     link: Any = None,
     link_at: float = NOW - 0.02,
 ) -> LanRecord:
     """What a healthy vehicle sends over WINDOW s up to NOW; the arguments break one part of it.
 
-    ``heading``: gnss_proxy's GeodeticHeadingReading ("path": the path's heading; None: none sent).
+    ``heading``: gnss_proxy's GeodeticHeadingReading ("path": the path's heading; None: none sent);
+    ``actuation``: its (state, fault), or a function of the time giving them; ``controller``: the mode in
+    its cic.ControllerState and whether it sends acceleration requests (None: the controller is silent).
     """
     rec = LanRecord()
     t0 = NOW - WINDOW
@@ -97,14 +107,21 @@ def record(
             at=at,
             sample=at - fix_lag,
         )
-    for k in range(int(WINDOW * 50)):  # can_proxy and actuation: 50 Hz
+    for k in range(int(WINDOW * 50)):  # can_proxy, controller and actuation: 50 Hz
         at = t0 + 0.02 * k + 0.005
         if at <= can_until:
             v = speed + 0.02 if can_speed is None else can_speed
             msg = MS.new("opendlv.proxy.GroundSpeedReading", groundSpeed=v)
             rec.observe("opendlv.proxy.GroundSpeedReading", 1, msg, at=at, sample=at)
+        if controller is not None and at <= controller_until:
+            mode, requests = controller
+            if requests:
+                rec.observe(REQ_ACCEL, 3, MS.new(REQ_ACCEL, groundAcceleration=0.1), at=at, sample=at)
+            cs = MS.new("cic.ControllerState", mode=int(mode), pathPosition=p0, path=path)
+            rec.observe("cic.ControllerState", 3, cs, at=at, sample=at)
         if at <= actuation_until:
-            st = MS.new("cic.ActuationStatus", state=actuation[0], fault=actuation[1])
+            state, fault = actuation(at) if callable(actuation) else actuation
+            st = MS.new("cic.ActuationStatus", state=state, fault=fault)
             rec.observe("cic.ActuationStatus", 2, st, at=at, sample=at)
     rec.observe("cic.LinkStatus", 4, link if link is not None else link_status(), at=link_at, sample=link_at)
     return rec
@@ -154,9 +171,56 @@ CASES: list[tuple[str, dict[str, Any], str, str]] = [
     ("speeds-disagree", dict(can_speed=8.0), "speed", "CAN 8.00 m/s, GNSS 9.70 m/s disagree: median difference 1.70"),
     ("actuation-silent", dict(actuation_until=NOW - WINDOW), "actuation", "no cic.ActuationStatus"),
     ("actuation-stopped", dict(actuation_until=NOW - 1.0), "actuation", "stopped: latest ActuationStatus 1.0 s ago"),
-    ("watchdog", dict(actuation=(2, "watchdog: no acceleration request")), "actuation", "watchdog tripped: watchdog:"),
-    ("disarmed", dict(actuation=(1, "driver override")), "actuation", "disarmed: driver override"),
-    ("dry-run-watchdog", dict(actuation=(3, "watchdog: no acceleration request")), "actuation", "dry run, but"),
+    ("watchdog", dict(actuation=(WATCHDOG, NO_REQUEST)), "actuation", "watchdog tripped: watchdog:"),
+    ("disarmed", dict(actuation=(DISARMED, "driver override")), "actuation", "disarmed: driver override"),
+    (
+        "dry-run-watchdog-autonomous",
+        dict(actuation=(DRY_RUN, NO_REQUEST)),
+        "actuation",
+        "dry run, but watchdog tripped: watchdog: no acceleration request (the controller is cooperative and sent",
+    ),
+    (
+        "dry-run-watchdog-no-controller",
+        dict(actuation=(DRY_RUN, NO_REQUEST), controller=None),
+        "actuation",
+        "(no fresh cic.ControllerState (senderStamp 3) says human-driven)",
+    ),
+    (
+        "dry-run-watchdog-controller-stopped",
+        dict(actuation=(DRY_RUN, NO_REQUEST), controller=(Mode.PASSIVE, False), controller_until=NOW - 2.0),
+        "actuation",
+        "no fresh cic.ControllerState",
+    ),
+    (
+        "dry-run-watchdog-cooperative-no-requests",  # only a human-driven controller sends none, and not cooperative
+        dict(actuation=(DRY_RUN, NO_REQUEST), controller=(Mode.COOPERATIVE, False)),
+        "actuation",
+        "the controller is cooperative and sent 0 requests",
+    ),
+    (
+        "dry-run-watchdog-idle-requesting",  # an autonomous controller outside the zone: it requests
+        dict(actuation=(DRY_RUN, NO_REQUEST), controller=(Mode.IDLE, True)),
+        "actuation",
+        "the controller is idle and sent 150 requests",
+    ),
+    (
+        "human-driven-armed",  # armed, a tripped watchdog commands a safe stop: not for a human-driven vehicle
+        dict(actuation=(WATCHDOG, NO_REQUEST), controller=(Mode.PASSIVE, False)),
+        "actuation",
+        "watchdog tripped: watchdog:",
+    ),
+    (
+        "watchdog-flapping",
+        dict(actuation=lambda at: (WATCHDOG, NO_REQUEST) if NOW - 2.0 < at < NOW - 1.8 else (ARMED, "")),
+        "actuation",
+        "armed, but the watchdog tripped in 10 of the 150 statuses",
+    ),
+    (
+        "watchdog-flapping-dry-run",
+        dict(actuation=lambda at: (DRY_RUN, NO_REQUEST if NOW - 2.0 < at < NOW - 1.8 else "")),
+        "actuation",
+        "dry run, but the watchdog tripped in 10 of the 150 statuses",
+    ),
     ("actuation-unknown", dict(actuation=(9, "")), "actuation", "unknown state 9"),
     ("link-down", dict(link=link_status(status=0, activeLinks=0)), "5g link", "down (0 active links"),
     ("no-rtt", dict(link=link_status(stateRtt=0.0)), "5g link", "up (1 active link), but no state RTT measured yet"),
@@ -187,7 +251,7 @@ def test_each_fault_fails_its_check_with_the_reason(broken: dict[str, Any], chec
 
 @pytest.mark.parametrize(
     "broken",
-    [dict(can_until=NOW - 2.0), dict(actuation=(1, "driver override")), dict(link=link_status(clockStatus=0))],
+    [dict(can_until=NOW - 2.0), dict(actuation=(DISARMED, "driver override")), dict(link=link_status(clockStatus=0))],
     ids=["can", "actuation", "clock"],
 )
 def test_one_fault_leaves_the_gnss_and_path_checks_passing(broken: dict[str, Any]) -> None:
@@ -205,12 +269,27 @@ def test_the_link_checks_without_a_fresh_link_status_all_fail_and_say_so() -> No
 
 
 def test_a_dry_run_actuation_with_a_fed_watchdog_passes() -> None:
-    got = results(record(actuation=(3, "")))["actuation"]
-    assert got.ok and got.reason.startswith("dry run, watchdog fed")
-    # a human-driven vehicle's dry run may be disarmed: nothing is sent either way
-    got = results(record(actuation=(3, "driver override")))["actuation"]
-    assert got.ok and "(driver override)" in got.reason
+    got = results(record(actuation=(DRY_RUN, "")))["actuation"]
+    assert got.ok and got.reason == "dry run, watchdog fed, 50 statuses/s"
+    # a dry run the driver disarmed: nothing is sent either way; the fault (the disarm reason) hides the
+    # watchdog's state, so the line does not claim it is fed
+    got = results(record(actuation=(DRY_RUN, "driver override")))["actuation"]
+    assert got.ok and got.reason == "dry run (driver override), 50 statuses/s"
     assert ACTUATION_MAX_AGE_S < FIX_MAX_AGE_S
+
+
+@pytest.mark.parametrize(
+    ("mode", "says"),
+    [(Mode.PASSIVE, "controller passive"), (Mode.IDLE, "controller idle, no requests sent")],
+    ids=["in-the-zone", "outside-the-zone"],
+)
+def test_a_human_driven_vehicle_in_dry_run_passes_with_its_watchdog_tripped(mode: Mode, says: str) -> None:
+    """Its controller requests nothing (passive, or idle outside the cooperation zone), so the dry-run
+    actuation's watchdog trips by design: every status says so, and that is what is expected."""
+    rec = record(actuation=(DRY_RUN, NO_REQUEST + " yet"), controller=(mode, False))
+    got = results(rec)
+    assert all(r.ok for r in got.values()), [r for r in got.values() if not r.ok]
+    assert got["actuation"].reason == f"dry run, human-driven ({says}): no requests expected, 50 statuses/s"
 
 
 def test_two_positions_of_one_epoch_are_no_jump_but_a_jump_between_them_is() -> None:
@@ -287,8 +366,10 @@ def test_other_senders_and_types_are_ignored() -> None:
     rec.observe("cic.LinkStatus", 12, link_status(), at=NOW, sample=NOW)  # a neighbour's nodeId, not comm_5g
     heading = MS.new("opendlv.proxy.GeodeticHeadingReading")
     rec.observe("opendlv.proxy.GeodeticHeadingReading", 1, heading, at=NOW, sample=NOW)
+    rec.observe("cic.ControllerState", 2, MS.new("cic.ControllerState"), at=NOW, sample=NOW)
+    rec.observe(REQ_ACCEL, 0, MS.new(REQ_ACCEL), at=NOW, sample=NOW)
     assert not rec.can_speeds and not rec.gnss_speeds and not rec.actuation and rec.link is None and not rec.fixes
-    assert rec.heading is None
+    assert rec.heading is None and rec.controller is None and rec.requests == 0
 
 
 @pytest.mark.parametrize(
