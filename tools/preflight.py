@@ -10,15 +10,25 @@ check            passes when
 gnss fix         gnss_proxy's latest ``GeodeticWgs84Reading`` arrived within :data:`FIX_MAX_AGE_S`, its fix
                  time is within :data:`FIX_MAX_LAG_S` of its arrival, its latitude/longitude are in range
                  (and not 0, 0), and no two consecutive fixes are further apart than
-                 :data:`MAX_PLAUSIBLE_SPEED` allows
-on path          that fix is within :data:`ON_PATH_MAX_M` of a path of the intersection file (``--path``:
-                 of that one), between its ends
+                 :data:`MAX_PLAUSIBLE_SPEED` allows over their fix times, plus :data:`JUMP_SLACK_M` (a
+                 receiver's two positions of one epoch, GGA and RMC, come microseconds apart)
+on path          that fix is within :data:`ON_PATH_MAX_M` of the polyline of a path of the intersection
+                 file: of ``--path``, else of the one the controller would choose
+                 (:func:`services.controller.core.match_path`, with gnss_proxy's
+                 ``GeodeticHeadingReading`` when one arrived within ``HEADING_FRESH_S``, so the two
+                 directions of one road are told apart).  The polyline ends at the path's ends: a fix
+                 beyond an end is measured to that end, so it passes only within the same distance of it
 speed            can_proxy's and gnss_proxy's ``GroundSpeedReading`` both arrived within
                  :data:`SPEED_MAX_AGE_S`, and the median difference of each GNSS speed and the CAN speed
                  that arrived nearest to it (within :data:`SPEED_PAIR_MAX_DT_S`) is at most
                  :data:`SPEED_TOLERANCE_MPS` or :data:`SPEED_TOLERANCE_FRACTION` of the speed, the larger
 actuation        ``cic.ActuationStatus`` arrives (the latest within :data:`ACTUATION_MAX_AGE_S`: its loop
-                 and watchdog run), it says armed or dry run, and its watchdog has not tripped
+                 and watchdog run), it says armed or dry run, and its watchdog tripped in none of the
+                 window's statuses (a flapping watchdog fails as well as a tripped one) -- unless the
+                 vehicle is human-driven and the actuation in dry run: the controller's latest
+                 ``cic.ControllerState`` (within :data:`CONTROLLER_MAX_AGE_S`) says passive, or idle or
+                 crossed while it sent no acceleration/deceleration request in the window (an
+                 autonomous controller requests in every mode but passive), so no request is expected
 5g link          comm_5g's latest ``cic.LinkStatus`` arrived within :data:`LINK_MAX_AGE_S`, says the link is
                  up, and a state RTT has been measured (printed either way)
 subscription     that LinkStatus names the nodeId Hermes gave in its SubscribeAck (else: why not)
@@ -47,9 +57,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from services.actuation.core import ActuationState
 from services.comm_5g.clock import ClockStatus
 from services.comm_5g.config import Comm5GConfig
 from services.common import lan
+from services.controller.core import HEADING_FRESH_S, REQ_ACCEL, REQ_DECEL, match_path
+from services.controller.safety import Mode
 
 if TYPE_CHECKING:
     from services.common.geometry import Intersection
@@ -57,8 +70,10 @@ if TYPE_CHECKING:
 __all__ = [
     "ACTUATION_MAX_AGE_S",
     "CLOCK_MAX_UNCERTAINTY_MS",
+    "CONTROLLER_MAX_AGE_S",
     "FIX_MAX_AGE_S",
     "FIX_MAX_LAG_S",
+    "JUMP_SLACK_M",
     "LINK_MAX_AGE_S",
     "MAX_PLAUSIBLE_SPEED",
     "ON_PATH_MAX_M",
@@ -80,19 +95,22 @@ __all__ = [
 # -- thresholds ---------------------------------------------------------------------------------------------
 FIX_MAX_AGE_S = 1.0  # the latest GNSS fix arrived within this (a receiver sends 10-20 Hz)
 FIX_MAX_LAG_S = 1.0  # the fix time within this of the fix's arrival (a late receiver or a wrong clock)
-MAX_PLAUSIBLE_SPEED = 70.0  # m/s: consecutive fixes further apart than this implies are a jump
+MAX_PLAUSIBLE_SPEED = 70.0  # m/s: consecutive fixes further apart than this implies (plus the slack) jumped
+JUMP_SLACK_M = 1.0  # m: ... plus this (two positions of one epoch, microseconds apart, may differ a little)
 ON_PATH_MAX_M = 5.0  # m from the path's polyline (a lane's centre line: half a lane plus GNSS error)
 SPEED_MAX_AGE_S = 1.0  # both speeds arrived within this
 SPEED_TOLERANCE_MPS = 0.5  # CAN and GNSS speed agree within this ...
 SPEED_TOLERANCE_FRACTION = 0.10  # ... or this fraction of the speed, whichever is larger
 SPEED_PAIR_MAX_DT_S = 0.2  # a GNSS speed is compared with the CAN speed that arrived nearest, within this
 ACTUATION_MAX_AGE_S = 0.5  # the actuation publishes at 50 Hz; its watchdog trips after 200 ms
+CONTROLLER_MAX_AGE_S = 1.0  # the controller publishes cic.ControllerState at its rate (10-100 Hz)
 LINK_MAX_AGE_S = 1.0  # comm_5g publishes LinkStatus at every update (20 Hz) and every 0.1 s while down
 CLOCK_MAX_UNCERTAINTY_MS = Comm5GConfig.clock_max_uncertainty_ms  # comm_5g's own bound (ms)
 HISTORY = 512  # readings of each kind kept (a few seconds at 50 Hz)
 
-#: cic.ActuationStatus.state
-ACTUATION_STATES = {0: "armed", 1: "disarmed", 2: "watchdog", 3: "dry run"}
+#: the modes of a human-driven vehicle's controller (it requests in none; an autonomous one requests in all of
+#: them, and is never passive)
+_QUIET_MODES = (Mode.PASSIVE, Mode.IDLE, Mode.CROSSED)
 
 
 @dataclass(frozen=True)
@@ -102,6 +120,7 @@ class Senders:
     gnss: int = lan.GNSS
     can: int = lan.CAN
     actuation: int = lan.ACTUATION
+    controller: int = lan.CONTROLLER
     comm_5g: int = lan.COMM_5G
 
 
@@ -125,6 +144,18 @@ class Speed:
 
 
 @dataclass(frozen=True)
+class Heading:
+    at: float
+    heading: float  # rad clockwise from north (GeodeticHeadingReading.northHeading)
+
+
+@dataclass(frozen=True)
+class ControllerReading:
+    at: float
+    mode: int  # cic.ControllerState.mode (services.controller.safety.Mode)
+
+
+@dataclass(frozen=True)
 class ActuationReading:
     at: float
     state: int
@@ -145,8 +176,11 @@ class LanRecord:
     fixes: deque[Fix] = field(default_factory=lambda: deque(maxlen=HISTORY))
     gnss_speeds: deque[Speed] = field(default_factory=lambda: deque(maxlen=HISTORY))
     can_speeds: deque[Speed] = field(default_factory=lambda: deque(maxlen=HISTORY))
+    heading: Heading | None = None
     actuation: deque[ActuationReading] = field(default_factory=lambda: deque(maxlen=HISTORY))
     actuation_count: int = 0
+    controller: ControllerReading | None = None
+    requests: int = 0  # the controller's acceleration/deceleration requests
     link: LinkReading | None = None
     undecodable: int = 0
 
@@ -155,6 +189,8 @@ class LanRecord:
         s = self.senders
         if name == "opendlv.proxy.GeodeticWgs84Reading" and sender == s.gnss:
             self.fixes.append(Fix(at, sample, float(msg.latitude), float(msg.longitude)))
+        elif name == "opendlv.proxy.GeodeticHeadingReading" and sender == s.gnss:
+            self.heading = Heading(at, float(msg.northHeading))
         elif name == "opendlv.proxy.GroundSpeedReading" and sender == s.gnss:
             self.gnss_speeds.append(Speed(at, float(msg.groundSpeed)))
         elif name == "opendlv.proxy.GroundSpeedReading" and sender == s.can:
@@ -162,6 +198,10 @@ class LanRecord:
         elif name == "cic.ActuationStatus" and sender == s.actuation:
             self.actuation.append(ActuationReading(at, int(msg.state), str(msg.fault)))
             self.actuation_count += 1
+        elif name == "cic.ControllerState" and sender == s.controller:
+            self.controller = ControllerReading(at, int(msg.mode))
+        elif name in (REQ_ACCEL, REQ_DECEL) and sender == s.controller:
+            self.requests += 1
         elif name == "cic.LinkStatus" and sender == s.comm_5g:
             self.link = LinkReading(at, msg)
 
@@ -187,7 +227,7 @@ def _plausible(lat: float, lon: float) -> str | None:
     return None
 
 
-def check_gnss(rec: LanRecord, now: float, window: float) -> CheckResult:
+def check_gnss(rec: LanRecord, now: float, window: float, inter: Intersection) -> CheckResult:
     name = "gnss fix"
     what = f"GeodeticWgs84Reading from gnss_proxy (senderStamp {rec.senders.gnss})"
     if not rec.fixes:
@@ -210,12 +250,16 @@ def check_gnss(rec: LanRecord, now: float, window: float) -> CheckResult:
     fixes = list(rec.fixes)
     for a, b in zip(fixes, fixes[1:], strict=False):
         dt = b.sample - a.sample
-        if dt <= 0 or _plausible(a.lat, a.lon) or _plausible(b.lat, b.lon):
+        if dt < 0 or _plausible(a.lat, a.lon) or _plausible(b.lat, b.lon):
             continue
-        d = _ground_distance(a.lat, a.lon, b.lat, b.lon)
-        if d / dt > MAX_PLAUSIBLE_SPEED:
+        # local ENU metres of the intersection's frame (exact near it, and a jump is no subtle distance)
+        (ea, na), (eb, nb) = inter.to_enu(a.lat, a.lon), inter.to_enu(b.lat, b.lon)
+        d = math.hypot(eb - ea, nb - na)
+        if d > MAX_PLAUSIBLE_SPEED * dt + JUMP_SLACK_M:
             return CheckResult(
-                name, False, f"position jumped {d:.0f} m in {dt:.2f} s (over {MAX_PLAUSIBLE_SPEED:g} m/s)"
+                name,
+                False,
+                f"position jumped {d:.0f} m in {dt:.2f} s (over {MAX_PLAUSIBLE_SPEED:g} m/s + {JUMP_SLACK_M:g} m)",
             )
     rate = len(fixes) / window if window > 0 else 0.0
     return CheckResult(
@@ -223,12 +267,12 @@ def check_gnss(rec: LanRecord, now: float, window: float) -> CheckResult:
     )
 
 
-def _ground_distance(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
-    """Metres between two nearby WGS84 points (equirectangular; good to well under 1 % over a few km)."""
-    r = 6371008.8
-    x = math.radians(lon2 - lon1) * math.cos(math.radians((lat1 + lat2) / 2))
-    y = math.radians(lat2 - lat1)
-    return r * math.hypot(x, y)
+def _fresh_heading(rec: LanRecord, now: float) -> float | None:
+    """gnss_proxy's heading if it arrived within ``HEADING_FRESH_S`` (the controller's own limit)."""
+    h = rec.heading
+    if h is None or now - h.at > HEADING_FRESH_S or not math.isfinite(h.heading):
+        return None
+    return h.heading
 
 
 def check_path(rec: LanRecord, now: float, inter: Intersection, path: str | None) -> CheckResult:
@@ -237,23 +281,27 @@ def check_path(rec: LanRecord, now: float, inter: Intersection, path: str | None
         return CheckResult(name, False, "no fresh, plausible GNSS fix to place the vehicle")
     fix = rec.fixes[-1]
     e, n = inter.to_enu(fix.lat, fix.lon)
-    best: tuple[float, float, str] | None = None  # (distance to the polyline, path position, name)
-    for pname, p in inter.paths.items():
-        if path is not None and pname != path:
-            continue
-        pos = float(p.project(e, n))
-        on = min(max(pos, p.start), p.end)
-        pe, pn = p.position_at(on)
-        d = math.hypot(e - pe, n - pn)
-        if best is None or d < best[0]:
-            best = (d, pos, pname)
-    assert best is not None  # the path was checked to exist
-    d, pos, pname = best
-    which = f"path {pname}" if path is not None else f"nearest path {pname}"
+    how = ""
+    if path is None:  # the path the controller would choose: by projection and heading
+        heading = _fresh_heading(rec, now)
+        m = match_path(inter, e, n, heading)
+        if m is None:
+            return CheckResult(name, False, f"{inter.name} has no paths")
+        which, pname = f"nearest path {m.name}", m.name
+        if m.ambiguous:
+            how = " (another path fits about as well" + ("" if heading is not None else ": no fresh GNSS heading") + ")"
+        elif heading is not None:
+            how = " (by position and GNSS heading)"
+    else:
+        which, pname = f"path {path}", path
+    p = inter.paths[pname]
+    pos = float(p.project(e, n))
+    pe, pn = p.position_at(min(max(pos, p.start), p.end))  # the polyline ends at the path's ends
+    d = math.hypot(e - pe, n - pn)
     where = f"path position {pos:.1f} m, {math.hypot(e, n):.0f} m from the centre of {inter.name}"
     if d > ON_PATH_MAX_M:
-        return CheckResult(name, False, f"{d:.1f} m from the {which} (limit {ON_PATH_MAX_M:g} m); {where}")
-    return CheckResult(name, True, f"{d:.1f} m from {pname}, {where}")
+        return CheckResult(name, False, f"{d:.1f} m from the {which}{how} (limit {ON_PATH_MAX_M:g} m); {where}")
+    return CheckResult(name, True, f"{d:.1f} m from {pname}, {where}{how}")
 
 
 def check_speed(rec: LanRecord, now: float, window: float) -> CheckResult:
@@ -286,6 +334,30 @@ def _nearest(readings: Sequence[Speed] | deque[Speed], at: float) -> Speed:
     return min(readings, key=lambda r: abs(r.at - at))
 
 
+def _tripped(r: ActuationReading) -> bool:
+    """The watchdog had tripped when ``r`` was sent (in dry run the fault says so)."""
+    return r.state == ActuationState.WATCHDOG or (r.state == ActuationState.DRY_RUN and r.fault.startswith("watchdog"))
+
+
+def _mode_name(mode: int) -> str:
+    try:
+        return Mode(mode).name.lower().replace("_", "-")
+    except ValueError:
+        return f"mode {mode}"
+
+
+def _human_driven(rec: LanRecord, now: float) -> str | None:
+    """Why the controller's own messages say it sends no requests (a human-driven vehicle), or None."""
+    c = rec.controller
+    if c is None or now - c.at > CONTROLLER_MAX_AGE_S:
+        return None
+    if c.mode == Mode.PASSIVE:
+        return "controller passive"
+    if c.mode in _QUIET_MODES and rec.requests == 0:
+        return f"controller {_mode_name(c.mode)}, no requests sent"
+    return None
+
+
 def check_actuation(rec: LanRecord, now: float, window: float) -> CheckResult:
     name = "actuation"
     if not rec.actuation:
@@ -297,21 +369,37 @@ def check_actuation(rec: LanRecord, now: float, window: float) -> CheckResult:
         return CheckResult(
             name, False, f"stopped: latest ActuationStatus {age:.1f} s ago (limit {ACTUATION_MAX_AGE_S:g} s)"
         )
-    state = ACTUATION_STATES.get(last.state)
     fault = f": {last.fault}" if last.fault else ""
     alive = f"{rate:.0f} statuses/s"
-    if state is None:
+    try:
+        state = ActuationState(last.state)
+    except ValueError:
         return CheckResult(name, False, f"unknown state {last.state}{fault}")
-    if last.state == 0:
-        return CheckResult(name, True, f"armed, watchdog fed, {alive}")
-    if last.state == 2:
+    if state == ActuationState.WATCHDOG:
         return CheckResult(name, False, f"watchdog tripped{fault}")
-    if last.state == 1:
+    if state == ActuationState.DISARMED:
         return CheckResult(name, False, f"disarmed{fault}")
-    # dry run: commands are computed and logged, nothing is sent; the fault says whether the watchdog tripped
-    if last.fault.startswith("watchdog"):
-        return CheckResult(name, False, f"dry run, but watchdog tripped{fault}")
-    return CheckResult(name, True, f"dry run{f' ({last.fault})' if last.fault else ''}, watchdog fed, {alive}")
+    if state == ActuationState.DRY_RUN:
+        human = _human_driven(rec, now)
+        if human is not None:  # its watchdog trips, by design: nothing requests, nothing is sent
+            return CheckResult(name, True, f"dry run, human-driven ({human}): no requests expected, {alive}")
+        if _tripped(last):
+            c = rec.controller
+            says = (
+                f"the controller is {_mode_name(c.mode)} and sent {rec.requests} requests"
+                if c is not None and now - c.at <= CONTROLLER_MAX_AGE_S
+                else f"no fresh cic.ControllerState (senderStamp {rec.senders.controller}) says human-driven"
+            )
+            return CheckResult(name, False, f"dry run, but watchdog tripped{fault} ({says})")
+    tripped = sum(1 for r in rec.actuation if _tripped(r))
+    label = "armed" if state == ActuationState.ARMED else f"dry run{f' ({last.fault})' if last.fault else ''}"
+    if tripped:
+        return CheckResult(
+            name, False, f"{label}, but the watchdog tripped in {tripped} of the {len(rec.actuation)} statuses"
+        )
+    if state == ActuationState.DRY_RUN and last.fault:  # disarmed in dry run: the fault hides the watchdog
+        return CheckResult(name, True, f"{label}, {alive}")
+    return CheckResult(name, True, f"{label}, watchdog fed, {alive}")
 
 
 def _link(rec: LanRecord, now: float, window: float) -> tuple[Any, str | None]:
@@ -392,7 +480,7 @@ def run_checks(
     """Every check, in the order printed, of what was recorded over the last ``window`` s up to ``now``."""
     lim = limits or Limits()
     return [
-        check_gnss(rec, now, window),
+        check_gnss(rec, now, window, intersection),
         check_path(rec, now, intersection, path),
         check_speed(rec, now, window),
         check_actuation(rec, now, window),
@@ -448,7 +536,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=CLOCK_MAX_UNCERTAINTY_MS,
         help=f"the clock offset's error bound must be at most this (default {CLOCK_MAX_UNCERTAINTY_MS:g}, comm_5g's)",
     )
-    for flag, svc in (("gnss", "gnss_proxy"), ("can", "can_proxy"), ("actuation", "actuation"), ("comm-5g", "comm_5g")):
+    for flag, svc in (
+        ("gnss", "gnss_proxy"),
+        ("can", "can_proxy"),
+        ("actuation", "actuation"),
+        ("controller", "controller"),
+        ("comm-5g", "comm_5g"),
+    ):
         default = lan.SENDER_STAMPS[svc]
         p.add_argument(f"--{flag}-id", type=int, default=default, help=f"senderStamp of {svc} (default {default})")
 
@@ -473,7 +567,13 @@ def run(args: argparse.Namespace, out: Any = None) -> int:
             file=err,
         )
         return 2
-    senders = Senders(gnss=args.gnss_id, can=args.can_id, actuation=args.actuation_id, comm_5g=args.comm_5g_id)
+    senders = Senders(
+        gnss=args.gnss_id,
+        can=args.can_id,
+        actuation=args.actuation_id,
+        controller=args.controller_id,
+        comm_5g=args.comm_5g_id,
+    )
     try:
         rec = asyncio.run(listen(args.cid, seconds=args.seconds, mcast_if=args.mcast_if, senders=senders))
     except OSError as exc:
