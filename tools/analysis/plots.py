@@ -34,6 +34,16 @@ __all__ = ["ca_occupancy_intervals", "plot_ca_occupancy", "plot_crossing", "plot
 log = logging.getLogger(__name__)
 
 
+def _save(fig: Any, path: FsPath) -> FsPath:
+    """Lay out, write (PNG, 110 dpi) and close a figure; returns its path."""
+    import matplotlib.pyplot as plt
+
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def ca_occupancy_intervals(
     t: npt.ArrayLike, p: npt.ArrayLike, length: npt.ArrayLike, ca_entry: npt.ArrayLike, ca_exit: npt.ArrayLike
 ) -> list[tuple[float | None, float | None]]:
@@ -135,10 +145,7 @@ def plot_crossing(
     ax_e.legend(loc="upper right", fontsize=8)
     if title:
         ax_p.set_title(title)
-    fig.tight_layout()
-    f = out / f"{prefix}timeseries.png"
-    fig.savefig(f, dpi=110)
-    plt.close(fig)
+    f = _save(fig, out / f"{prefix}timeseries.png")
     files.append(f)
 
     if n > 1:
@@ -161,10 +168,7 @@ def plot_crossing(
             ax.set_ylabel(f"p of {names[j]} [m]")
             ax.grid(True, alpha=0.3)
             ax.legend(loc="upper left", fontsize=8)
-        fig.tight_layout()
-        f = out / f"{prefix}phase_plane.png"
-        fig.savefig(f, dpi=110)
-        plt.close(fig)
+        f = _save(fig, out / f"{prefix}phase_plane.png")
         files.append(f)
     log.debug("wrote %s", [str(x) for x in files])
     return files
@@ -225,10 +229,7 @@ def plot_state_rtt(
     ax.set_ylabel("state RTT [ms]")
     ax.grid(True, alpha=0.3)
     ax.set_title(title or "state RTT (comm_5g's cic.LinkStatus)")
-    fig.tight_layout()
-    f = out / f"{prefix}state_rtt.png"
-    fig.savefig(f, dpi=110)
-    plt.close(fig)
+    f = _save(fig, out / f"{prefix}state_rtt.png")
     return f
 
 
@@ -275,8 +276,5 @@ def plot_ca_occupancy(
     ax.set_xlabel("time [s]  (red: two vehicles inside at once; hatched: not left)")
     ax.grid(True, axis="x", alpha=0.3)
     ax.set_title(title or "conflict-area occupancy")
-    fig.tight_layout()
-    f = out / f"{prefix}ca_occupancy.png"
-    fig.savefig(f, dpi=110)
-    plt.close(fig)
+    f = _save(fig, out / f"{prefix}ca_occupancy.png")
     return f
