@@ -171,8 +171,12 @@ def conflict_area_guard(
     is a little early, a creep forward from a standstill; where that would stop the vehicle first, the
     stop at the line; past the stop line, the stop (or the wait) before the entry line.  A
     predecessor that is not going to clear keeps the vehicle able to stop before the line: a speed envelope
-    ``sqrt(2 guard_decel d)``, braking along the stop profile once on it.  No limit when stopping before the
-    line would need more than ``b_max`` (too late: it would stop inside).
+    ``sqrt(2 guard_decel d)``, braking along the stop profile once on it.  Where stopping at the stop line
+    would need more than ``b_max`` but stopping before the entry line itself would not, ``-b_max``: the
+    vehicle follows the stop profile with its actuator's lag, so what the stop needs grows as it falls
+    behind, and letting go there leaves it slowed down at the entry, to be driven into the area while it is
+    still occupied.  No limit only when even the stop before the entry line would need more than ``b_max``
+    (too late: it would stop inside).
     """
     to_entry = ca_entry - p
     if predecessor_clears_in_s <= 0.0 or to_entry <= 0.0:  # cleared, or the own front is already in
@@ -181,7 +185,7 @@ def conflict_area_guard(
     if math.isinf(predecessor_clears_in_s):
         b = _stop_decel(v, d, to_entry)
         if b > cfg.b_max:
-            return None
+            return _last_stop(v, to_entry, cfg)
         if b >= cfg.guard_decel:
             return -b
         return GUARD_GAIN * (math.sqrt(2.0 * cfg.guard_decel * max(d, 0.0)) - v)
@@ -196,7 +200,13 @@ def conflict_area_guard(
             cap = -required_decel(v, d)
     else:  # past the stop line with the predecessor still to clear: stop (or stay) before the entry line
         cap = -required_decel(v, to_entry)
-    return None if cap < -cfg.b_max else cap
+    return _last_stop(v, to_entry, cfg) if cap < -cfg.b_max else cap
+
+
+def _last_stop(v: float, to_entry: float, cfg: SafetyConfig) -> float | None:
+    """The guard's command once stopping at the stop line needs more than ``b_max``: ``-b_max`` while that
+    still stops the vehicle before the entry line, else None (too late: it would stop inside)."""
+    return -cfg.b_max if required_decel(v, to_entry) <= cfg.b_max else None
 
 
 def rear_clearance(to_clear: float, v: float, follower_arrives_in_s: float, cfg: SafetyConfig) -> float | None:

@@ -376,6 +376,45 @@ def test_a_vehicle_that_cannot_stay_ahead_of_a_human_driven_follower_lets_it_pas
     assert core.counters["yielded"] == 1 and res.u > -0.5
 
 
+def test_a_yield_that_falls_behind_its_stop_profile_still_stops_before_the_conflict_area() -> None:
+    """Monte Carlo seed 1, 200 ms, 5 %, run 171.  S90, 22.6 m before its entry at 8.3 m/s, cannot stay ahead
+    of the truck (human-driven, behind it in the platoon) and can just stop at comfort_decel (2.47 m/s^2):
+    it lets the truck pass.  Its actuator (5 m/s^3 rate limit, 0.3 s lag) falls behind the guard's stop
+    profile, and what the stop at the line needs grows to over b_max 1.3 s later, 4.9 m before the entry,
+    when the stop before the entry line itself needs 3.2.  The guard brakes at b_max there: S90 stops before
+    the entry line, the truck crosses, then S90.  (The guard let go there: S90 crept in at 3.6 m/s, with
+    the yield still suppressing the rear clearance, and was inside when the truck arrived.)"""
+    core = ControllerCore(ControllerConfig(whoami="S90", path="north_south"), INTER)
+    entry = INTER.path("north_south").ca_entry
+    exit_ = INTER.path("south_north").ca_exit
+    p, v, a, cmd, p_truck = -22.6, 8.3, 0.0, 0.0, -40.0
+    dt, tau, rate = 0.02, 0.3, 5.0
+    overlap, stopped_at, crossed_at = [], None, None
+    for k in range(600):
+        t = T0 + k * dt
+        feed(core, t, ("north_south", p, v), {}, k + 1)
+        truck = neighbour_msg("FH16", "south_north", p_truck, 8.6, t, node=10, seq=k + 1, length=7.8, automation=2)
+        core.on_neighbour(truck, 10, t, t)
+        res = core.step(t)
+        if k == 0:
+            assert res.order == ("S90", "FH16") and core.counters["yielded"] == 1
+        assert res.u >= -4.0
+        cmd += min(max(res.u - cmd, -rate * dt), rate * dt)  # the actuation's rate limit
+        a += (cmd - a) * (1.0 - math.exp(-dt / tau))  # the vehicle's lag
+        v = max(0.0, v + a * dt)
+        p += v * dt
+        p_truck += 8.6 * dt
+        if v == 0.0 and stopped_at is None:
+            stopped_at = p
+        if crossed_at is None and p - 4.6 > exit_:
+            crossed_at = k * dt
+        if p >= entry and p - 4.6 < exit_ and p_truck >= entry and p_truck - 7.8 < exit_:
+            overlap.append(round(k * dt, 2))
+    assert overlap == []
+    assert stopped_at is not None and entry - 1.5 < stopped_at < entry
+    assert crossed_at is not None  # and it goes on once the truck is out
+
+
 def test_a_member_inside_the_conflict_area_out_of_the_platoon_order_holds_the_vehicle_back() -> None:
     """XC90 is first in its platoon, but S90, behind it in that order, is already in the conflict area (its
     own order put it first): XC90, 30 m before its line, brakes for it as for a predecessor.  (S90 passed it

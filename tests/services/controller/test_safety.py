@@ -262,6 +262,21 @@ def test_the_conflict_area_guard_stops_a_vehicle_whose_predecessor_is_still_insi
     assert v_min < 0.5 and entered_at is not None and clears_at < entered_at < clears_at + 1.0
 
 
+def test_the_guard_brakes_at_b_max_while_that_still_stops_before_the_entry_line() -> None:
+    """Behind its stop profile (the actuator's lag): 4.9 m before the entry line at 5.6 m/s, the stop at the
+    stop line needs 4.01 m/s^2, over b_max, but the stop before the entry line itself only 3.2.  The guard
+    brakes at b_max rather than let go: let go, the vehicle is slowed down at the entry and goes in with the
+    area still occupied (Monte Carlo seed 1, 200 ms, 5 %, run 171: S90 3.3 s inside, the truck arriving)."""
+    cfg = CFG
+    p, v = ENTRY - 4.865, 5.57
+    assert required_decel(v, ENTRY - p - cfg.stop_margin_m) > cfg.b_max >= required_decel(v, ENTRY - p)
+    assert conflict_area_guard(p, v, ENTRY, 6.0, cfg) == -cfg.b_max
+    assert conflict_area_guard(p, v, ENTRY, math.inf, cfg) == -cfg.b_max  # a predecessor stopping inside
+    # too late even for the entry line: no limit (it would stop inside)
+    assert conflict_area_guard(ENTRY - 3.0, 5.57, ENTRY, 6.0, cfg) is None
+    assert conflict_area_guard(ENTRY - 3.0, 5.57, ENTRY, math.inf, cfg) is None
+
+
 def test_rear_clearance_keeps_a_vehicle_ahead_of_a_human_driven_follower() -> None:
     cfg = CFG
     # 25 m to clear (the conflict area and its own length) at 10 m/s: 2.5 s; the human arrives in 3.5 s,
