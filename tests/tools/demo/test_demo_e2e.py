@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -198,12 +199,16 @@ def test_ctrl_c_stops_every_child(tmp_path: Path) -> None:
 
 
 @pytest.mark.timeout(300)
-def test_the_demo_with_the_real_opendlv_gnss_proxy_in_every_vehicle(tmp_path: Path) -> None:
+def test_the_demo_with_the_real_opendlv_gnss_proxy_in_every_vehicle(tmp_path: Path, pycluon_bin: Path) -> None:
     """``--gnss opendlv-device-gps-nmea``: the real OpenDLV microservice, built from ../shared/opendlv/, in
     place of ``cic gnss-proxy``, fed by each simulator's NMEA over TCP.  The demo runs itself inside a private
     network namespace (the binary's OD4 session joins on the default interface); the paper's claim must hold
     as with ours, and the recordings must show the real binary's signature, not ours: a position for each
-    GGA and each RMC (20 a second at the simulator's 10 Hz; ours sends one per epoch)."""
+    GGA and each RMC (20 a second at the simulator's 10 Hz; ours sends one per epoch).
+
+    In the same namespace, libcluon's own ``cluon-OD4toStdout`` records XC90's live LAN (nsenter into the
+    demo's namespace, which keeps its pid through the re-run); ``cic report`` of that recording, beside the
+    demo's of the two others, gives the demo's crossing."""
     from odvd.rec import read_recording
     from services.common import lan
     from tests.support.require import require_netns, require_opendlv_gps_nmea
@@ -214,7 +219,38 @@ def test_the_demo_with_the_real_opendlv_gnss_proxy_in_every_vehicle(tmp_path: Pa
     proc = _demo(
         out, 214, "--no-monitor", "--gnss", "opendlv-device-gps-nmea", "--gnss-binary", str(binary), time_scale=1
     )
-    stdout, stderr = proc.communicate(timeout=240)
+    lines: list[str] = []
+    up = threading.Event()
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.append(line)
+            if "vehicles up" in line:
+                up.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    cluon_rec = tmp_path / "cluon" / "XC90.rec"
+    cluon_rec.parent.mkdir()
+    recorder: subprocess.Popen[bytes] | None = None
+    try:
+        assert up.wait(120), "the demo did not come up:\n" + "".join(lines[-20:])
+        with open(cluon_rec, "wb") as fh:  # XC90 is the second vehicle: CID 215
+            recorder = subprocess.Popen(
+                ["nsenter", f"--net=/proc/{proc.pid}/ns/net", str(pycluon_bin / "cluon-OD4toStdout"), "--cid=215"],
+                stdout=fh,
+            )
+        proc.wait(timeout=200)
+    finally:
+        if recorder is not None:
+            recorder.terminate()
+            recorder.wait(timeout=10)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    reader.join(timeout=10)
+    stdout, stderr = "".join(lines), proc.stderr.read() if proc.stderr else ""
     assert proc.returncode == 0, f"exit {proc.returncode}\n{stdout[-3000:]}\n{stderr[-3000:]}"
     assert "inside a private network namespace" in stdout
     assert "vehicles up (opendlv-device-gps-nmea)" in stdout
@@ -232,3 +268,33 @@ def test_the_demo_with_the_real_opendlv_gnss_proxy_in_every_vehicle(tmp_path: Pa
         rate = (len(times) - 1) / (times[-1] - times[0])
         assert 18.0 <= rate <= 22.0, f"{v.whoami}: {rate:.1f} positions/s, not the real binary's two per epoch"
     assert not _processes_naming(str(out)), "children outlived the demo"
+
+    # cic report with libcluon's live recording of XC90 in place of ours: the same crossing
+    for w in ("FH16", "S90"):
+        shutil.copy(out / f"{w}.rec", cluon_rec.parent / f"{w}.rec")
+    rep = tmp_path / "report"
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tools.cli",
+            "report",
+            str(cluon_rec.parent),
+            "--scenario",
+            str(REPO / "scenarios" / "astazero.yaml"),
+            "--out",
+            str(rep),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    got = json.loads((rep / "metrics.json").read_text())
+    assert got["crossing_order"] == EXPECTED and got["ca_conflicts"] == 0 and got["settled_before_ca"]
+    assert got["min_gap_at_ca_entry_m"] == pytest.approx(metrics["min_gap_at_ca_entry_m"], abs=0.2)
+    span = {o["vehicle"]: o["exit_s"] - o["enter_s"] for o in metrics["ca_occupancy"]}
+    for o in got["ca_occupancy"]:
+        assert o["exit_s"] - o["enter_s"] == pytest.approx(span[o["vehicle"]], abs=0.1), o
