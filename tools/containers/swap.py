@@ -60,9 +60,9 @@ def _endpoint(settings: dict[str, Any], old_id: str) -> dict[str, Any]:
     return ep
 
 
-def _set_by_compose(cfg: dict[str, Any], img: dict[str, Any], key: str) -> Any:
-    """The container's ``key`` (Cmd, Entrypoint) if compose or the operator set it, None if it is the image's."""
-    return cfg.get(key) if (cfg.get(key) or None) != (img.get(key) or None) else None
+def _set_by_compose(cfg: dict[str, Any], img: dict[str, Any], key: str) -> bool:
+    """Whether the container's ``key`` (Cmd, Entrypoint) was set by compose or the operator, not the image."""
+    return (cfg.get(key) or None) != (img.get(key) or None)
 
 
 def replacement_config(
@@ -87,14 +87,11 @@ def replacement_config(
     image_env = set(img.get("Env") or [])
     body: dict[str, Any] = {"Image": new_image}
     body["Env"] = [e for e in cfg.get("Env") or [] if e not in image_env]
-    if command is not None:
-        body["Cmd"] = list(command)
-    elif not restore and (cfg.get("Cmd") or None) != (img.get("Cmd") or None):
-        body["Cmd"] = cfg.get("Cmd")
-    if entrypoint is not None:
-        body["Entrypoint"] = list(entrypoint)
-    elif not restore and (cfg.get("Entrypoint") or None) != (img.get("Entrypoint") or None):
-        body["Entrypoint"] = cfg.get("Entrypoint")
+    for key, given in (("Cmd", command), ("Entrypoint", entrypoint)):
+        if given is not None:
+            body[key] = list(given)
+        elif not restore and _set_by_compose(cfg, img, key):
+            body[key] = cfg.get(key)
     image_labels = img.get("Labels") or {}
     labels = {k: v for k, v in (cfg.get("Labels") or {}).items() if image_labels.get(k) != v}
     if restore:  # back to what compose made: no trace of the swaps
@@ -102,8 +99,8 @@ def replacement_config(
             labels.pop(key, None)
     elif LABEL_SWAPPED_FROM not in labels:  # the first swap: remember what compose made, for swap --back
         labels[LABEL_SWAPPED_FROM] = str(cfg.get("Image") or old.get("Image") or "")
-        labels[LABEL_SWAPPED_FROM_CMD] = json.dumps(_set_by_compose(cfg, img, "Cmd"))
-        labels[LABEL_SWAPPED_FROM_ENTRYPOINT] = json.dumps(_set_by_compose(cfg, img, "Entrypoint"))
+        for label, key in ((LABEL_SWAPPED_FROM_CMD, "Cmd"), (LABEL_SWAPPED_FROM_ENTRYPOINT, "Entrypoint")):
+            labels[label] = json.dumps(cfg.get(key) if _set_by_compose(cfg, img, key) else None)
     body["Labels"] = labels
     for key in ("User", "WorkingDir", "StopSignal"):
         if cfg.get(key) and cfg.get(key) != img.get(key):
