@@ -153,7 +153,6 @@ def _reexec_in_private_netns(argv: Sequence[str], binary: Path) -> int:
     if "--gnss-binary" not in args:
         args += ["--gnss-binary", str(binary)]
     print("inside a private network namespace (the monitor page is not reachable from the host) ...", flush=True)
-    sys.stdout.flush()
     os.execvpe("unshare", netns_argv([sys.executable, "-m", "tools.cli", "demo", *args]), env)
 
 

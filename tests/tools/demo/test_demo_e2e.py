@@ -81,6 +81,23 @@ def _demo(out: Path, cid_base: int, *extra: str, time_scale: float = 2.0) -> sub
     )
 
 
+def _read_stdout(proc: subprocess.Popen[str]) -> tuple[list[str], threading.Event, threading.Thread]:
+    """A thread that collects the demo's stdout lines as they come; the event is set at "vehicles up"."""
+    lines: list[str] = []
+    up = threading.Event()
+
+    def read() -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            lines.append(line)
+            if "vehicles up" in line:
+                up.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    return lines, up, reader
+
+
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize(("rtt_ms", "cid_base"), [(0.0, 200), (70.0, 207)], ids=["0ms", "70ms"])
 def test_the_demo_reaches_the_formation_before_the_conflict_area(tmp_path: Path, rtt_ms: float, cid_base: int) -> None:
@@ -165,18 +182,7 @@ def test_the_demo_reaches_the_formation_before_the_conflict_area(tmp_path: Path,
 def test_ctrl_c_stops_every_child(tmp_path: Path) -> None:
     out = tmp_path / "demo"
     proc = _demo(out, 204)
-    lines: list[str] = []
-    up = threading.Event()
-
-    def read() -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            lines.append(line)
-            if "vehicles up" in line:
-                up.set()
-
-    reader = threading.Thread(target=read, daemon=True)
-    reader.start()
+    lines, up, _ = _read_stdout(proc)
     try:
         assert up.wait(90), "the demo did not come up:\n" + "".join(lines[-20:])
         # the monitor page it announced is served
@@ -219,18 +225,7 @@ def test_the_demo_with_the_real_opendlv_gnss_proxy_in_every_vehicle(tmp_path: Pa
     proc = _demo(
         out, 214, "--no-monitor", "--gnss", "opendlv-device-gps-nmea", "--gnss-binary", str(binary), time_scale=1
     )
-    lines: list[str] = []
-    up = threading.Event()
-
-    def read() -> None:
-        assert proc.stdout is not None
-        for line in proc.stdout:
-            lines.append(line)
-            if "vehicles up" in line:
-                up.set()
-
-    reader = threading.Thread(target=read, daemon=True)
-    reader.start()
+    lines, up, reader = _read_stdout(proc)
     cluon_rec = tmp_path / "cluon" / "XC90.rec"
     cluon_rec.parent.mkdir()
     recorder: subprocess.Popen[bytes] | None = None
