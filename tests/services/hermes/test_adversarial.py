@@ -427,6 +427,10 @@ class Raw:
                 while time.monotonic() - t0 < seconds:
                     self.w.write(chunk)
                     await self.w.drain()
+                    # drain() does not yield while the transport is under its high-water mark: without this,
+                    # a Hermes that reads as fast as we write would leave the reader no turn to see its close
+                    # frame before its linger runs out and it resets the connection (close code None)
+                    await asyncio.sleep(0)
             except (ConnectionError, RuntimeError):
                 pass
 
