@@ -29,6 +29,7 @@ __all__ = [
     "hermes_metrics",
     "pct",
     "proc_cpu",
+    "proc_cpu_split",
     "proc_rss_mb",
     "rate_for",
     "rate_of",
@@ -50,11 +51,18 @@ def pct(values: Sequence[float], q: float) -> float:
 
 def proc_cpu(pid: int) -> float:
     """utime + stime of a process (Linux /proc), in seconds; NaN if it is gone."""
+    user, system = proc_cpu_split(pid)
+    return user + system
+
+
+def proc_cpu_split(pid: int) -> tuple[float, float]:
+    """(utime, stime) of a process (Linux /proc), in seconds: its own code, and the kernel's on its behalf
+    (system calls, and on loopback the TCP work of the receiving side too); NaNs if it is gone."""
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     except OSError:
-        return float("nan")
-    return (int(fields[11]) + int(fields[12])) / _CLK_TCK
+        return float("nan"), float("nan")
+    return int(fields[11]) / _CLK_TCK, int(fields[12]) / _CLK_TCK
 
 
 def proc_rss_mb(pid: int) -> tuple[float, float]:
