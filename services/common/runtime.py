@@ -39,6 +39,7 @@ __all__ = [
     "configure_logging",
     "health_main",
     "parse_args",
+    "loop_factory",
     "port_number",
     "positive_float",
     "run_service",
@@ -53,9 +54,23 @@ class ConfigError(ValueError):
     """A service's configuration (flags, environment, files) is invalid."""
 
 
-def service_parser(prog: str, description: str) -> argparse.ArgumentParser:
-    """An argument parser with the logging and health flags every service takes."""
+EVENT_LOOPS = ("asyncio", "uvloop")
+
+
+def service_parser(prog: str, description: str, *, event_loop: str = "asyncio") -> argparse.ArgumentParser:
+    """An argument parser with the logging, health and event-loop flags every service takes.
+
+    ``event_loop`` is the service's own default (Hermes: uvloop, measured faster in bench_hermes; the
+    vehicle services: asyncio); ``--event-loop`` overrides it."""
     p = argparse.ArgumentParser(prog=prog, description=description, allow_abbrev=False)
+    p.set_defaults(_event_loop_default=event_loop)
+    p.add_argument(
+        "--event-loop",
+        choices=EVENT_LOOPS,
+        default=None,
+        help=f"asyncio's own loop, or uvloop (libuv); default {event_loop}, or asyncio where an event loop "
+        "policy is installed (the demo's clock warp)",
+    )
     p.add_argument(
         "--verbose",
         nargs="?",
@@ -274,7 +289,7 @@ def run_service(
             loop.add_signal_handler(sig, stop.set)
         health_task = asyncio.create_task(health.run())
         svc_log = logging.getLogger(main.__module__)  # the service module's own logger (its __name__)
-        svc_log.info("starting")
+        svc_log.info("starting (event loop: %s)", "uvloop" if type(loop).__module__.startswith("uvloop") else "asyncio")
         try:
             rc = await main(args, stop, health)
         except ConfigError as exc:
@@ -288,6 +303,32 @@ def run_service(
         return int(rc or 0)
 
     try:
-        return asyncio.run(runner())
+        factory = loop_factory(getattr(args, "event_loop", None), getattr(args, "_event_loop_default", "asyncio"))
+    except ConfigError as exc:
+        logging.getLogger(main.__module__).error("configuration error: %s", exc)
+        return 2
+    try:
+        with asyncio.Runner(loop_factory=factory) as r:
+            return r.run(runner())
     except KeyboardInterrupt:
         return 130
+
+
+def loop_factory(choice: str | None, default: str = "asyncio") -> Callable[[], asyncio.AbstractEventLoop] | None:
+    """The event loop a service runs on: ``choice`` (``--event-loop``), else ``default`` unless an event loop
+    policy is installed (then that policy's loop: the demo's clock warp needs its own selector).  None means
+    asyncio's policy, as ``asyncio.run`` does.  uvloop asked for and not installed is a ConfigError."""
+    explicit = choice is not None
+    if choice is None:
+        custom = type(asyncio.get_event_loop_policy()) is not asyncio.DefaultEventLoopPolicy
+        choice = "asyncio" if custom else default
+    if choice == "asyncio":
+        return None
+    try:
+        import uvloop
+    except ImportError as exc:
+        if not explicit:  # the service's default, where the package is missing: say so and go on
+            log.warning("uvloop is not installed: running on asyncio's own loop")
+            return None
+        raise ConfigError("--event-loop uvloop: the uvloop package is not installed") from exc
+    return uvloop.new_event_loop

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
+import logging
+import os
 import signal
 import subprocess
 import sys
@@ -12,7 +15,14 @@ from pathlib import Path
 
 import pytest
 
-from services.common.runtime import add_od4_args, check_health, parse_args, service_parser
+from services.common.runtime import (
+    ConfigError,
+    add_od4_args,
+    check_health,
+    loop_factory,
+    parse_args,
+    service_parser,
+)
 
 
 def parser():
@@ -110,3 +120,69 @@ def test_cic_lists_commands_and_rejects_unknown(cic: list[str]) -> None:
     assert r.returncode == 0 and "od4" in r.stdout and "hermes" in r.stdout
     r = subprocess.run([*cic, "nope"], capture_output=True, text=True)
     assert r.returncode == 2 and "unknown command" in r.stderr
+
+
+LOOP_SERVICE = textwrap.dedent("""
+    import asyncio, sys
+    from services.common.runtime import service_parser, run_service
+    async def run(args, stop, health):
+        print("loop", type(asyncio.get_running_loop()).__module__, flush=True)
+        return 0
+    p = service_parser("cic dummy", "dummy", event_loop=sys.argv.pop(1))
+    sys.exit(run_service(p, run, sys.argv[1:]))
+""")
+
+
+@pytest.mark.parametrize(
+    ("default", "argv", "env", "module"),
+    [
+        ("asyncio", [], {}, "asyncio"),
+        ("uvloop", [], {}, "uvloop"),
+        ("uvloop", ["--event-loop", "asyncio"], {}, "asyncio"),
+        ("uvloop", [], {"CIC_EVENT_LOOP": "asyncio"}, "asyncio"),
+        ("asyncio", ["--event-loop=uvloop"], {}, "uvloop"),
+    ],
+)
+def test_the_event_loop_is_the_services_default_or_the_flags(
+    tmp_path: Path, default: str, argv: list[str], env: dict[str, str], module: str
+) -> None:
+    script = tmp_path / "svc.py"
+    script.write_text(LOOP_SERVICE)
+    r = subprocess.run(
+        [sys.executable, str(script), default, *argv],
+        capture_output=True,
+        text=True,
+        timeout=30,
+        env={**os.environ, **env},
+    )
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split()[1].split(".")[0] == module
+    assert f"starting (event loop: {module})" in r.stderr
+
+
+def test_an_installed_event_loop_policy_wins_over_a_uvloop_default() -> None:
+    """The demo's clock warp installs a policy whose loop scales the selector's waits: uvloop would ignore it."""
+
+    class Warp(asyncio.DefaultEventLoopPolicy):
+        pass
+
+    import uvloop
+
+    assert loop_factory(None, "uvloop") is uvloop.new_event_loop
+    asyncio.set_event_loop_policy(Warp())
+    try:
+        assert loop_factory(None, "uvloop") is None  # the policy's own loop
+        assert loop_factory("uvloop", "asyncio") is uvloop.new_event_loop  # asked for by name: given
+    finally:
+        asyncio.set_event_loop_policy(None)
+
+
+def test_uvloop_missing_is_a_config_error_when_asked_for_and_a_warning_when_default(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    monkeypatch.setitem(sys.modules, "uvloop", None)  # what `import uvloop` sees where it is not installed
+    with pytest.raises(ConfigError, match="uvloop package is not installed"):
+        loop_factory("uvloop", "asyncio")
+    with caplog.at_level(logging.WARNING):
+        assert loop_factory(None, "uvloop") is None
+    assert "uvloop is not installed" in caplog.text
