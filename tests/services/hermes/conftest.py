@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import asyncio
 import subprocess
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -56,3 +58,17 @@ def tls_files(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, str]:
         timeout=60,
     )
     return str(cert), str(key)
+
+
+@pytest.fixture(params=["asyncio", "uvloop"])
+def both_event_loops(request: pytest.FixtureRequest) -> Iterator[str]:
+    """Runs a test twice: on asyncio's own loop and on uvloop, which ``cic hermes`` runs on by default.
+    (The tests start their loops with asyncio.run, which takes the policy's loop.)"""
+    if request.param == "uvloop":
+        import uvloop
+
+        asyncio.set_event_loop_policy(uvloop.EventLoopPolicy())
+    try:
+        yield request.param
+    finally:
+        asyncio.set_event_loop_policy(None)

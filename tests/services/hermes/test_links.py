@@ -15,7 +15,7 @@ from .helpers import ID_STATUS, ID_TU, VehicleLink, monitor_messages, status_fra
 from .test_http import request
 from .test_protocol import arun, closed_code, hermes
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [pytest.mark.timeout(60), pytest.mark.usefixtures("both_event_loops")]  # Hermes runs on either loop
 
 SESSION = 0x5EED_0001_CAFE
 
@@ -264,6 +264,8 @@ def test_a_stalled_second_link_does_not_delay_the_first() -> None:
                 assert delays[len(delays) // 2] < 0.02
             await fast.close()
             await other.close()
+            assert slow.ws is not None
+            slow.ws.transport.abort()  # the link's own transport: uvloop's holds a duplicate of sock's descriptor
             sock.close()
 
     arun(main)

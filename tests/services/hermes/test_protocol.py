@@ -16,7 +16,7 @@ from services.hermes.server import HermesConfig, HermesServer
 
 from .helpers import ID_ACK, ID_STATUS, ID_TU, MS, VehicleLink, status_frame, subscribe_frame
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [pytest.mark.timeout(60), pytest.mark.usefixtures("both_event_loops")]  # Hermes runs on either loop
 
 
 def arun(fn: Callable[[], Awaitable[Any]]) -> Any:

@@ -20,7 +20,7 @@ from services.hermes.hub import HubLimits
 from .helpers import ID_STATUS, MS, VehicleLink, status_frame, subscribe_frame
 from .test_protocol import arun, closed_code, hermes
 
-pytestmark = pytest.mark.timeout(60)
+pytestmark = [pytest.mark.timeout(60), pytest.mark.usefixtures("both_event_loops")]  # Hermes runs on either loop
 
 
 def test_a_stalled_client_loses_its_own_oldest_updates_and_delays_no_one() -> None:
@@ -62,6 +62,8 @@ def test_a_stalled_client_loses_its_own_oldest_updates_and_delays_no_one() -> No
                 assert delays[len(delays) // 2] < 0.02
             for link in fast:
                 await link.close()
+            assert slow.ws is not None
+            slow.ws.transport.abort()  # the link's own transport: uvloop's holds a duplicate of sock's descriptor
             sock.close()
 
     arun(main)
