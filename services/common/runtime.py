@@ -60,8 +60,9 @@ EVENT_LOOPS = ("asyncio", "uvloop")
 def service_parser(prog: str, description: str, *, event_loop: str = "asyncio") -> argparse.ArgumentParser:
     """An argument parser with the logging, health and event-loop flags every service takes.
 
-    ``event_loop`` is the service's own default (Hermes: uvloop, measured faster in bench_hermes; the
-    vehicle services: asyncio); ``--event-loop`` overrides it."""
+    ``event_loop`` is the service's own default; ``--event-loop`` overrides it.  Every service defaults to
+    asyncio: uvloop saved Hermes 4 to 10 µs per status at 100 vehicles in bench_hermes, nothing at 500, and
+    at 2000 its HTTP endpoints answered too late for the benchmark to read them (README, Hermes)."""
     p = argparse.ArgumentParser(prog=prog, description=description, allow_abbrev=False)
     p.set_defaults(_event_loop_default=event_loop)
     p.add_argument(

@@ -16,9 +16,7 @@ __all__ = ["build_parser", "config_from_args", "main", "run"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = service_parser(
-        "cic hermes", "Hermes: the edge traffic manager every vehicle's 5G link connects to", event_loop="uvloop"
-    )
+    p = service_parser("cic hermes", "Hermes: the edge traffic manager every vehicle's 5G link connects to")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     p.add_argument("--port", type=port_number, default=8080, help="TCP port (0: any free port; default 8080)")
     p.add_argument("--rate", type=positive_float, default=20.0, help="traffic updates per second (default 20)")

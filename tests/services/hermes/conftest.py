@@ -62,7 +62,7 @@ def tls_files(tmp_path_factory: pytest.TempPathFactory) -> tuple[str, str]:
 
 @pytest.fixture(params=["asyncio", "uvloop"])
 def both_event_loops(request: pytest.FixtureRequest) -> Iterator[str]:
-    """Runs a test twice: on asyncio's own loop and on uvloop, which ``cic hermes`` runs on by default.
+    """Runs a test twice: on asyncio's own loop and on uvloop, which ``cic hermes --event-loop uvloop`` runs on.
     (The tests start their loops with asyncio.run, which takes the policy's loop.)"""
     if request.param == "uvloop":
         import uvloop
