@@ -28,6 +28,7 @@ from typing import Any
 
 from services.common import lan
 from services.common.geometry import Intersection, IntersectionError
+from services.common.health import write_when_healthy
 from services.common.runtime import ConfigError, Health, add_od4_args, run_service, service_parser
 from services.controller.core import ControllerConfig
 from services.controller.law import LawConfig, LawError
@@ -316,7 +317,11 @@ async def run(args: argparse.Namespace, stop: asyncio.Event, health: Health) -> 
     health.counter_sources.append(lambda: node.counters)
     health.counter_sources.append(node.status)
     health.status_source = node.health
-    await node.run(stop)
+    ready = asyncio.create_task(write_when_healthy(health), name="health ready")
+    try:
+        await node.run(stop)
+    finally:
+        ready.cancel()
     return 0
 
 
