@@ -22,6 +22,8 @@ from services.common import lan
 from services.common.canbus.flags import add_can_args, can_config_from_args, mapping_from_args
 from services.common.canbus.mapping import CanMapping, MappingError
 from services.common.canbus.port import CanBusConfig, CanConfigError, CanPort
+from services.common.health import write_when_healthy
+from services.common.publisher import Od4Publisher
 from services.common.runtime import Component, ConfigError, Health, add_od4_args, run_service, service_parser
 
 if TYPE_CHECKING:
@@ -52,7 +54,7 @@ class CanProxy(Component):
         sender_stamp: int = 1,
         mcast_if: str | None = None,
         ttl: int = 1,
-        od4: OD4Session | None = None,
+        od4: OD4Session | Od4Publisher | None = None,
     ) -> None:
         try:
             self.mapping = mapping if isinstance(mapping, CanMapping) else CanMapping.load(mapping)
@@ -102,7 +104,8 @@ class CanProxy(Component):
 
     async def start(self) -> CanProxy:
         if self._od4 is None:
-            self._od4 = await OD4Session(
+            # it only publishes: a send-only session is not woken for every datagram on the LAN
+            self._od4 = await Od4Publisher(
                 self.cid, mcast_if=self._mcast_if, ttl=self._ttl, sender_stamp=self.sender_stamp
             ).start()
         try:
@@ -161,7 +164,11 @@ async def run(args: argparse.Namespace, stop: asyncio.Event, health: Health) -> 
     )
     health.counter_sources.append(lambda: proxy.counters)
     health.status_source = proxy.health
-    await proxy.run(stop)
+    ready = asyncio.create_task(write_when_healthy(health), name="health ready")
+    try:
+        await proxy.run(stop)
+    finally:
+        ready.cancel()
     return 0
 
 

@@ -21,7 +21,9 @@ from typing import Any
 from odvd import TimeStamp, typed
 from odvd.session import OD4Session
 from odvd.types.opendlv_proxy import GeodeticHeadingReading, GeodeticWgs84Reading, GroundSpeedReading
+from services.common.health import write_when_healthy
 from services.common.nmea import MAX_LINE, LineFramer
+from services.common.publisher import Od4Publisher
 from services.common.runtime import ConfigError, Health, add_od4_args, run_service, service_parser
 from services.gnss_proxy.core import Heading, NmeaDecoder, Position, Reading, Speed
 from services.gnss_proxy.sources import FileSource, NmeaSource, SerialSource, SourceError, parse_source
@@ -51,7 +53,7 @@ class GnssProxy:
         ttl: int = 1,
         max_line: int = MAX_LINE,
         replay_rate: float = 1.0,
-        od4: OD4Session | None = None,
+        od4: OD4Session | Od4Publisher | None = None,
     ) -> None:
         try:
             self.source = parse_source(source, rate=replay_rate) if isinstance(source, str) else source
@@ -111,7 +113,8 @@ class GnssProxy:
     # -- lifecycle ------------------------------------------------------------------------------------
     async def start(self) -> GnssProxy:
         if self._od4 is None:
-            self._od4 = await OD4Session(
+            # it only publishes: a send-only session is not woken for every datagram on the LAN
+            self._od4 = await Od4Publisher(
                 self.cid, mcast_if=self._mcast_if, ttl=self._ttl, sender_stamp=self.sender_stamp
             ).start()
         self._stop.clear()
@@ -224,10 +227,13 @@ async def run(args: argparse.Namespace, stop: asyncio.Event, health: Health) -> 
     )
     health.counter_sources.append(lambda: proxy.counters)
     health.status_source = proxy.health
+    ready = asyncio.create_task(write_when_healthy(health), name="health ready")
     try:
         await proxy.run(stop)
     except SourceError as exc:
         raise ConfigError(str(exc)) from exc
+    finally:
+        ready.cancel()
     return 0
 
 
