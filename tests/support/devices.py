@@ -8,6 +8,8 @@ The back-to-back CAN suite runs over every back-end this machine has:
   and cannot pin an interface, so these cases run only inside a private network namespace:
   ``tests/services/test_netns.py`` re-runs the suite under ``unshare -n`` with ``CIC_DEVICES_NETNS=1``, where
   only they (and the closed-loop test, which asks for the ``in_netns`` fixture) are collected;
+* ``udp_loopback`` -- the project's multicast bus pinned to 127.0.0.1 (what the demo uses), everywhere
+  outside the namespace; like ``socketcan`` it has a file descriptor, so the port reads it on the event loop;
 * ``socketcan`` on ``vcan0`` -- marked ``vcan``: it runs in the CI VM (``scripts/vm-run``) and skips, saying
   why, on a kernel without CAN (see tests/conftest.py).
 """
@@ -37,7 +39,7 @@ IN_EMULATED_VM = os.environ.get("CIC_IN_VM") == "1"
 TIMING_SLACK = 0.8 if IN_EMULATED_VM else 0.025
 NETNS_CAN_GROUP = "239.74.163.2"
 
-BACKENDS = ["virtual", "udp_multicast", "socketcan"]
+BACKENDS = ["virtual", "udp_loopback", "udp_multicast", "socketcan"]
 _ports = itertools.count(43200 + (os.getpid() % 500) * 4)
 _cids = itertools.count(0)
 
@@ -47,6 +49,8 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
         params = [pytest.param("virtual", id="virtual")]
         if IN_NETNS:
             params.append(pytest.param("udp_multicast", id="udp_multicast"))
+        else:
+            params.append(pytest.param("udp_loopback", id="udp_loopback"))
         params.append(pytest.param("socketcan", id="socketcan", marks=pytest.mark.vcan))
         metafunc.parametrize("can_backend", params)
 
@@ -80,6 +84,8 @@ def cid(request: pytest.FixtureRequest) -> int:
 def bus_config(backend: str) -> CanBusConfig:
     if backend == "virtual":
         return CanBusConfig("virtual", f"test-{uuid.uuid4().hex[:8]}")
+    if backend == "udp_loopback":
+        return CanBusConfig("udp_loopback", NETNS_CAN_GROUP, options={"port": next(_ports)})
     if backend == "udp_multicast":
         assert IN_NETNS, "udp_multicast only inside the private network namespace"
         return CanBusConfig("udp_multicast", NETNS_CAN_GROUP, options={"port": next(_ports)})

@@ -4,8 +4,10 @@
 ``virtual``, ``pcan``, ...; imported lazily by python-can).  A reader thread receives frames (python-can's
 receive blocks) and hands them to the asyncio loop; error frames and receive errors are counted; a bus that
 goes off (bus-off error frame) or away (closed device, ENODEV/ENETDOWN) is reopened with exponential
-backoff.  Sending happens on the caller's thread with a short timeout.  What the frames mean is the
-mapping's business (:mod:`services.common.canbus.mapping`).
+backoff.  A bus with a file descriptor (``socketcan``, ``udp_multicast``, ``udp_loopback``) is read on the
+event loop itself (``add_reader``) and the thread only opens and reopens it: a frame then costs one wake-up
+of the service, not a thread's and the loop's.  Sending happens on the caller's thread with a short
+timeout.  What the frames mean is the mapping's business (:mod:`services.common.canbus.mapping`).
 """
 
 from __future__ import annotations
@@ -129,6 +131,17 @@ _DEVICE_GONE = {
 }
 MAX_CONSECUTIVE_ERRORS = 20
 MAX_PENDING = 10_000  # received frames handed to the event loop and not yet processed
+MAX_READ_BATCH = 256  # frames read at one readiness of a bus on the event loop before others get a turn
+SHUTDOWN_CHECK_S = 1.0  # how often the thread looks whether a bus read on the event loop was shut down
+
+
+def _fileno(bus: Any) -> int | None:
+    """The bus's file descriptor if the event loop can wait on it, else None (``virtual``, most vendors')."""
+    try:
+        fd = bus.fileno()
+    except Exception:  # NotImplementedError for buses without one
+        return None
+    return fd if isinstance(fd, int) and fd >= 0 else None
 
 
 def _device_gone(exc: BaseException, bus: Any) -> bool:
@@ -181,6 +194,9 @@ class CanPort:
         self._pending = 0
         self._pending_lock = threading.Lock()
         self.last_rx = 0.0
+        self._wake = threading.Event()  # for the thread while the loop reads: halted, or the bus was lost
+        self._reader_fd: int | None = None  # the fd the event loop reads, if any
+        self._consecutive = 0  # receive errors in a row, on the event loop
 
     # -- lifecycle ---------------------------------------------------------------------------------------
     async def start(self, *, wait_open: float = 2.0) -> CanPort:
@@ -202,6 +218,8 @@ class CanPort:
 
     async def close(self) -> None:
         self._halt.set()
+        self._wake.set()
+        self._detach()
         t = self._thread
         if t is not None:
             await asyncio.to_thread(t.join, 3.0)
@@ -266,6 +284,10 @@ class CanPort:
                 first = False
                 consecutive = 0
             bus = self._bus
+            fd = _fileno(bus) if self._loop is not None else None
+            if fd is not None:
+                self._read_on_loop(bus, fd)
+                continue
             try:
                 msg = bus.recv(self.recv_timeout)
             except Exception as exc:
@@ -305,6 +327,86 @@ class CanPort:
             self.last_rx = time.time()
             self._post(self.on_frame, msg)
 
+    # -- reading on the event loop (buses with a file descriptor) -----------------------------------------
+    def _read_on_loop(self, bus: Any, fd: int) -> None:
+        """In the thread: let the event loop read ``bus`` and sleep until it is lost or the port closes."""
+        assert self._loop is not None
+        self._wake.clear()
+        try:
+            self._loop.call_soon_threadsafe(self._attach, bus, fd)
+        except RuntimeError:  # the loop is closed: the port is being torn down
+            self._halt.set()
+            return
+        while not self._halt.is_set() and not self._wake.wait(SHUTDOWN_CHECK_S):
+            if getattr(bus, "_is_shutdown", False):  # closed behind our back: its fd no longer wakes the loop
+                self.counters.receive_errors += 1
+                what = "%s: CAN bus %s was shut down (reopening with backoff)"
+                self._warn("gone", logging.WARNING, what, self.name, self.config.describe())
+                break
+        with contextlib.suppress(RuntimeError):
+            self._loop.call_soon_threadsafe(self._detach)
+        if self._halt.is_set():
+            return
+        self._close_bus()
+        self._halt.wait(self._backoff.next())
+
+    def _attach(self, bus: Any, fd: int) -> None:
+        if self._halt.is_set() or self._bus is not bus or self._loop is None:
+            return
+        self._detach()
+        self._consecutive = 0
+        self._loop.add_reader(fd, self._readable, bus)
+        self._reader_fd = fd
+
+    def _detach(self) -> None:
+        fd, self._reader_fd = self._reader_fd, None
+        if fd is not None and self._loop is not None and not self._loop.is_closed():
+            with contextlib.suppress(Exception):  # an fd closed meanwhile
+                self._loop.remove_reader(fd)
+
+    def _lost(self) -> None:
+        """On the event loop: stop reading and have the thread reopen the bus."""
+        self._detach()
+        self._wake.set()
+
+    def _readable(self, bus: Any) -> None:
+        """On the event loop: every frame the bus has ready (at most MAX_READ_BATCH), as the thread would."""
+        if self._bus is not bus:  # the thread is reopening it
+            self._detach()
+            return
+        for _ in range(MAX_READ_BATCH):
+            try:
+                msg = bus.recv(0.0)
+            except Exception as exc:
+                self.counters.receive_errors += 1
+                self._consecutive += 1
+                if _device_gone(exc, bus) or self._consecutive >= MAX_CONSECUTIVE_ERRORS:
+                    what = "%s: CAN bus %s failed: %s (reopening with backoff)"
+                    self._warn("gone", logging.WARNING, what, self.name, self.config.describe(), exc)
+                    self._lost()
+                else:
+                    what = "%s: CAN receive error on %s: %s"
+                    self._warn("rx", logging.WARNING, what, self.name, self.config.describe(), exc)
+                return
+            if msg is None:
+                return
+            self._consecutive = 0
+            self._backoff.reset()
+            if msg.is_error_frame:
+                self.counters.error_frames += 1
+                self._call(self.on_error_frame, msg)
+                if msg.arbitration_id & CAN_ERR_BUSOFF:
+                    self.counters.bus_off += 1
+                    what = "%s: CAN bus %s is bus-off (reopening with backoff)"
+                    self._warn("busoff", logging.WARNING, what, self.name, self.config.describe())
+                    self._lost()
+                    return
+                continue
+            self.counters.rx_frames += 1
+            self.last_rx = time.time()
+            self._call(self.on_frame, msg)
+
+    # -- handing frames to the event loop (buses read in the thread) ---------------------------------------
     def _post(self, fn: Callable[[Any], None] | None, msg: Any) -> None:
         if fn is None or self._loop is None:
             return
@@ -322,6 +424,11 @@ class CanPort:
     def _deliver(self, fn: Callable[[Any], None], msg: Any) -> None:
         with self._pending_lock:
             self._pending -= 1
+        self._call(fn, msg)
+
+    def _call(self, fn: Callable[[Any], None] | None, msg: Any) -> None:
+        if fn is None:
+            return
         try:
             fn(msg)
         except Exception:  # a broken callback must not stop the bus; count it and log it once
