@@ -17,6 +17,7 @@ from collections.abc import Callable
 
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
+from websockets.protocol import State
 
 from odvd.codec import TimeStamp
 from services.comm_5g.core import Comm5GCore, LinkInfo, Output
@@ -48,6 +49,7 @@ class HermesLink:
         self.queue: deque[bytes] = deque()
         self.wakeup = asyncio.Event()
         self.task: asyncio.Task[None] | None = None
+        self._writer_idle = False  # the writer task is waiting for a status (nothing queued, socket writable)
 
     @property
     def info(self) -> LinkInfo:
@@ -55,19 +57,52 @@ class HermesLink:
 
     # --- sending ----------------------------------------------------------------------------------
     def enqueue(self, frame: bytes) -> None:
-        """Queue a status; while the socket is backed up the oldest is dropped first (counted)."""
+        """Send a status now if the socket takes it, else queue it; while the socket is backed up the oldest
+        queued one is dropped first (counted)."""
+        if self._send_now(frame):
+            return
         if len(self.queue) >= self.core.config.send_queue:
             self.queue.popleft()
             self.info.counters["dropped_send_backlog"] += 1
         self.queue.append(frame)
         self.wakeup.set()
 
+    def _send_now(self, frame: bytes) -> bool:
+        """Write one status straight to the socket, as ``ws.send()`` does for a binary frame, when nothing is
+        queued before it and the socket is not backed up: the status leaves in the sender's own turn of the
+        event loop, instead of after whatever else is ready (an update being replayed, LAN datagrams) when the
+        writer task gets its turn.  False if it must go through the queue."""
+        ws = self.ws
+        if (
+            ws is None
+            or not self._writer_idle
+            or self.queue
+            or ws.paused
+            or ws.send_in_progress is not None
+            or ws.protocol.state is not State.OPEN
+            or ws.transport.is_closing()
+        ):
+            return False
+        try:
+            ws.protocol.send_binary(frame)
+            ws.send_data()
+        except Exception as exc:  # the connection broke under us: the reader sees it closed and reconnects
+            log.debug("link %s: direct send failed: %r", self.info.url, exc)
+            self.abort()
+            return True
+        self.info.counters["statuses_sent"] += 1
+        return True
+
     async def _writer(self, ws: ClientConnection) -> None:
         q = self.queue
         while True:
             while not q:
                 self.wakeup.clear()
-                await self.wakeup.wait()
+                self._writer_idle = True
+                try:
+                    await self.wakeup.wait()
+                finally:
+                    self._writer_idle = False
             frame = q.popleft()
             await ws.send(frame)
             self.info.counters["statuses_sent"] += 1
