@@ -7,7 +7,8 @@ sockets, pre-encoded status frames, reads that walk WebSocket headers only) and 
 one in each of 20 groups spread over all of them, which parse everything and measure.  Columns:
 
 * ``Hz min p1 med <19.5``: traffic updates per second each client received (probes and bulk; a bulk rate is
-  counted between read passes, so it may be up to one update off over the window);
+  counted between read passes, so it may be up to one update off over the window; in immediate mode it
+  counts the relays too, so its median is about (1 + group size) x 20);
 * ``tick p50 p99``: probes' receipt time minus the update's globalTimestamp (one host clock), ms;
   ``srv99``: Hermes' own tick-duration histogram, upper bound of the p99 bucket, ms;
 * ``RTT p50 p99``: probes' state RTT, from sending a status to seeing it in an update, ms;
