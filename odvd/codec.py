@@ -96,7 +96,7 @@ class Envelope:
     A decoded Envelope turns its timestamps into :class:`TimeStamp` values only when they are read.
     """
 
-    __slots__ = ("data_type", "payload", "sender_stamp", "_sent", "_received", "_sample", "_pb")
+    __slots__ = ("data_type", "payload", "sender_stamp", "_sent", "_received", "_sample", "_pb", "_raw", "_spans")
 
     def __init__(
         self,
@@ -114,13 +114,33 @@ class Envelope:
         self._received: TimeStamp | None = received
         self._sample: TimeStamp | None = sample
         self._pb: Any = None
+        self._raw: bytes | None = None  # a frame checked to be libcluon's layout (see MessageSet.decode_frame)
+        self._spans: tuple[tuple[int, int], ...] = ()  # where in _raw its sent, received and sample bodies are
+
+    def _unpack(self) -> None:
+        """Fill in the timestamps not read yet, from the protobuf parse or from the checked frame bytes."""
+        pb = self._pb
+        if pb is not None:
+            stamps = [pb.sent, pb.received, pb.sampleTimeStamp]
+            values = [_ts(t.seconds, t.microseconds) for t in stamps]
+        else:
+            raw = self._raw
+            assert raw is not None, "an Envelope has its timestamps, a protobuf parse or checked frame bytes"
+            values = [_decode_timestamp(raw, a, b) for a, b in self._spans]
+        if self._sent is None:
+            self._sent = values[0]
+        if self._received is None:
+            self._received = values[1]
+        if self._sample is None:
+            self._sample = values[2]
 
     @property
     def sent(self) -> TimeStamp:
         ts = self._sent
         if ts is None:
-            t = self._pb.sent
-            ts = self._sent = _ts(t.seconds, t.microseconds)
+            self._unpack()
+            ts = self._sent
+            assert ts is not None
         return ts
 
     @sent.setter
@@ -131,8 +151,9 @@ class Envelope:
     def received(self) -> TimeStamp:
         ts = self._received
         if ts is None:
-            t = self._pb.received
-            ts = self._received = _ts(t.seconds, t.microseconds)
+            self._unpack()
+            ts = self._received
+            assert ts is not None
         return ts
 
     @received.setter
@@ -143,8 +164,9 @@ class Envelope:
     def sample(self) -> TimeStamp:
         ts = self._sample
         if ts is None:
-            t = self._pb.sampleTimeStamp
-            ts = self._sample = _ts(t.seconds, t.microseconds)
+            self._unpack()
+            ts = self._sample
+            assert ts is not None
         return ts
 
     @sample.setter
@@ -175,6 +197,34 @@ def _lazy_envelope(pb: Any, data_type: int, payload: bytes, sender_stamp: int) -
     env.sender_stamp = sender_stamp
     env._sent = env._received = env._sample = None
     env._pb = pb
+    env._raw = None
+    return env
+
+
+def _raw_envelope(
+    data: bytes, spans: tuple[tuple[int, int], ...], data_type: int, payload: bytes, sender_stamp: int
+) -> Envelope:
+    """An Envelope of a frame whose layout has been checked to be libcluon's, its timestamps read when used."""
+    env = _new_object(Envelope)
+    env.data_type = data_type
+    env.payload = payload
+    env.sender_stamp = sender_stamp
+    env._sent = env._received = env._sample = env._pb = None
+    env._raw = data
+    env._spans = spans
+    return env
+
+
+def _sent_envelope(data_type: int, payload: bytes, sent: TimeStamp, sample: TimeStamp, sender_stamp: int) -> Envelope:
+    """``Envelope(data_type, payload, sent, TimeStamp(0, 0), sample, sender_stamp)`` for a send's hot path."""
+    env = _new_object(Envelope)
+    env.data_type = data_type
+    env.payload = payload
+    env.sender_stamp = sender_stamp
+    env._sent = sent
+    env._received = _ZERO_TS
+    env._sample = sample
+    env._pb = env._raw = None
     return env
 
 
@@ -240,6 +290,138 @@ def _envelope_bytes(
     )
 
 
+# --- the fast encoder ----------------------------------------------------------------------------------
+# The same bytes as _envelope_bytes + frame_bytes (the general encoder above, which the tests hold it to),
+# built from cached pieces: the dataType field, the senderStamp field and the seconds of a timestamp change
+# seldom, so only the microseconds and the lengths are encoded per frame, and the frame is one join.
+
+_FRAME_HEAD = struct.Struct("<BI")  # 0x0D, then 0xA4 and the 24-bit length: the whole 5-byte header
+_US_ONE = [bytes((0x10, i)) for i in range(128)]  # field 2 of a TimeStamp, zigzag microseconds below 64
+_RECEIVED_ZERO = b'"\x04\x08\x00\x10\x00*'  # field 4 = {0, 0}, as every sender writes it, and field 5's tag
+_ZERO_PARTS = (b"\x04\x08\x00", b"\x10\x00")
+_SEC_PREFIXES: dict[int, tuple[bytes, ...]] = {}  # seconds -> (length byte + field 1) for each field-2 size
+_STAMP_CACHE: dict[int, bytes] = {}  # senderStamp -> field 6
+
+
+def _seconds_prefixes(s: int) -> tuple[bytes, ...]:
+    if not _INT32_MIN <= s <= _INT32_MAX:
+        raise EncodeError(f"timestamp seconds {s} do not fit int32")
+    if len(_SEC_PREFIXES) > 64:
+        _SEC_PREFIXES.clear()
+    sec = b"\x08" + uvarint(zigzag(s))
+    pre = _SEC_PREFIXES[s] = tuple(_ONE_BYTE[len(sec) + k] + sec for k in range(7))  # field 2 takes 2..6 bytes
+    return pre
+
+
+def _stamp_bytes(stamp: int) -> bytes:
+    if not 0 <= stamp <= 0xFFFFFFFF:
+        raise EncodeError(f"senderStamp {stamp} does not fit uint32")
+    if len(_STAMP_CACHE) > 1024:
+        _STAMP_CACHE.clear()
+    out = _STAMP_CACHE[stamp] = b"0" + uvarint(stamp)
+    return out
+
+
+def _us_bytes(us: int) -> bytes:
+    """Field 2 of a TimeStamp (tag and zigzag varint of the microseconds)."""
+    if 0 <= us < 1_000_000:  # zigzag of a non-negative value is 2 * value, below 2**21: at most 3 bytes
+        zz = us << 1
+        if zz < 0x80:
+            return _US_ONE[zz]
+        if zz < 0x4000:
+            return bytes((0x10, zz & 0x7F | 0x80, zz >> 7))
+        return bytes((0x10, zz & 0x7F | 0x80, zz >> 7 & 0x7F | 0x80, zz >> 14))
+    if not _INT32_MIN <= us <= _INT32_MAX:
+        raise EncodeError(f"timestamp microseconds {us} do not fit int32")
+    return b"\x10" + uvarint(zigzag(us))
+
+
+def _ts_parts(ts: TimeStamp) -> tuple[bytes, bytes]:
+    """A TimeStamp's length-delimited value in two pieces: (length byte + field 1, field 2)."""
+    s, us = ts
+    if s == 0 and us == 0:
+        return _ZERO_PARTS
+    u = _us_bytes(us)
+    return (_SEC_PREFIXES.get(s) or _seconds_prefixes(s))[len(u)], u
+
+
+def _frame(
+    data_type: int, payload: bytes, sent: TimeStamp, received: TimeStamp, sample: TimeStamp, sender_stamp: int
+) -> bytes:
+    """One OD4 frame: the bytes of ``frame_bytes(_envelope_bytes(...))``, and the same EncodeErrors."""
+    head = _HEAD_CACHE.get(data_type) or _head_bytes(data_type)
+    sp, su = _ts_parts(sent)
+    mp, mu = (sp, su) if sample is sent else _ts_parts(sample)
+    stamp = _STAMP_CACHE.get(sender_stamp) or _stamp_bytes(sender_stamp)
+    n = len(payload)
+    plen = _ONE_BYTE[n] if n < 0x80 else uvarint(n)
+    size = len(head) + len(plen) + n + len(sp) + len(su) + len(mp) + len(mu) + len(stamp)
+    if received[0] == 0 and received[1] == 0:
+        size += 8
+        return b"".join(
+            (
+                _frame_header(size),
+                head,
+                plen,
+                payload,
+                b"\x1a",
+                sp,
+                su,
+                _RECEIVED_ZERO,
+                mp,
+                mu,
+                stamp,
+            )
+        )
+    rp, ru = _ts_parts(received)
+    size += 3 + len(rp) + len(ru)
+    return b"".join((_frame_header(size), head, plen, payload, b"\x1a", sp, su, b'"', rp, ru, b"*", mp, mu, stamp))
+
+
+def _frame_header(size: int) -> bytes:
+    if size + HEADER_SIZE > MAX_FRAME_SIZE:
+        raise EncodeError(f"frame of {size + HEADER_SIZE} bytes is over the OD4 limit of {MAX_FRAME_SIZE}")
+    return _FRAME_HEAD.pack(0x0D, (size << 8) | 0xA4)
+
+
+def frame_now(data_type: int, payload: bytes, sender_stamp: int, sample: TimeStamp | None) -> tuple[bytes, Envelope]:
+    """The frame ``od4.send(msg, sample, stamp)`` sends, and its Envelope: sent = now, received = {0, 0},
+    sample = sent if it is None or zero.  Raises EncodeError like :func:`frame_payload`."""
+    s, us = divmod(time.time_ns() // 1000, 1_000_000)
+    sent: TimeStamp = _new_tuple(TimeStamp, (s, us))
+    if sample is not None and (sample[0] != 0 or sample[1] != 0):
+        return _frame(data_type, payload, sent, _ZERO_TS, sample, sender_stamp), _sent_envelope(
+            data_type, payload, sent, sample, sender_stamp
+        )
+    # sample = sent: the one timestamp written twice, inlined (this is every send's hot path)
+    zz = us << 1  # 0 <= us < 10**6
+    if zz < 0x80:
+        u = _US_ONE[zz]
+    elif zz < 0x4000:
+        u = bytes((0x10, zz & 0x7F | 0x80, zz >> 7))
+    else:
+        u = bytes((0x10, zz & 0x7F | 0x80, zz >> 7 & 0x7F | 0x80, zz >> 14))
+    sp = (_SEC_PREFIXES.get(s) or _seconds_prefixes(s))[len(u)]
+    head = _HEAD_CACHE.get(data_type) or _head_bytes(data_type)
+    stamp = _STAMP_CACHE.get(sender_stamp) or _stamp_bytes(sender_stamp)
+    n = len(payload)
+    plen = _ONE_BYTE[n] if n < 0x80 else uvarint(n)
+    size = len(head) + len(plen) + n + 2 * (len(sp) + len(u)) + len(stamp) + 8
+    if size + HEADER_SIZE > MAX_FRAME_SIZE:
+        raise EncodeError(f"frame of {size + HEADER_SIZE} bytes is over the OD4 limit of {MAX_FRAME_SIZE}")
+    frame = b"".join(
+        (_FRAME_HEAD.pack(0x0D, (size << 8) | 0xA4), head, plen, payload, b"\x1a", sp, u, _RECEIVED_ZERO, sp, u, stamp)
+    )
+    env = _new_object(Envelope)
+    env.data_type = data_type
+    env.payload = payload
+    env.sender_stamp = sender_stamp
+    env._sent = env._sample = sent
+    env._received = _ZERO_TS
+    env._pb = env._raw = None
+    return frame, env
+
+
 def encode_envelope(env: Envelope) -> bytes:
     """The Envelope's bytes as libcluon writes them (no frame header)."""
     return _envelope_bytes(env.data_type, env.payload, env.sent, env.received, env.sample, env.sender_stamp)
@@ -256,7 +438,7 @@ def frame_payload(
 ) -> bytes:
     """One OD4 frame carrying an already encoded payload, as libcluon writes it (the fast path: no Envelope
     object).  Raises EncodeError for values that do not fit, or a frame over 65507 bytes."""
-    return frame_bytes(_envelope_bytes(data_type, payload, sent, received, sample, sender_stamp))
+    return _frame(data_type, payload, sent, received, sample, sender_stamp)
 
 
 def frame_bytes(envelope_bytes: bytes) -> bytes:
@@ -269,7 +451,7 @@ def frame_bytes(envelope_bytes: bytes) -> bytes:
 
 def encode_frame(env: Envelope) -> bytes:
     """One OD4 frame (header + Envelope), exactly as libcluon puts it in a datagram or a .rec file."""
-    return frame_bytes(encode_envelope(env))
+    return _frame(env.data_type, env.payload, env.sent, env.received, env.sample, env.sender_stamp)
 
 
 def _uvarint_size(value: int) -> int:
@@ -373,6 +555,61 @@ def canonical_payload(data: bytes) -> tuple[int, int, int, int] | None:
     if at + plen > end:
         return None
     return (zz >> 1) ^ -(zz & 1), at, at + plen, end
+
+
+#: How a TimeStamp's value is laid out for a given length byte, in the frames the fast path of
+#: MessageSet.decode_frame takes: (bytes of field 1, bytes of field 2).  {0, 0} is 4 bytes; any time since
+#: 1974 has 5-byte seconds.  Any other layout takes the general path.
+_TS_LAYOUT = {4: (1, 1)} | {n: (5, n - 7) for n in range(8, 13)}
+
+
+def _varint_check(n: int) -> tuple[bytes, bytes]:
+    """(mask, expected) of the bytes of an n-byte varint: the continuation bit set on all but the last."""
+    return b"\x80" * n, b"\x80" * (n - 1) + b"\x00"
+
+
+def canonical_tail(data: bytes, pos: int, end: int) -> tuple[bytes, bytes, tuple[tuple[int, int], ...], int] | None:
+    """The check of the Envelope fields after the payload (sent, received, sample, senderStamp), for a frame
+    whose bytes ``pos:end`` are laid out as libcluon writes them with ``received`` = {0, 0}, or None.
+
+    Returns ``(mask, expected, spans, n)``: every frame whose bytes there give ``byte & mask == expected``
+    has these fields in this order, each once, with these lengths (so its parse is libcluon's, and the
+    timestamps can be read later from ``spans``, the value bytes of the three TimeStamps); n is the size
+    of the senderStamp varint, which ends the frame.
+    """
+    try:
+        l1 = data[pos + 1]
+        r = pos + 2 + l1
+        l3 = data[r + 7]
+        q = r + 8 + l3
+        if data[pos] != 0x1A or data[r : r + 7] != _RECEIVED_ZERO or data[q] != 0x30:
+            return None
+    except IndexError:
+        return None
+    n = end - q - 1
+    sent, sample = _TS_LAYOUT.get(l1), _TS_LAYOUT.get(l3)
+    if sent is None or sample is None or not 1 <= n <= 5:
+        return None
+    mask, want = bytearray(), bytearray()
+
+    def exact(b: bytes) -> None:
+        mask.extend(b"\xff" * len(b))
+        want.extend(b)
+
+    def varint(k: int) -> None:
+        m, w = _varint_check(k)
+        mask.extend(m)
+        want.extend(w)
+
+    for tag, (a, b) in ((b"\x1a", sent), (_RECEIVED_ZERO, sample)):
+        exact(tag + bytes((2 + a + b,)) + b"\x08")
+        varint(a)
+        exact(b"\x10")
+        varint(b)
+    exact(b"0")
+    varint(n)
+    spans = ((pos + 2, r), (r + 2, r + 6), (r + 8, q))
+    return bytes(mask), bytes(want), spans, n
 
 
 def decode_frame(data: bytes | memoryview) -> Envelope:

@@ -35,15 +35,20 @@ from odvd.codec import (
     Envelope,
     TimeStamp,
     _lazy_envelope,
+    _raw_envelope,
     canonical_payload,
+    canonical_tail,
     decode_frame,
     frame_bytes,
+    frame_now,
     frame_payload,
 )
 from odvd.errors import EncodeError, FrameError, OdvdError, PayloadError, UnknownMessageError
 from odvd.pool import CLUON_ODVD, build_classes
 from odvd.schema import MessageSpec, Specification, load_odvd, parse_odvd
 from odvd.varint import read_uvarint, skip_field, uvarint, zigzag
+
+_new_object = object.__new__
 
 __all__ = ["MessageSet", "cluon_message_set", "default_message_set", "DEFAULT_ODVD_FILES"]
 
@@ -99,6 +104,8 @@ class _Codec:
         "checked",
         "in_range",
         "fields_plan",
+        "fixed",
+        "send_encode",
     )
 
     def __init__(self, spec: MessageSpec, cls: type[Message], framed: type[Message]) -> None:
@@ -119,6 +126,40 @@ class _Codec:
         self.checked = False  # has narrow integers, here or nested: decoding and encoding check their range
         self.in_range: Callable[[Any], bool] = _always  # compiled once every codec exists
         self.fields_plan: _FieldsPlan | None = None  # MessageSet.encode_fields' fast path (set once native is known)
+        self.fixed = _fixed_layout(spec)
+        self.send_encode: Callable[[Any], bytes] = _not_compiled  # the faster exact encoder (MessageSet.__init__)
+
+
+#: Wire sizes of the field types whose value takes the same number of bytes whatever it is.
+_FIXED_SIZE = {"float": 4, "double": 8, "bool": 1}
+
+
+def _fixed_layout(spec: MessageSpec) -> tuple[bytes, bytes] | None:
+    """(mask, expected) of the payload libcluon writes for a message type whose fields all have a fixed size
+    (float, double, bool): ``byte & mask == expected`` for every byte of it holds for those bytes and for
+    no other encoding (every tag in declaration order, once; a bool is 0 or 1).  None for other types."""
+    if not all(f.type in _FIXED_SIZE for f in spec.fields):
+        return None
+    mask, want = bytearray(), bytearray()
+    for f in spec.fields:
+        tag = _tag(f.id, _wire_type(f.type))
+        mask += b"\xff" * len(tag)
+        want += tag
+        if f.type == "bool":
+            mask.append(0xFE)
+            want.append(0)
+        else:
+            mask += bytes(_FIXED_SIZE[f.type])
+            want += bytes(_FIXED_SIZE[f.type])
+    if len(mask) >= 0x80:  # the fast path of decode_frame reads a one-byte payload length
+        return None
+    return bytes(mask), bytes(want)
+
+
+#: decode_frame's check of one layout: (mask, expected, spans of the TimeStamps, size of the senderStamp)
+_TailCheck = tuple[int, int, tuple[tuple[int, int], ...], int]
+#: (dataType, frame size, payload start and end, {(length of sent << 8 | length of sample) -> check}, parser)
+_FastFrame = tuple[int, int, int, int, dict[int, _TailCheck], Callable[[bytes], Message]]
 
 
 def _always(msg: Any) -> bool:
@@ -323,6 +364,11 @@ class MessageSet:
                     changed = True
         for c in self._codecs.values():
             c.fields_plan = _fields_plan(c)
+            # one struct.pack beats protobuf's checks and serializer for a message of fixed-size fields
+            c.send_encode = c.encode if c.fixed is not None else functools.partial(self._encode, c)
+        #: decode_frame's fast path: the first 8 bytes of a frame (header, field 1, the tag of field 2) of a
+        #: fixed-layout type -> (codec, frame size, payload start and end, {layout of the timestamps -> check})
+        self._fast_frames: dict[bytes, _FastFrame] = {}
 
     def _in_dependency_order(self) -> list[_Codec]:
         """Every codec after the codecs of its nested types (the message graph has no cycles)."""
@@ -405,7 +451,9 @@ class MessageSet:
         protobuf's serializer writes those very bytes for most message types, 10x faster than the compiled
         encoder (see :mod:`odvd.pool`); a test checks that the two agree for every message type.
         """
-        codec = self._codec(msg)
+        return self._encode(self._codec(msg), msg)
+
+    def _encode(self, codec: _Codec, msg: Message) -> bytes:
         if codec.native and msg.IsInitialized() and (not codec.checked or codec.in_range(msg)):
             msg.DiscardUnknownFields()  # libcluon skips unknown ids when it decodes: they never come back
             out: bytes = msg.SerializeToString()
@@ -416,6 +464,20 @@ class MessageSet:
             raise
         except (struct.error, OverflowError, TypeError, ValueError, UnicodeError) as exc:
             raise EncodeError(f"cannot encode {self.name_of(msg)}: {exc}") from exc
+
+    def framed_now(
+        self, msg: Message, sender_stamp: int = 0, sample: TimeStamp | None = None
+    ) -> tuple[bytes, Envelope]:
+        """The frame ``od4.send(msg, sampleTs, stamp)`` sends now, and its Envelope: what :meth:`frame` and
+        :meth:`envelope` give, in one step (the send path of :class:`~odvd.session.OD4Session`)."""
+        codec = self._by_cls.get(type(msg)) or self._codec(msg)
+        try:
+            payload = codec.send_encode(msg)
+        except EncodeError:
+            raise
+        except (struct.error, OverflowError, TypeError, ValueError, UnicodeError) as exc:
+            raise EncodeError(f"cannot encode {codec.spec.name}: {exc}") from exc
+        return frame_now(codec.spec.id, payload, sender_stamp, sample)
 
     def decode(self, key: str | int, payload: bytes) -> Message:
         """Decode a payload as libcluon does: first value wins, missing fields keep ODVD defaults.
@@ -487,14 +549,78 @@ class MessageSet:
         """Decode an OD4 frame and its payload together: ``(envelope, message)``.
 
         The message is None for a dataType not in this set.  Raises FrameError for a bad frame, and
-        PayloadError (a FrameError carrying the envelope) for a good Envelope with a bad payload.  For the
-        canonical layout libcluon writes, Envelope and payload are parsed in one protobuf call.
+        PayloadError (a FrameError carrying the envelope) for a good Envelope with a bad payload.
+
+        Fast paths, both exact (the tests hold them to the general path): a frame of a message type with
+        fixed-size fields (the sensor readings), laid out as libcluon sends it, is recognised by its first 8
+        bytes and checked in one operation against a mask of its layout (see :func:`canonical_tail`); then
+        only its payload goes through protobuf, and the timestamps are read when they are used.  Any other
+        frame in libcluon's layout has its Envelope and payload parsed in one protobuf call.
         """
+        try:
+            entry = self._fast_frames.get(data[:8])
+        except TypeError:  # a bytearray: not hashable
+            entry = None
+        if entry is not None and len(data) == entry[1]:
+            data_type, end, start, stop, checks, parse = entry
+            l1 = data[stop + 1]
+            i = stop + l1 + 9
+            check = checks.get(l1 << 8 | data[i]) if i < end else None
+            if check is not None and int.from_bytes(data, "little") & check[0] == check[1]:
+                _, _, spans, n = check
+                env = _new_object(Envelope)  # _raw_envelope, inlined
+                env.data_type = data_type
+                env.payload = payload = data[start:stop]
+                env.sender_stamp = data[end - 1] if n == 1 else read_uvarint(data, end - n, end)[0] & 0xFFFFFFFF
+                env._sent = env._received = env._sample = env._pb = None
+                env._raw = data
+                env._spans = spans
+                return env, parse(payload)
+        return self._decode_frame(data)
+
+    def _decode_learned(self, data: bytes) -> tuple[Envelope, Message]:
+        """decode_frame's fast path for a frame whose layout :meth:`_learn_layout` has just checked."""
+        data_type, end, start, stop, checks, parse = self._fast_frames[data[:8]]
+        _, _, spans, n = checks[data[stop + 1] << 8 | data[stop + data[stop + 1] + 9]]
+        stamp = read_uvarint(data, end - n, end)[0] & 0xFFFFFFFF
+        payload = data[start:stop]
+        return _raw_envelope(data, spans, data_type, payload, stamp), parse(payload)
+
+    def _learn_layout(self, data: bytes, codec: _Codec, start: int, stop: int, end: int) -> bool:
+        """Add this frame's layout to the fast path of :meth:`decode_frame`, if it is one the fast path
+        takes (see there) and this frame passes its check; True if it was added."""
+        fixed = codec.fixed
+        if fixed is None or end != len(data) or start not in (9, 10) or data[start - 2] != 0x12:
+            return False  # key data[:8] must fix the payload's start: a 1- or 2-byte dataType, a 1-byte length
+        pmask, pwant = fixed
+        if stop - start != len(pmask):
+            return False
+        tail = canonical_tail(data, stop, end)
+        if tail is None:
+            return False
+        tmask, twant, spans, n = tail
+        key = bytes(data[:8])
+        entry = self._fast_frames.get(key)
+        if entry is None:
+            if len(self._fast_frames) >= 4096:  # a bound against a flood of odd layouts: start again
+                self._fast_frames.clear()
+            entry = self._fast_frames[key] = (codec.spec.id, end, start, stop, {}, codec.cls.FromString)
+        mask = int.from_bytes(b"\xff" * start + pmask + tmask, "little")
+        want = int.from_bytes(bytes(data[:start]) + pwant + twant, "little")
+        if int.from_bytes(data, "little") & mask != want:
+            return False
+        l1, l3 = data[stop + 1], data[stop + data[stop + 1] + 9]
+        entry[4][l1 << 8 | l3] = (mask, want, spans, n)
+        return True
+
+    def _decode_frame(self, data: bytes) -> tuple[Envelope, Message | None]:
         head = canonical_payload(data)
         if head is not None:
             data_type, start, stop, end = head
             codec = self._codec_by_id.get(data_type)
             if codec is not None:
+                if codec.fixed is not None and self._learn_layout(data, codec, start, stop, end):
+                    return self._decode_learned(data)
                 try:
                     e = codec.framed.FromString(data[HEADER_SIZE:end])
                 except Exception:  # malformed: the general path below says what is wrong
