@@ -4,6 +4,12 @@ Socket rules (od4-wire.md §1): the receiver binds to the group 225.0.0.CID:1217
 it; the sender is a plain UDP socket on an ephemeral port; a datagram is dropped as our own only if its
 source address is one of this host's and its source port is this session's sender port.  ``mcast_if``
 pins both directions to one interface address (127.0.0.1 keeps every packet on this host).
+
+Receiving decodes only what is asked for: a payload is decoded only for a dataType registered with
+:meth:`OD4Session.on`; an ``on_envelope`` callback gets the Envelope of any other type without its payload
+decoded, and with no such callback a frame in libcluon's layout is only peeked at (its header and dataType),
+counted as received and dropped.  Sending goes out on a sender socket connected to the group (the same
+datagrams as ``sendto``, without the per-datagram address look-up).
 """
 
 from __future__ import annotations
@@ -14,15 +20,17 @@ import inspect
 import logging
 import socket
 import struct
+import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from typing import Any
 
 from google.protobuf.message import Message
 
-from odvd.codec import MAX_FRAME_SIZE, Envelope, TimeStamp, encode_frame
-from odvd.errors import EncodeError, FrameError, PayloadError
+from odvd.codec import MAX_FRAME_SIZE, Envelope, TimeStamp, canonical_payload, decode_frame, encode_frame
+from odvd.errors import EncodeError, FrameError, PayloadError, UnknownMessageError
 from odvd.messages import MessageSet, default_message_set
+from odvd.varint import uvarint, zigzag
 
 __all__ = ["OD4_PORT", "OD4Session", "SessionCounters", "group_address", "local_ipv4_addresses"]
 
@@ -30,6 +38,9 @@ log = logging.getLogger(__name__)
 
 OD4_PORT = 12175
 _RCVBUF = 26214400  # what libcluon asks for; the kernel caps it at net.core.rmem_max
+
+_new_tuple = tuple.__new__
+_NOT_DECODED: Any = object()  # a known type's payload nobody asked for: not decoded, not counted as unknown
 
 MessageCallback = Callable[[Message, Envelope], Any]
 EnvelopeCallback = Callable[[Envelope], Any]
@@ -113,11 +124,14 @@ class OD4Session:
         self.messages = message_set or default_message_set()
         self.counters = SessionCounters()
         self._callbacks: dict[int, list[MessageCallback]] = {}
+        #: bytes 5..7 of a frame of a subscribed type, as libcluon writes it (field 1 and the tag of field 2)
+        self._heads: dict[bytes, int] = {}
         self._envelope_callbacks: list[EnvelopeCallback] = []
         self._send_sock: socket.socket | None = None
         self._transport: asyncio.DatagramTransport | None = None
         self._local_addrs: frozenset[str] = frozenset()
         self._sender_port = 0
+        self._connected = False  # the sender socket is connected to the group: send() instead of sendto()
         self._tasks: set[asyncio.Task[Any]] = set()
 
     # --- lifecycle --------------------------------------------------------------------------------
@@ -132,6 +146,12 @@ class OD4Session:
         send.bind(("0.0.0.0", 0))
         send.setblocking(False)
         self._sender_port = send.getsockname()[1]
+        try:  # a connected UDP socket skips the address parsing and route look-up of every sendto
+            send.connect((self.group, self.port))
+            self._connected = True
+        except OSError as exc:  # no route to the group yet (a LAN not up): sendto, which retries it each time
+            self._connected = False
+            log.info("OD4 sender on CID %d not connected (%s): each datagram is routed on its own", self.cid, exc)
         recv = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
         try:
             recv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -192,6 +212,11 @@ class OD4Session:
         """Call ``callback(message, envelope)`` for every received message of this type (name or id)."""
         data_type = message if isinstance(message, int) else self.messages.id_of(message)
         self._callbacks.setdefault(data_type, []).append(callback)
+        zz = zigzag(data_type)
+        if zz < 0x80:
+            self._heads[b"\x08" + uvarint(zz) + b"\x12"] = data_type
+        elif zz < 0x4000:
+            self._heads[b"\x08" + uvarint(zz)] = data_type
 
     def on_envelope(self, callback: EnvelopeCallback) -> None:
         """Call ``callback(envelope)`` for every valid Envelope received, whatever its type."""
@@ -224,36 +249,52 @@ class OD4Session:
             self._report(self.counters.callback_errors, "OD4 callback task failed: %r", task.exception())
 
     def _on_datagram(self, data: bytes, addr: tuple[Any, int]) -> None:
-        received = TimeStamp.now()
         if addr[1] == self._sender_port and addr[0] in self._local_addrs:
             self.counters.filtered_own += 1
             return
-        try:
-            env, msg = self.messages.decode_frame(data)
-        except PayloadError as exc:  # a good Envelope whose payload is not what its dataType says
-            env, msg = exc.envelope, None
-            self.counters.dropped_malformed += 1
-            self._report(
-                self.counters.dropped_malformed, "dropped a malformed payload of dataType %d: %s", env.data_type, exc
-            )
-            bad_payload = True
-        except FrameError as exc:
-            self.counters.dropped_malformed += 1
-            self._report(
-                self.counters.dropped_malformed,
-                "dropped a malformed OD4 datagram from %s:%d: %s",
-                addr[0],
-                addr[1],
-                exc,
-            )
-            return
+        us = time.time_ns() // 1000
+        received: TimeStamp = _new_tuple(TimeStamp, (us // 1_000_000, us % 1_000_000))
+        bad_payload = False
+        msg: Message | None
+        if data[5:8] in self._heads:  # a subscribed type in libcluon's layout: the hot path
+            try:
+                env, msg = self.messages.decode_frame(data)
+            except PayloadError as exc:  # a good Envelope whose payload is not what its dataType says
+                env, msg, bad_payload = exc.envelope, None, True
+                self._bad_payload(env, exc)
+            except FrameError as exc:
+                self._malformed(addr, exc)
+                return
         else:
-            bad_payload = False
+            # Nobody may want the payload: it is decoded only for a type someone registered for with on().
+            # A frame in libcluon's layout is only peeked at when no on_envelope callback wants its Envelope.
+            head = canonical_payload(data)
+            if head is not None and head[0] not in self._callbacks and not self._envelope_callbacks:
+                self.counters.received += 1
+                if head[0] not in self.messages:
+                    self.counters.unknown_type += 1
+                return
+            try:
+                env = decode_frame(data)  # the header and the Envelope, not the payload
+            except FrameError as exc:
+                self._malformed(addr, exc)
+                return
+            msg = None
+            if env.data_type in self._callbacks:  # subscribed, in a layout of its own (fields reordered)
+                try:
+                    msg = self.messages.unpack(env)
+                except UnknownMessageError:  # registered by an id the message set does not have
+                    msg = None
+                except PayloadError as exc:
+                    bad_payload = True
+                    self._bad_payload(env, exc)
+            elif env.data_type in self.messages:
+                msg = _NOT_DECODED
         env.received = received
         self.counters.received += 1
         for ecb in self._envelope_callbacks:
             self._run_callback(ecb, env)
-        if bad_payload:
+        if bad_payload or msg is _NOT_DECODED:
             return
         if msg is None:
             self.counters.unknown_type += 1
@@ -262,6 +303,18 @@ class OD4Session:
         if callbacks:
             for cb in callbacks:
                 self._run_callback(cb, msg, env)
+
+    def _bad_payload(self, env: Envelope, exc: FrameError) -> None:
+        self.counters.dropped_malformed += 1
+        self._report(
+            self.counters.dropped_malformed, "dropped a malformed payload of dataType %d: %s", env.data_type, exc
+        )
+
+    def _malformed(self, addr: tuple[Any, int], exc: FrameError) -> None:
+        self.counters.dropped_malformed += 1
+        self._report(
+            self.counters.dropped_malformed, "dropped a malformed OD4 datagram from %s:%d: %s", addr[0], addr[1], exc
+        )
 
     # --- sending ----------------------------------------------------------------------------------
     def send(
@@ -272,25 +325,31 @@ class OD4Session:
         sample: TimeStamp | None = None,
     ) -> Envelope:
         """Send a message, as libcluon's ``od4.send(msg, sampleTimeStamp, senderStamp)``; returns its Envelope."""
-        env = self.messages.envelope(
-            msg, sender_stamp=self.sender_stamp if sender_stamp is None else sender_stamp, sample=sample
-        )
-        self.send_envelope(env)
+        frame, env = self.messages.framed_now(
+            msg, self.sender_stamp if sender_stamp is None else sender_stamp, sample
+        )  # EncodeError for frames over 65507 bytes
+        self._transmit(frame)
         return env
 
     def send_envelope(self, env: Envelope) -> None:
         """Send an Envelope exactly as given.  Raises EncodeError for frames over 65507 bytes."""
-        self.send_frame(encode_frame(env))
+        self._transmit(encode_frame(env))
 
     def send_frame(self, frame: bytes) -> None:
         """Send one already-encoded OD4 frame."""
         if len(frame) > MAX_FRAME_SIZE:
             raise EncodeError(f"frame of {len(frame)} bytes is over the OD4 limit of {MAX_FRAME_SIZE}")
+        self._transmit(frame)
+
+    def _transmit(self, frame: bytes) -> None:
         sock = self._send_sock
         if sock is None:
             raise RuntimeError("OD4 session is not started")
         try:
-            sock.sendto(frame, (self.group, self.port))
+            if self._connected:
+                sock.send(frame)
+            else:
+                sock.sendto(frame, (self.group, self.port))
         except OSError as exc:  # ENOBUFS, EAGAIN, ENETUNREACH: a lost datagram, as UDP allows
             self.counters.send_errors += 1
             self._report(self.counters.send_errors, "OD4 send failed on CID %d: %s", self.cid, exc)

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import asyncio
 import socket
+import struct
 import time
 
 import pytest
 
-from odvd import TimeStamp, decode_frame, default_message_set
+from odvd import Envelope, TimeStamp, decode_frame, default_message_set, encode_frame
 from odvd.session import OD4Session, group_address
+from odvd.varint import zigzag
 
 ms = default_message_set()
 LO = "127.0.0.1"
@@ -139,8 +141,6 @@ async def test_a_plain_socket_bound_to_the_group_gets_libcluon_framing() -> None
     rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     rx.bind((group_address(109), 12175))
-    import struct
-
     rx.setsockopt(
         socket.IPPROTO_IP,
         socket.IP_ADD_MEMBERSHIP,
@@ -152,5 +152,83 @@ async def test_a_plain_socket_bound_to_the_group_gets_libcluon_framing() -> None
             env = a.send(speed(5.0), sender_stamp=2)
             data, _ = await asyncio.get_running_loop().run_in_executor(None, rx.recvfrom, 65507)
         assert decode_frame(data) == env
+    finally:
+        rx.close()
+
+
+def _raw_sender() -> socket.socket:
+    raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton(LO))
+    return raw
+
+
+def _bad_payload_frame(data_type: int) -> bytes:
+    # a well-framed Envelope, in libcluon's layout, whose payload no message type decodes (a cut double)
+    ts = TimeStamp(1_700_000_000, 5)
+    return encode_frame(Envelope(data_type, b"\x09\x00\x00", ts, TimeStamp(0, 0), ts, 4))
+
+
+def _reordered_bad_payload_frame(data_type: int) -> bytes:
+    # the same, with the Envelope's fields in reverse order (libcluon decodes any order; od4-wire.md D4)
+    env = bytes.fromhex("3004") + b"\x12\x03\x09\x00\x00" + b"\x08" + bytes([zigzag(data_type)])
+    return bytes([0x0D, 0xA4, len(env), 0, 0]) + env
+
+
+async def test_a_payload_nobody_subscribed_to_is_not_decoded() -> None:
+    # A GeodeticWgs84Reading (19) and a GeodeticHeadingReading (1051) that nobody registered for carry payloads
+    # that do not decode: they are counted as received, never as malformed, since nothing decodes them.
+    async with OD4Session(116, mcast_if=LO) as a, OD4Session(116, mcast_if=LO) as b:
+        got = []
+        b.on("opendlv.proxy.GroundSpeedReading", lambda m, e: got.append(m.groundSpeed))
+        with _raw_sender() as raw:
+            for frame in (_bad_payload_frame(19), _reordered_bad_payload_frame(19), _bad_payload_frame(1051)):
+                raw.sendto(frame, (group_address(116), 12175))
+            raw.sendto(_bad_payload_frame(1046), (group_address(116), 12175))  # subscribed: decoded, malformed
+        a.send(speed(7.0))
+        await wait_for(lambda: got == [7.0])
+        assert b.counters.dropped_malformed == 1
+        assert b.counters.received == 5 and b.counters.unknown_type == 0
+
+
+async def test_on_envelope_gets_unsubscribed_types_with_the_payload_undecoded() -> None:
+    async with OD4Session(117, mcast_if=LO) as a, OD4Session(117, mcast_if=LO) as b:
+        envs: list[Envelope] = []
+        b.on_envelope(envs.append)
+        with _raw_sender() as raw:
+            raw.sendto(_bad_payload_frame(19), (group_address(117), 12175))
+            raw.sendto(_reordered_bad_payload_frame(19), (group_address(117), 12175))
+            raw.sendto(_bad_payload_frame(7399), (group_address(117), 12175))  # no such type: counted unknown
+            raw.sendto(b"\x0d\xa4\x40\x00\x00\x08\x26\x12", (group_address(117), 12175))  # cut short: malformed
+        a.send(speed(7.0))
+        await wait_for(lambda: len(envs) == 4)
+        assert [e.data_type for e in envs] == [19, 19, 7399, 1046]
+        assert envs[0].payload == envs[1].payload == b"\x09\x00\x00" and envs[0].sender_stamp == 4
+        assert b.counters.dropped_malformed == 1 and b.counters.unknown_type == 1
+
+
+async def test_send_writes_the_message_sets_frame_on_a_connected_socket() -> None:
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    rx.bind((group_address(118), 12175))
+    rx.setsockopt(
+        socket.IPPROTO_IP,
+        socket.IP_ADD_MEMBERSHIP,
+        struct.pack("=4s4s", socket.inet_aton(group_address(118)), socket.inet_aton(LO)),
+    )
+    rx.settimeout(2)
+    try:
+        async with OD4Session(118, mcast_if=LO, sender_stamp=300) as a:
+            assert a._connected
+            sent = [
+                a.send(ms.new("opendlv.proxy.GeodeticWgs84Reading", latitude=57.7, longitude=11.9)),
+                a.send(speed(5.0), sender_stamp=2, sample=TimeStamp(1_700_000_000, 1)),
+                a.send(ms.new("cic.VehicleStatus", whoami="XC90", latitude=57.7), sender_stamp=2**32 - 1),
+            ]
+            loop = asyncio.get_running_loop()
+            for env in sent:
+                data, addr = await loop.run_in_executor(None, rx.recvfrom, 65507)
+                assert addr[1] == a.sender_port
+                want = ms.frame(ms.unpack(env), sender_stamp=env.sender_stamp, sent=env.sent, sample=env.sample)
+                assert data == want and decode_frame(data) == env
     finally:
         rx.close()
