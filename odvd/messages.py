@@ -105,7 +105,6 @@ class _Codec:
         "in_range",
         "fields_plan",
         "fixed",
-        "send_encode",
     )
 
     def __init__(self, spec: MessageSpec, cls: type[Message], framed: type[Message]) -> None:
@@ -126,8 +125,7 @@ class _Codec:
         self.checked = False  # has narrow integers, here or nested: decoding and encoding check their range
         self.in_range: Callable[[Any], bool] = _always  # compiled once every codec exists
         self.fields_plan: _FieldsPlan | None = None  # MessageSet.encode_fields' fast path (set once native is known)
-        self.fixed = _fixed_layout(spec)
-        self.send_encode: Callable[[Any], bytes] = _not_compiled  # the faster exact encoder (MessageSet.__init__)
+        self.fixed = _fixed_layout(spec)  # set: a fixed-size layout, encoded by struct, decoded by a mask
 
 
 #: Wire sizes of the field types whose value takes the same number of bytes whatever it is.
@@ -158,8 +156,8 @@ def _fixed_layout(spec: MessageSpec) -> tuple[bytes, bytes] | None:
 
 #: decode_frame's check of one layout: (mask, expected, spans of the TimeStamps, size of the senderStamp)
 _TailCheck = tuple[int, int, tuple[tuple[int, int], ...], int]
-#: (dataType, frame size, payload start and end, {(length of sent << 8 | length of sample) -> check}, parser)
-_FastFrame = tuple[int, int, int, int, dict[int, _TailCheck], Callable[[bytes], Message]]
+#: (dataType, frame size, payload start and end, the checks of the layouts seen at this size, parser)
+_FastFrame = tuple[int, int, int, int, list[_TailCheck], Callable[[bytes], Message]]
 
 
 def _always(msg: Any) -> bool:
@@ -364,10 +362,8 @@ class MessageSet:
                     changed = True
         for c in self._codecs.values():
             c.fields_plan = _fields_plan(c)
-            # one struct.pack beats protobuf's checks and serializer for a message of fixed-size fields
-            c.send_encode = c.encode if c.fixed is not None else functools.partial(self._encode, c)
         #: decode_frame's fast path: the first 8 bytes of a frame (header, field 1, the tag of field 2) of a
-        #: fixed-layout type -> (codec, frame size, payload start and end, {layout of the timestamps -> check})
+        #: fixed-layout type -> see _FastFrame
         self._fast_frames: dict[bytes, _FastFrame] = {}
 
     def _in_dependency_order(self) -> list[_Codec]:
@@ -454,10 +450,15 @@ class MessageSet:
         return self._encode(self._codec(msg), msg)
 
     def _encode(self, codec: _Codec, msg: Message) -> bytes:
+        if codec.fixed is not None:  # one struct.pack beats protobuf's checks and serializer here
+            return self._encode_compiled(codec, msg)
         if codec.native and msg.IsInitialized() and (not codec.checked or codec.in_range(msg)):
             msg.DiscardUnknownFields()  # libcluon skips unknown ids when it decodes: they never come back
             out: bytes = msg.SerializeToString()
             return out
+        return self._encode_compiled(codec, msg)
+
+    def _encode_compiled(self, codec: _Codec, msg: Message) -> bytes:
         try:
             return codec.encode(msg)
         except EncodeError:
@@ -471,13 +472,7 @@ class MessageSet:
         """The frame ``od4.send(msg, sampleTs, stamp)`` sends now, and its Envelope: what :meth:`frame` and
         :meth:`envelope` give, in one step (the send path of :class:`~odvd.session.OD4Session`)."""
         codec = self._by_cls.get(type(msg)) or self._codec(msg)
-        try:
-            payload = codec.send_encode(msg)
-        except EncodeError:
-            raise
-        except (struct.error, OverflowError, TypeError, ValueError, UnicodeError) as exc:
-            raise EncodeError(f"cannot encode {codec.spec.name}: {exc}") from exc
-        return frame_now(codec.spec.id, payload, sender_stamp, sample)
+        return frame_now(codec.spec.id, self._encode(codec, msg), sender_stamp, sample)
 
     def decode(self, key: str | int, payload: bytes) -> Message:
         """Decode a payload as libcluon does: first value wins, missing fields keep ODVD defaults.
@@ -563,25 +558,23 @@ class MessageSet:
             entry = None
         if entry is not None and len(data) == entry[1]:
             data_type, end, start, stop, checks, parse = entry
-            l1 = data[stop + 1]
-            i = stop + l1 + 9
-            check = checks.get(l1 << 8 | data[i]) if i < end else None
-            if check is not None and int.from_bytes(data, "little") & check[0] == check[1]:
-                _, _, spans, n = check
-                env = _new_object(Envelope)  # _raw_envelope, inlined
-                env.data_type = data_type
-                env.payload = payload = data[start:stop]
-                env.sender_stamp = data[end - 1] if n == 1 else read_uvarint(data, end - n, end)[0] & 0xFFFFFFFF
-                env._sent = env._received = env._sample = env._pb = None
-                env._raw = data
-                env._spans = spans
-                return env, parse(payload)
+            bits = int.from_bytes(data, "little")
+            for mask, want, spans, n in checks:  # the layouts seen at this size: most often just one
+                if bits & mask == want:
+                    env = _new_object(Envelope)  # _raw_envelope, inlined
+                    env.data_type = data_type
+                    env.payload = payload = data[start:stop]
+                    env.sender_stamp = data[end - 1] if n == 1 else read_uvarint(data, end - n, end)[0] & 0xFFFFFFFF
+                    env._sent = env._received = env._sample = env._pb = None
+                    env._raw = data
+                    env._spans = spans
+                    return env, parse(payload)
         return self._decode_frame(data)
 
     def _decode_learned(self, data: bytes) -> tuple[Envelope, Message]:
         """decode_frame's fast path for a frame whose layout :meth:`_learn_layout` has just checked."""
         data_type, end, start, stop, checks, parse = self._fast_frames[data[:8]]
-        _, _, spans, n = checks[data[stop + 1] << 8 | data[stop + data[stop + 1] + 9]]
+        _, _, spans, n = checks[0]
         stamp = read_uvarint(data, end - n, end)[0] & 0xFFFFFFFF
         payload = data[start:stop]
         return _raw_envelope(data, spans, data_type, payload, stamp), parse(payload)
@@ -604,13 +597,14 @@ class MessageSet:
         if entry is None:
             if len(self._fast_frames) >= 4096:  # a bound against a flood of odd layouts: start again
                 self._fast_frames.clear()
-            entry = self._fast_frames[key] = (codec.spec.id, end, start, stop, {}, codec.cls.FromString)
+            entry = self._fast_frames[key] = (codec.spec.id, end, start, stop, [], codec.cls.FromString)
         mask = int.from_bytes(b"\xff" * start + pmask + tmask, "little")
         want = int.from_bytes(bytes(data[:start]) + pwant + twant, "little")
         if int.from_bytes(data, "little") & mask != want:
             return False
-        l1, l3 = data[stop + 1], data[stop + data[stop + 1] + 9]
-        entry[4][l1 << 8 | l3] = (mask, want, spans, n)
+        checks = entry[4]
+        checks.insert(0, (mask, want, spans, n))  # the newest first: _decode_learned takes it from there
+        del checks[8:]  # a bound: at one frame size, a handful of layouts (widths of the three varints)
         return True
 
     def _decode_frame(self, data: bytes) -> tuple[Envelope, Message | None]:
