@@ -573,7 +573,7 @@ class MessageSet:
 
     def _decode_learned(self, data: bytes) -> tuple[Envelope, Message]:
         """decode_frame's fast path for a frame whose layout :meth:`_learn_layout` has just checked."""
-        data_type, end, start, stop, checks, parse = self._fast_frames[data[:8]]
+        data_type, end, start, stop, checks, parse = self._fast_frames[bytes(data[:8])]
         _, _, spans, n = checks[0]
         stamp = read_uvarint(data, end - n, end)[0] & 0xFFFFFFFF
         payload = data[start:stop]
@@ -592,16 +592,16 @@ class MessageSet:
         if tail is None:
             return False
         tmask, twant, spans, n = tail
+        mask = int.from_bytes(b"\xff" * start + pmask + tmask, "little")
+        want = int.from_bytes(bytes(data[:start]) + pwant + twant, "little")
+        if int.from_bytes(data, "little") & mask != want:
+            return False
         key = bytes(data[:8])
         entry = self._fast_frames.get(key)
         if entry is None:
             if len(self._fast_frames) >= 4096:  # a bound against a flood of odd layouts: start again
                 self._fast_frames.clear()
             entry = self._fast_frames[key] = (codec.spec.id, end, start, stop, [], codec.cls.FromString)
-        mask = int.from_bytes(b"\xff" * start + pmask + tmask, "little")
-        want = int.from_bytes(bytes(data[:start]) + pwant + twant, "little")
-        if int.from_bytes(data, "little") & mask != want:
-            return False
         checks = entry[4]
         checks.insert(0, (mask, want, spans, n))  # the newest first: _decode_learned takes it from there
         del checks[8:]  # a bound: at one frame size, a handful of layouts (widths of the three varints)

@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -225,3 +226,12 @@ def test_duplicates_and_reordered_fields_never_take_the_layout_path() -> None:
 def test_the_layout_path_reads_a_frame_with_trailing_bytes_as_the_general_path() -> None:
     env, msg = _LEARNT.decode_frame(V1 + b"\x00junk")
     assert (env, _LEARNT.to_dict(msg)) == _two_step(V1)
+
+
+def test_the_layout_path_takes_any_buffer_the_general_path_takes() -> None:
+    m = MessageSet.from_files(DEFAULT_ODVD_FILES)
+    want = _two_step(V1)
+    buffers: list[Any] = [bytearray(V1), memoryview(V1), bytearray(V1), V1, memoryview(V1)]
+    for buf in buffers:  # the first one learns the layout, from a buffer that is not bytes
+        env, msg = m.decode_frame(buf)
+        assert (env, m.to_dict(msg)) == want
