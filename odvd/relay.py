@@ -108,6 +108,11 @@ class FrameRelay:
             return None
         if e.dataType != self.data_type or e.ByteSize() != n or not e.IsInitialized():
             return None
+        has = e.HasField
+        # a nested field left out (a mutated tag can hide one as an unknown field of the same length): the
+        # general path fills in its defaults and writes them, protobuf would leave it out
+        if not (has("serializedData") and has("sent") and has("sampleTimeStamp")):
+            return None
         msg = e.serializedData
         if not (self._check(msg) and self._check_envelope(e)):
             return None

@@ -5,7 +5,7 @@ from __future__ import annotations
 import struct
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from odvd import (
@@ -416,6 +416,7 @@ _RELAY = FrameRelay(ms, "cic.VehicleStatus")
 
 @settings(max_examples=600, deadline=None)
 @given(pos=st.integers(0, len(_STATUS) - 1), value=st.integers(0, 255), cut=st.integers(0, 8))
+@example(pos=8, value=185, cut=0)  # serializedData's tag turned into an unknown field's: no payload at all
 def test_relay_on_mutated_frames_agrees_with_the_general_path_or_declines(pos: int, value: int, cut: int) -> None:
     data = bytearray(_STATUS)
     data[pos] = value
