@@ -22,7 +22,7 @@ import socket
 import sys
 from collections.abc import Iterable
 
-__all__ = ["MAX_TYPES", "MAX_TYPE_ID", "attach", "detach", "program"]
+__all__ = ["MAX_TYPES", "MAX_TYPE_ID", "attach", "detach", "expressible", "program"]
 
 SO_ATTACH_FILTER = getattr(socket, "SO_ATTACH_FILTER", 26)
 SO_DETACH_FILTER = getattr(socket, "SO_DETACH_FILTER", 27)
@@ -51,10 +51,11 @@ Insn = tuple[int, int, int, int]
 
 
 def program(data_types: Iterable[int]) -> list[Insn]:
-    """The filter (code, jt, jf, k) that passes frames of ``data_types`` and anything it does not recognise."""
+    """The filter (code, jt, jf, k) that passes frames of ``data_types`` and anything it does not recognise
+    (no types: it drops every frame it recognises)."""
     ids = sorted(set(data_types))
-    if not ids or len(ids) > MAX_TYPES or min(ids) < 0 or max(ids) > MAX_TYPE_ID:
-        raise ValueError(f"a filter takes 1..{MAX_TYPES} dataTypes in 0..{MAX_TYPE_ID}, got {ids[:5]}...")
+    if len(ids) > MAX_TYPES or (ids and (ids[0] < 0 or ids[-1] > MAX_TYPE_ID)):
+        raise ValueError(f"a filter takes up to {MAX_TYPES} dataTypes in 0..{MAX_TYPE_ID}, got {ids[:5]}...")
     head: list[Insn] = [
         (_LD_W_LEN, 0, 0, 0),
         (_JGE_K, 0, 0, _UDP + _FRAME_MIN),  # jf: PASS, patched below
@@ -100,6 +101,12 @@ class _SockFilter(ctypes.Structure):
 
 class _SockFprog(ctypes.Structure):
     _fields_ = [("len", ctypes.c_uint16), ("filter", ctypes.POINTER(_SockFilter))]
+
+
+def expressible(data_types: Iterable[int]) -> bool:
+    """Whether one program can filter for exactly these dataTypes."""
+    ids = set(data_types)
+    return len(ids) <= MAX_TYPES and all(0 <= t <= MAX_TYPE_ID for t in ids)
 
 
 def attach(sock: socket.socket, data_types: Iterable[int]) -> bool:

@@ -8,7 +8,11 @@ pins both directions to one interface address (127.0.0.1 keeps every packet on t
 Receiving decodes only what is asked for: a payload is decoded only for a dataType registered with
 :meth:`OD4Session.on`; an ``on_envelope`` callback gets the Envelope of any other type without its payload
 decoded, and with no such callback a frame in libcluon's layout is only peeked at (its header and dataType),
-counted as received and dropped.  Sending goes out on a sender socket connected to the group (the same
+counted as received and dropped.  Before any of that, the kernel drops frames of the types nobody
+registered for (:mod:`odvd.kfilter`, a socket filter kept in step with the callbacks): they never wake
+the process and are not counted; ``kernel_filter=False`` keeps them coming (an ``on_envelope`` callback
+does too).  ``receive=False`` is a session that only sends: it joins nothing and is woken by nothing.
+Sending goes out on a sender socket connected to the group (the same
 datagrams as ``sendto``, without the per-datagram address look-up).
 """
 
@@ -27,6 +31,7 @@ from typing import Any
 
 from google.protobuf.message import Message
 
+from odvd import kfilter
 from odvd.codec import MAX_FRAME_SIZE, Envelope, TimeStamp, canonical_payload, decode_frame, encode_frame
 from odvd.errors import EncodeError, FrameError, PayloadError, UnknownMessageError
 from odvd.messages import MessageSet, default_message_set
@@ -111,8 +116,12 @@ class OD4Session:
         sender_stamp: int = 0,
         port: int = OD4_PORT,
         loopback: bool = True,
+        receive: bool = True,
+        kernel_filter: bool = True,
     ) -> None:
         self.cid = cid
+        self.receive = receive
+        self.kernel_filter = kernel_filter
         self.group = group_address(cid)
         self.port = port
         self.mcast_if = mcast_if or None
@@ -129,6 +138,8 @@ class OD4Session:
         self._envelope_callbacks: list[EnvelopeCallback] = []
         self._send_sock: socket.socket | None = None
         self._transport: asyncio.DatagramTransport | None = None
+        self._recv_sock: socket.socket | None = None
+        self._filtered = False  # a kernel filter is attached to the receiving socket
         self._local_addrs: frozenset[str] = frozenset()
         self._sender_port = 0
         self._connected = False  # the sender socket is connected to the group: send() instead of sendto()
@@ -152,6 +163,16 @@ class OD4Session:
         except OSError as exc:  # no route to the group yet (a LAN not up): sendto, which retries it each time
             self._connected = False
             log.info("OD4 sender on CID %d not connected (%s): each datagram is routed on its own", self.cid, exc)
+        self._send_sock = send
+        if not self.receive:
+            log.info(
+                "OD4 session CID %d, send only, to %s:%d (sender port %d)",
+                self.cid,
+                self.group,
+                self.port,
+                self._sender_port,
+            )
+            return self
         recv = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
         try:
             recv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -166,18 +187,21 @@ class OD4Session:
         except OSError:
             recv.close()
             send.close()
+            self._send_sock = None
             raise
-        self._send_sock = send
         self._local_addrs = local_ipv4_addresses()
+        self._recv_sock = recv
+        self._refilter()  # before the first datagram can wake us
         transport, _ = await loop.create_datagram_endpoint(lambda: _Receiver(self), sock=recv)
         self._transport = transport
         log.info(
-            "OD4 session CID %d on %s:%d (interface %s, sender port %d)",
+            "OD4 session CID %d on %s:%d (interface %s, sender port %d, kernel filter %s)",
             self.cid,
             self.group,
             self.port,
             iface,
             self._sender_port,
+            "on" if self._filtered else "off",
         )
         return self
 
@@ -185,6 +209,7 @@ class OD4Session:
         if self._transport is not None:
             self._transport.close()
             self._transport = None
+        self._recv_sock = None
         if self._send_sock is not None:
             self._send_sock.close()
             self._send_sock = None
@@ -201,7 +226,7 @@ class OD4Session:
 
     @property
     def running(self) -> bool:
-        return self._transport is not None
+        return self._send_sock is not None
 
     @property
     def sender_port(self) -> int:
@@ -217,10 +242,30 @@ class OD4Session:
             self._heads[b"\x08" + uvarint(zz) + b"\x12"] = data_type
         elif zz < 0x4000:
             self._heads[b"\x08" + uvarint(zz)] = data_type
+        self._refilter()
 
     def on_envelope(self, callback: EnvelopeCallback) -> None:
         """Call ``callback(envelope)`` for every valid Envelope received, whatever its type."""
         self._envelope_callbacks.append(callback)
+        self._refilter()
+
+    @property
+    def kernel_filtered(self) -> bool:
+        """Whether the kernel drops the frames of types nobody registered for (see the module doc)."""
+        return self._filtered
+
+    def _refilter(self) -> None:
+        """Keep the kernel filter in step with the callbacks: the registered types, or none at all while an
+        ``on_envelope`` callback wants every Envelope (or where the kernel refuses a filter)."""
+        sock = self._recv_sock
+        if sock is None:
+            return
+        types = self._callbacks.keys()
+        if self.kernel_filter and not self._envelope_callbacks and kfilter.expressible(types):
+            self._filtered = kfilter.attach(sock, types)
+        elif self._filtered:
+            kfilter.detach(sock)
+            self._filtered = False
 
     @staticmethod
     def _report(count: int, msg: str, *args: object, exc_info: bool = False) -> None:

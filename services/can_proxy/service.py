@@ -23,7 +23,6 @@ from services.common.canbus.flags import add_can_args, can_config_from_args, map
 from services.common.canbus.mapping import CanMapping, MappingError
 from services.common.canbus.port import CanBusConfig, CanConfigError, CanPort
 from services.common.health import write_when_healthy
-from services.common.publisher import Od4Publisher
 from services.common.runtime import Component, ConfigError, Health, add_od4_args, run_service, service_parser
 
 if TYPE_CHECKING:
@@ -54,7 +53,7 @@ class CanProxy(Component):
         sender_stamp: int = 1,
         mcast_if: str | None = None,
         ttl: int = 1,
-        od4: OD4Session | Od4Publisher | None = None,
+        od4: OD4Session | None = None,
     ) -> None:
         try:
             self.mapping = mapping if isinstance(mapping, CanMapping) else CanMapping.load(mapping)
@@ -105,8 +104,8 @@ class CanProxy(Component):
     async def start(self) -> CanProxy:
         if self._od4 is None:
             # it only publishes: a send-only session is not woken for every datagram on the LAN
-            self._od4 = await Od4Publisher(
-                self.cid, mcast_if=self._mcast_if, ttl=self._ttl, sender_stamp=self.sender_stamp
+            self._od4 = await OD4Session(
+                self.cid, mcast_if=self._mcast_if, ttl=self._ttl, sender_stamp=self.sender_stamp, receive=False
             ).start()
         try:
             await self.port.start()

@@ -23,7 +23,6 @@ from odvd.session import OD4Session
 from odvd.types.opendlv_proxy import GeodeticHeadingReading, GeodeticWgs84Reading, GroundSpeedReading
 from services.common.health import write_when_healthy
 from services.common.nmea import MAX_LINE, LineFramer
-from services.common.publisher import Od4Publisher
 from services.common.runtime import ConfigError, Health, add_od4_args, run_service, service_parser
 from services.gnss_proxy.core import Heading, NmeaDecoder, Position, Reading, Speed
 from services.gnss_proxy.sources import FileSource, NmeaSource, SerialSource, SourceError, parse_source
@@ -53,7 +52,7 @@ class GnssProxy:
         ttl: int = 1,
         max_line: int = MAX_LINE,
         replay_rate: float = 1.0,
-        od4: OD4Session | Od4Publisher | None = None,
+        od4: OD4Session | None = None,
     ) -> None:
         try:
             self.source = parse_source(source, rate=replay_rate) if isinstance(source, str) else source
@@ -114,8 +113,8 @@ class GnssProxy:
     async def start(self) -> GnssProxy:
         if self._od4 is None:
             # it only publishes: a send-only session is not woken for every datagram on the LAN
-            self._od4 = await Od4Publisher(
-                self.cid, mcast_if=self._mcast_if, ttl=self._ttl, sender_stamp=self.sender_stamp
+            self._od4 = await OD4Session(
+                self.cid, mcast_if=self._mcast_if, ttl=self._ttl, sender_stamp=self.sender_stamp, receive=False
             ).start()
         self._stop.clear()
         self._task = asyncio.create_task(self._run_source(), name=f"gnss-source {self.source.describe()}")

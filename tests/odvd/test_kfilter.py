@@ -76,6 +76,14 @@ def test_the_kernel_passes_exactly_the_chosen_types(types: set[int], sent: list[
     assert _through(sorted(types), frames) == expect
 
 
+def test_no_types_drops_every_frame_and_passes_the_rest() -> None:
+    rx, tx, addr = _pair([])
+    with rx, tx:
+        for d in (_frame(1), _frame(5), b"junk"):
+            tx.sendto(d, addr)
+        assert rx.recv(65536) == b"junk"
+
+
 def test_detach_lets_everything_through_again() -> None:
     rx, tx, addr = _pair([5])
     with rx, tx:
@@ -89,7 +97,7 @@ def test_detach_lets_everything_through_again() -> None:
 
 def test_a_program_refuses_what_it_cannot_express() -> None:
     with pytest.raises(ValueError):
-        program([])
+        program([-1])
     with pytest.raises(ValueError):
         program([MAX_TYPE_ID + 1])
     with pytest.raises(ValueError):

@@ -174,12 +174,16 @@ def _reordered_bad_payload_frame(data_type: int) -> bytes:
     return bytes([0x0D, 0xA4, len(env), 0, 0]) + env
 
 
-async def test_a_payload_nobody_subscribed_to_is_not_decoded() -> None:
+@pytest.mark.parametrize("kernel_filter", [False, True], ids=["python-filter", "kernel-filter"])
+async def test_a_payload_nobody_subscribed_to_is_not_decoded(kernel_filter: bool) -> None:
     # A GeodeticWgs84Reading (19) and a GeodeticHeadingReading (1051) that nobody registered for carry payloads
-    # that do not decode: they are counted as received, never as malformed, since nothing decodes them.
-    async with OD4Session(116, mcast_if=LO) as a, OD4Session(116, mcast_if=LO) as b:
+    # that do not decode: they are counted as received, never as malformed, since nothing decodes them.  With
+    # the kernel filter, the two in libcluon's layout never reach the session at all; the reordered one is not
+    # the kernel's to judge, and is peeked at here.
+    async with OD4Session(116, mcast_if=LO) as a, OD4Session(116, mcast_if=LO, kernel_filter=kernel_filter) as b:
         got = []
         b.on("opendlv.proxy.GroundSpeedReading", lambda m, e: got.append(m.groundSpeed))
+        assert b.kernel_filtered is kernel_filter
         with _raw_sender() as raw:
             for frame in (_bad_payload_frame(19), _reordered_bad_payload_frame(19), _bad_payload_frame(1051)):
                 raw.sendto(frame, (group_address(116), 12175))
@@ -187,7 +191,44 @@ async def test_a_payload_nobody_subscribed_to_is_not_decoded() -> None:
         a.send(speed(7.0))
         await wait_for(lambda: got == [7.0])
         assert b.counters.dropped_malformed == 1
-        assert b.counters.received == 5 and b.counters.unknown_type == 0
+        assert b.counters.received == (3 if kernel_filter else 5) and b.counters.unknown_type == 0
+
+
+async def test_the_kernel_filter_follows_the_callbacks() -> None:
+    """Types registered after start reach the session; an on_envelope callback lifts the filter (it wants every
+    Envelope); a session with no callback at all is woken by no frame in libcluon's layout."""
+    async with OD4Session(119, mcast_if=LO) as a, OD4Session(119, mcast_if=LO) as b:
+        assert b.kernel_filtered
+        a.send(speed(1.0))
+        await asyncio.sleep(0.1)
+        assert b.counters.received == 0  # no callback yet: dropped in the kernel
+        got: list[float] = []
+        b.on("opendlv.proxy.GroundSpeedReading", lambda m, e: got.append(m.groundSpeed))
+        a.send(speed(2.0))
+        a.send(ms.new("opendlv.proxy.PedalPositionRequest", position=0.5))
+        await wait_for(lambda: got == [2.0])
+        await asyncio.sleep(0.1)
+        assert b.counters.received == 1  # the pedal request never arrived
+        envs: list[Envelope] = []
+        b.on_envelope(envs.append)
+        assert not b.kernel_filtered
+        a.send(ms.new("opendlv.proxy.PedalPositionRequest", position=0.5))
+        await wait_for(lambda: len(envs) == 1)
+        assert envs[0].data_type == ms.id_of("opendlv.proxy.PedalPositionRequest")
+
+
+async def test_a_send_only_session_sends_the_same_frames_and_receives_nothing() -> None:
+    async with OD4Session(119, mcast_if=LO) as listener, OD4Session(119, mcast_if=LO, receive=False) as tx:
+        assert tx.running and not tx.kernel_filtered
+        got: list[tuple[float, int]] = []
+        listener.on("opendlv.proxy.GroundSpeedReading", lambda m, e: got.append((m.groundSpeed, e.sender_stamp)))
+        got_tx: list[float] = []
+        tx.on("opendlv.proxy.GroundSpeedReading", lambda m, e: got_tx.append(m.groundSpeed))
+        tx.send(speed(3.0), sender_stamp=7)
+        listener.send(speed(4.0))
+        await wait_for(lambda: got == [(3.0, 7)])
+        await asyncio.sleep(0.1)
+        assert got_tx == [] and tx.counters.received == 0 and tx.counters.sent == 1
 
 
 async def test_on_envelope_gets_unsubscribed_types_with_the_payload_undecoded() -> None:
