@@ -70,6 +70,7 @@ __all__ = [
     "HubLimits",
     "Transport",
     "Vehicle",
+    "vehicle_json",
 ]
 
 log = logging.getLogger(__name__)
@@ -627,6 +628,11 @@ class Hub:
         if not self.tokens.allows_vehicle(sub.token, whoami):
             self._reject(client, CLOSE_AUTH, "bad or missing token", "rejected_bad_token")
             return
+        self._admit(client, whoami, intersection, sub)
+
+    def _admit(self, client: Client, whoami: str, intersection: str, sub: Subscribe) -> None:
+        """A valid Subscribe whose token allows its whoami: a redundant link of a connected vehicle, a
+        duplicate, or a new subscription (a hook: a Hermes of several sites checks its other sites first)."""
         old = self.vehicles.get(whoami)
         if old is not None:
             session = int(sub.linkSession)
@@ -642,6 +648,10 @@ class Hub:
         node_id = self.node_ids.pop(whoami, None)
         if node_id is None:
             node_id = self._new_node_id()
+        self._subscribe_new(client, whoami, intersection, sub, node_id)
+
+    def _subscribe_new(self, client: Client, whoami: str, intersection: str, sub: Subscribe, node_id: int) -> None:
+        """A new subscription of a whoami that is not connected, with its nodeId."""
         g = self._group(intersection)
         v = Vehicle(whoami, node_id, g, client, sub, self.mono())
         self.vehicles[whoami] = v
@@ -864,31 +874,8 @@ class Hub:
         }
 
     def _vehicle_json(self, v: Vehicle) -> dict[str, Any]:
-        m = v.msg
-        assert m is not None  # only vehicles that sent a status are shown
-        lat, lon = float(m.latitude), float(m.longitude)
-        return {
-            "nodeId": v.node_id,
-            "whoami": v.whoami,
-            "vehicleType": int(m.vehicleType),
-            "automation": int(m.automation),
-            "latitude": lat if math.isfinite(lat) else None,
-            "longitude": lon if math.isfinite(lon) else None,
-            "heading": _f32(m.heading),
-            "speed": _f32(m.speedLongitudinal),
-            "speedLateral": _f32(m.speedLateral),
-            "acceleration": _f32(m.acceleration),
-            "proximity": _f32(m.proximity),
-            "pathPosition": _f32(m.pathPosition),
-            "length": _f32(m.length),
-            "connectionStatus": int(m.connectionStatus),
-            "latency": _f32(m.latency),
-            "localTimestamp": int(m.localTimestamp),
-            "localSequence": int(m.localSequence),
-            "inputsStale": bool(m.inputsStale),
-            "controlMode": int(m.controlMode),
-            "sampleTimestamp": int(m.sampleTimestamp),
-        }
+        assert v.msg is not None  # only vehicles that sent a status are shown
+        return vehicle_json(v.node_id, v.whoami, v.msg)
 
     # -- control-side info --------------------------------------------------------------------------
     def set_control(self, body: Any) -> dict[str, Any]:
@@ -1005,3 +992,30 @@ def _remove(seq: list[Client], item: Client) -> None:
         seq.remove(item)
     except ValueError:
         pass
+
+
+def vehicle_json(node_id: int, whoami: str, m: VehicleStatus) -> dict[str, Any]:
+    """A vehicle's status as the monitor JSON shows it."""
+    lat, lon = float(m.latitude), float(m.longitude)
+    return {
+        "nodeId": node_id,
+        "whoami": whoami,
+        "vehicleType": int(m.vehicleType),
+        "automation": int(m.automation),
+        "latitude": lat if math.isfinite(lat) else None,
+        "longitude": lon if math.isfinite(lon) else None,
+        "heading": _f32(m.heading),
+        "speed": _f32(m.speedLongitudinal),
+        "speedLateral": _f32(m.speedLateral),
+        "acceleration": _f32(m.acceleration),
+        "proximity": _f32(m.proximity),
+        "pathPosition": _f32(m.pathPosition),
+        "length": _f32(m.length),
+        "connectionStatus": int(m.connectionStatus),
+        "latency": _f32(m.latency),
+        "localTimestamp": int(m.localTimestamp),
+        "localSequence": int(m.localSequence),
+        "inputsStale": bool(m.inputsStale),
+        "controlMode": int(m.controlMode),
+        "sampleTimestamp": int(m.sampleTimestamp),
+    }
