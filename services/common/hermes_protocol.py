@@ -39,6 +39,7 @@ __all__ = [
     "CLOSE_PROTOCOL",
     "CLOSE_RATE",
     "CLOSE_TOO_BIG",
+    "CLOSE_TRY_AGAIN",
     "ENVELOPE_TIME_RANGES",
     "MAX_LINKS",
     "MAX_NAME_LENGTH",
@@ -82,6 +83,9 @@ CLOSE_RATE = 4429
 CLOSE_BUDGET = 4430
 #: A message over the size limit (RFC 6455's "message too big").
 CLOSE_TOO_BIG = 1009
+#: A Hermes site of a cluster cannot check the whoami with its other sites now (cut off from NATS): RFC
+#: 6455's "try again later" (not in CLOSE_NAMES: a peer counts it as another code).
+CLOSE_TRY_AGAIN = 1013
 #: close code -> the short name counters and logs use
 CLOSE_NAMES = {
     CLOSE_PROTOCOL: "protocol",

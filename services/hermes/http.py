@@ -177,8 +177,10 @@ class HermesHttp:
         metrics_text: Callable[[], bytes],
         last_tick: Callable[[], float],
         started: float,
+        cluster_info: Callable[[], dict[str, Any] | None] | None = None,
     ) -> None:
         self.hub = hub
+        self.cluster_info = cluster_info  # a site of a cluster: its part in it (cut off: not ok)
         self.tokens = tokens
         self.rate = rate
         self.intersections = intersections
@@ -245,7 +247,12 @@ class HermesHttp:
         now = time.monotonic()
         age = now - (self.last_tick() or self.started)
         ok = age < 5.0 / self.rate + 1.0
+        cluster = self.cluster_info() if self.cluster_info is not None else None
+        if cluster is not None and cluster.get("cutOff"):
+            ok = False
         doc: dict[str, Any] = {"ok": ok}
+        if cluster is not None:
+            doc["cluster"] = cluster if full else {"cutOff": bool(cluster.get("cutOff"))}
         if full:
             doc.update(
                 serverEpoch=self.hub.server_epoch,

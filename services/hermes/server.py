@@ -82,7 +82,7 @@ from services.hermes.http import (
     json_response,
     parse_request,
 )
-from services.hermes.hub import ACTIVE, AWAIT_SUBSCRIBE, CLOSING, Client, Hub, HubLimits
+from services.hermes.hub import ACTIVE, AWAIT_SUBSCRIBE, CLOSING, COUNTER_NAMES, Client, Hub, HubLimits
 from services.hermes.metrics import HermesCollector, new_registry, render_metrics
 
 __all__ = ["HermesConfig", "HermesServer"]
@@ -101,6 +101,7 @@ FAIL_LINGER = 1.0
 #: a read is parsed and charged to the budgets this many bytes at a time, so that a flood is stopped after
 #: a few hundred frames rather than after a whole read (up to 256 KiB: tens of thousands of pings)
 FEED_SLICE = 4096
+_HUB_COUNTERS = frozenset(COUNTER_NAMES)
 
 
 @dataclass
@@ -127,6 +128,10 @@ class HermesConfig:
     ping_interval: float | None = 20.0  # WebSocket keepalive
     fast_parser: bool = True  # parse client frames in Hermes (False: websockets' parser, slower)
     limits: HubLimits = field(default_factory=HubLimits)
+    # several sites sharing intersection groups over NATS (services.hermes.cluster); () = one site
+    nats: Sequence[str] = ()
+    site: str = ""
+    nats_replicas: int = 1  # replicas of the JetStream key-value buckets
     # frame budgets per connection phase (see services.hermes.budget); over one: close 4430
     pre_subscribe_budgets: FrameBudgets = PRE_SUBSCRIBE
     vehicle_budgets: FrameBudgets = VEHICLE
@@ -149,6 +154,8 @@ class HermesConfig:
             raise ConfigError("queue size must be at least 1")
         if not self.subscribe_timeout > 0 or not self.handshake_timeout > 0:
             raise ConfigError("the subscribe and handshake timeouts must be positive")
+        if bool(self.nats) != bool(self.site):
+            raise ConfigError("--nats and --site go together: a site of a cluster has a name")
 
 
 class _HermesConnection(ServerConnection):
@@ -555,6 +562,7 @@ class HermesServer:
         self.port = 0
         self._conn_cls = type("HermesConnection", (_HermesConnection,), {"hermes": self})
         self._metrics_registry: Any = None
+        self.cluster: Any = None  # the NATS adapter (services.hermes.cluster.NatsCluster) with --nats
 
     # -- public API -------------------------------------------------------------------------------
     @property
@@ -585,8 +593,7 @@ class HermesServer:
                 self._log_fh = open(cfg.log_file, "a", encoding="utf-8", buffering=1)  # noqa: SIM115
             except OSError as exc:
                 raise ConfigError(f"cannot open event log {cfg.log_file}: {exc}") from exc
-        self.hub = Hub(
-            self._transport,
+        hub_options: dict[str, Any] = dict(
             rate=cfg.rate,
             stale_ms=cfg.stale_ms,
             relay=cfg.relay,
@@ -596,6 +603,10 @@ class HermesServer:
             groups=[i.name for i in self.intersections],
             on_event=self._event,
         )
+        if cfg.nats:
+            self.hub = await self._cluster_hub(hub_options)
+        else:
+            self.hub = Hub(self._transport, **hub_options)
         self._metrics_registry = new_registry(
             HermesCollector(self.hub, self._client_queues, self._extra_metrics, self._tick_histogram)
         )
@@ -607,6 +618,7 @@ class HermesServer:
             metrics_text=self.metrics_text,
             last_tick=lambda: self._last_tick_mono,
             started=time.monotonic(),
+            cluster_info=self.cluster_info if self.cluster is not None else None,
         )
         if not self.tokens.enabled:
             log.warning(
@@ -658,6 +670,31 @@ class HermesServer:
             epoch,
         )
 
+    async def _cluster_hub(self, hub_options: dict[str, Any]) -> Hub:
+        """A site of a cluster: its NATS connection, then its hub (imported only with --nats)."""
+        from services.hermes.cluster import ClusterConfig, ClusterError, ClusterHub, NatsCluster
+
+        cfg = self.config
+        try:
+            ccfg = ClusterConfig(servers=tuple(cfg.nats), site=cfg.site, kv_replicas=cfg.nats_replicas)
+            cluster = NatsCluster(ccfg)
+            await cluster.connect()
+        except ClusterError as exc:
+            raise ConfigError(str(exc)) from exc
+        self.cluster = cluster
+        hub = ClusterHub(self._transport, site=cfg.site, link=cluster, config=ccfg, **hub_options)
+        cluster.attach(hub)
+        cluster.start()
+        return hub
+
+    def cluster_info(self) -> dict[str, Any] | None:
+        """A site's part in its cluster (None without --nats): for /healthz and the health record."""
+        if self.cluster is None:
+            return None
+        info: dict[str, Any] = self.cluster.hub.cluster_info()
+        info["connected"] = self.cluster.connected
+        return info
+
     async def close(self) -> None:
         if self._tick_task is not None:
             self._tick_task.cancel()
@@ -670,6 +707,8 @@ class HermesServer:
             self._ws_server.close(close_connections=True)
             await self._ws_server.wait_closed()
             self._ws_server = None
+            if self.cluster is not None:
+                await self.cluster.close()
             self._event({"event": "stop", "counters": dict(self.hub.counters)})
             log.info("Hermes stopped")
         if self._log_fh is not None:
@@ -821,11 +860,20 @@ class HermesServer:
         return buckets, self.tick_seconds_sum
 
     def _extra_metrics(self) -> dict[str, float]:
-        return {
+        out = {
             "tick_seconds_last": self.tick_seconds_last,
             "tick_seconds_max": self.tick_seconds_max,
             "rate_hz": self.config.rate,
         }
+        info = self.cluster_info()
+        if info is not None:
+            out["cluster_connected"] = float(info["connected"])
+            out["cluster_cut_off"] = float(info["cutOff"])
+            out["cluster_owned_groups"] = float(len(info["owned"]))
+            out["cluster_sites_alive"] = float(len(info["sites"]))
+            c = self.hub.counters
+            out.update((k, float(v)) for k, v in c.items() if k not in _HUB_COUNTERS)  # the cluster's own
+        return out
 
     def _event(self, doc: dict[str, Any]) -> None:
         log.debug("event %s", doc)

@@ -75,6 +75,16 @@ def build_parser() -> argparse.ArgumentParser:
         default=HubLimits().node_id_memory,
         help="vehicles that left whose nodeId is kept for their return (default 10000)",
     )
+    p.add_argument(
+        "--nats",
+        default="",
+        metavar="URL[,URL...]",
+        help="share intersection groups with other Hermes sites over these NATS servers (needs --site)",
+    )
+    p.add_argument("--site", default="", help="this site's name in the cluster (letters, digits, '-', '_')")
+    p.add_argument(
+        "--nats-replicas", type=int, default=1, help="replicas of the JetStream key-value buckets (default 1)"
+    )
     return p
 
 
@@ -98,6 +108,9 @@ def config_from_args(args: argparse.Namespace) -> HermesConfig:
         write_limit=args.write_limit,
         send_buffer=args.send_buffer or None,
         limits=dataclasses.replace(HubLimits(), node_id_memory=max(0, args.node_id_memory)),
+        nats=tuple(u.strip() for u in args.nats.split(",") if u.strip()),
+        site=args.site,
+        nats_replicas=max(1, args.nats_replicas),
     )
 
 
@@ -116,6 +129,16 @@ async def run(args: argparse.Namespace, stop: asyncio.Event, health: Health) -> 
     try:
         health.counter_sources.append(lambda: dict(server.counters))
         health.set(True, f"serving {server.url}")
+        if server.cluster is not None:
+            site = cfg.site
+
+            def status() -> tuple[bool, str]:
+                info = server.cluster_info() or {}
+                if info.get("cutOff"):
+                    return False, f"site {site} cut off from NATS: its vehicles get inactive updates"
+                return True, f"serving {server.url} as site {site} (owns {len(info.get('owned', []))} groups)"
+
+            health.status_source = status
         await stop.wait()
     finally:
         await server.close()
