@@ -71,6 +71,9 @@ PREFIX = "cic"
 OWNERS_BUCKET = "cic-owners"
 VEHICLES_BUCKET = "cic-vehicles"
 NODE_ID_KEY = "next-node-id"
+#: s a Subscribe of a whoami held by another site waits for that site to release it (a vehicle that closed
+#: its link there and subscribes here at once) before it is refused
+DUPLICATE_PATIENCE_S = 0.3
 PENDING = 3  # a vehicle link whose Subscribe waits for the registry (another site may hold its whoami)
 _PLAIN_TOKEN = re.compile(r"[A-Za-z0-9_-]{1,64}")
 SITE_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -283,6 +286,11 @@ class ClusterHub(Hub):
         return now - seen < self.cluster.site_timeout_s
 
     def _visible(self, s: Slot) -> bool:
+        """Connected at a live site.  While cut off, at any site it was last known at: a site that cannot
+        hear the others cannot tell a vehicle that left from one it no longer hears, so it keeps showing it
+        (inactive) rather than let it vanish from its vehicles' view."""
+        if self.cut_off:
+            return bool(s.listed)
         for site in s.listed:
             if self.site_alive(site):
                 return True
@@ -404,6 +412,9 @@ class ClusterHub(Hub):
         self.counters["cluster_statuses_received"] += 1
         self.sites_seen[site] = now = self.mono()
         s = self._slot(cg, env.sender_stamp, str(msg.whoami))
+        if site not in s.listed:  # a site sends the statuses of its own vehicles: it has this one
+            s.listed.add(site)
+            s.hidden_since = math.inf
         seq, ts = int(msg.localSequence), int(msg.localTimestamp)
         if s.newer(seq, ts):
             age = (self.wall_us() - env.received.to_micros()) / 1e6  # how long ago that site accepted it
@@ -596,6 +607,8 @@ class ClusterHub(Hub):
         """Forget the vehicles that have been connected nowhere for the handover grace, and silent sites."""
         now = self.mono()
         grace = self.cluster.handover_grace_s
+        if self.cut_off:  # nothing is learnt while cut off: nothing is forgotten either
+            return
         for cg in self.cgroups.values():
             gone = []
             for node_id, s in cg.slots.items():
@@ -1011,7 +1024,8 @@ class NatsCluster:
         hub = self.hub
         assert hub is not None
         key = "w." + subject_token(whoami)
-        for _ in range(8):
+        patience = time.monotonic() + DUPLICATE_PATIENCE_S
+        for _ in range(64):
             try:
                 entry = await self.vehicles.get(key)
             except KeyNotFoundError:
@@ -1026,6 +1040,9 @@ class NatsCluster:
                 node_id = int(cur["nodeId"])
                 others = [s for s in cur.get("sites", []) if s != self.site and hub.site_alive(s, warmup=True)]
                 if others and (link_session == 0 or link_session != int(cur.get("linkSession", 0))):
+                    if time.monotonic() < patience:  # a vehicle changing cells: its old site may not have
+                        await asyncio.sleep(0.05)  # released it yet
+                        continue
                     return None, "duplicate"
                 doc = {
                     "nodeId": node_id,

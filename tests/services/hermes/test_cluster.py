@@ -10,8 +10,15 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
+import re
 import statistics
+import subprocess
+import sys
+import threading
 import time
+import urllib.error
+import urllib.request
 from collections.abc import AsyncIterator
 from pathlib import Path
 from typing import Any
@@ -20,7 +27,7 @@ import pytest
 from websockets.exceptions import ConnectionClosed
 
 from services.hermes.server import HermesConfig, HermesServer
-from tests.support.nats import NatsServer
+from tests.support.nats import NatsServer, TcpProxy, nats_cluster
 
 from .helpers import Update, VehicleLink
 
@@ -198,6 +205,262 @@ async def test_two_sites_one_group_one_sequence(nats: NatsServer) -> None:
                     f"p99 {1000 * pct(far, 0.99):.2f} ms (n = {len(near)}, {len(far)})"
                 )
             assert b.counters["cluster_updates_received"] > 20 and a.counters["cluster_statuses_received"] > 20
+        finally:
+            for c in cars:
+                await c.stop()
+
+
+class SiteProcess:
+    """``cic hermes --nats ... --site NAME`` as a process of its own, so that it can be killed with -9."""
+
+    def __init__(self, servers: list[str], site: str) -> None:
+        self.proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "tools.cli",
+                "hermes",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                "0",
+                "--nats",
+                ",".join(servers),
+                "--site",
+                site,
+                "--stale-ms",
+                str(int(STALE_MS)),
+            ],
+            cwd=ROOT,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        assert self.proc.stderr is not None
+        self.lines: list[str] = []
+        self.url = ""
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and not self.url:
+            line = self.proc.stderr.readline()
+            if not line:
+                break
+            self.lines.append(line)
+            m = re.search(r"Hermes listening on (ws://\S+)", line)
+            if m:
+                self.url = m.group(1)
+        if not self.url:
+            self.proc.kill()
+            raise AssertionError("site did not start:\n" + "".join(self.lines))
+        # keep reading its log, so that it never blocks on a full pipe
+        threading.Thread(target=lambda: self.lines.extend(self.proc.stderr or ()), daemon=True).start()
+
+    def kill(self) -> None:
+        self.proc.kill()
+        self.proc.wait(5)
+
+
+async def test_owner_killed_another_site_takes_over(nats: NatsServer) -> None:
+    """kill -9 of the owner's process: another site takes the intersection over within 1 s with a new
+    serverEpoch, and every vehicle (those of the dead site reconnecting to the other one, with their
+    linkSession as comm_5g sends it) is active again within 2 s."""
+    a = await asyncio.to_thread(SiteProcess, [nats.url], "A")
+    try:
+        async with sites([nats.url], "B") as (b,):
+            cars = [await Car(a.url, f"A{i}", link_session=100 + i).start() for i in (1, 2)]
+            await until(lambda: all(c.updates for c in cars), 5, "A's cars get updates")
+            cars += [await Car(b.url, f"B{i}", link_session=200 + i).start() for i in (1, 2)]
+            try:
+                await until(lambda: all(sees_all(c, 4) for c in cars), 5, "every car sees the four")
+                assert INTER not in b.cluster_info()["owned"]
+                old_epoch = cars[0].latest().tu.serverEpoch
+                ids = [c.node_id for c in cars]
+                t_kill = time.monotonic()
+                a.kill()
+                # the dead site's vehicles notice their link closed and reconnect to B, as comm_5g does
+                for c in cars[:2]:
+                    await asyncio.wait_for(c.closed.wait(), 2)
+                    await c.move_to(b.url)
+                new_epoch = 0
+
+                def taken_over() -> bool:
+                    nonlocal new_epoch
+                    u = cars[2].latest()
+                    new_epoch = u.tu.serverEpoch
+                    return new_epoch > old_epoch
+
+                took = await until(taken_over, 1.5, "B takes over")
+                took = time.monotonic() - t_kill
+                assert took < 1.0, f"takeover took {took:.3f} s"
+                assert INTER in b.cluster_info()["owned"]
+                await until(lambda: all(sees_all(c, 4, new_epoch) for c in cars), 2.5 - took, "all active again")
+                back = time.monotonic() - t_kill
+                assert back < 2.0, f"every vehicle active again after {back:.3f} s"
+                assert [c.node_id for c in cars] == ids  # the moved vehicles kept their nodeIds
+                assert [s.whoami for s in cars[0].latest().statuses] == ["A1", "A2", "B1", "B2"]
+                print(f"takeover {1000 * took:.0f} ms after kill -9; every vehicle active {1000 * back:.0f} ms after")
+            finally:
+                for c in cars:
+                    await c.stop()
+    finally:
+        if a.proc.poll() is None:
+            a.kill()
+
+
+async def test_nats_cluster_node_killed_statuses_keep_flowing(tmp_path: Path) -> None:
+    """Three NATS nodes on loopback, the key-value buckets replicated on all three; each site has the three
+    in its server list.  kill -9 of the node the owner site is connected to: it reconnects to another,
+    statuses keep flowing between the sites and every vehicle goes on seeing all of them."""
+    nodes = await asyncio.to_thread(nats_cluster, tmp_path / "nats", 3)
+    try:
+        urls = [n.url for n in nodes]
+        async with sites(urls, "A", "B", nats_replicas=3) as (a, b):
+            assert a.cluster is not None
+            cars = [await Car(a.url, "A1").start(), await Car(a.url, "A2").start()]
+            cars += [await Car(b.url, "B1").start(), await Car(b.url, "B2").start()]
+            try:
+                await until(lambda: all(sees_all(c, 4) for c in cars), 10, "every car sees the four")
+                port = a.cluster.nc.connected_url.port
+                (victim,) = [n for n in nodes if n.port == port]
+                received = b.counters["cluster_statuses_received"]
+                n_updates = [len(c.updates) for c in cars]
+                t_kill = time.time()
+                victim.kill()
+                await asyncio.sleep(3.0)
+                assert a.cluster.connected and a.cluster.nc.connected_url.port != port
+                assert not a.cluster_info()["cutOff"] and not b.cluster_info()["cutOff"]
+                # B went on receiving A's statuses, about 2 vehicles x 20 Hz x 3 s of them
+                assert b.counters["cluster_statuses_received"] - received > 60
+                for c, n in zip(cars, n_updates, strict=True):
+                    assert sees_all(c, 4), c.whoami
+                    after = [u for u in c.updates[n:] if u.received > t_kill]
+                    gaps = [y.received - x.received for x, y in zip(after, after[1:], strict=False)]
+                    assert len(after) > 40 and max(gaps) < 1.0, (c.whoami, len(after), max(gaps, default=0))
+                    # every vehicle saw the others active again after the kill
+                    assert any(u.tu.connectedNodes == 4 for u in after[-10:])
+            finally:
+                for c in cars:
+                    await c.stop()
+    finally:
+        for n in nodes:
+            n.stop()
+
+
+def http_get(url: str) -> tuple[int, dict[str, Any]]:
+    try:
+        with urllib.request.urlopen(url, timeout=5) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as exc:
+        return exc.code, json.loads(exc.read())
+
+
+async def test_site_cut_off_from_nats_sends_inactive_never_stale_as_fresh(nats: NatsServer) -> None:
+    """Site B reaches NATS through a proxy that is then cut: B says so (log, /healthz 503, metrics) and its
+    vehicles get updates in which every vehicle is inactive; the owner shows B's vehicles inactive too.
+    When the proxy is back B takes its groups over with a later epoch, and all are active again."""
+    proxy = await TcpProxy(nats.port).start()
+    try:
+        async with sites([nats.url], "A") as (a,), sites([proxy.url], "B") as (b,):
+            cars = [await Car(a.url, "A1").start(), await Car(b.url, "B1").start(), await Car(b.url, "B2").start()]
+            try:
+                await until(lambda: all(sees_all(c, 3) for c in cars), 5, "every car sees the three")
+                status, doc = await asyncio.to_thread(http_get, b.http_url + "/healthz")
+                assert status == 200 and doc["cluster"]["connected"] and not doc["cluster"]["cutOff"]
+                epoch = cars[1].latest().tu.serverEpoch
+                t_cut = time.time()
+                await proxy.cut()
+
+                def b_inactive() -> bool:
+                    u = cars[1].latest()
+                    return (
+                        u.received > t_cut
+                        and u.tu.connectedNodes == 0
+                        and u.tu.vehicleCount == 3
+                        and all(s.connectionStatus == 0 for s in u.statuses)
+                    )
+
+                await until(b_inactive, 2, "B's vehicles get inactive updates")
+                assert cars[1].latest().tu.serverEpoch > epoch  # B's own epoch while cut off
+                assert b.cluster_info()["cutOff"] and not b.cluster_info()["connected"]
+                status, doc = await asyncio.to_thread(http_get, b.http_url + "/healthz")
+                assert status == 503 and doc["ok"] is False and doc["cluster"]["cutOff"] is True
+                metrics = (await asyncio.to_thread(urllib.request.urlopen, b.http_url + "/metrics")).read().decode()
+                assert "hermes_cluster_cut_off 1.0" in metrics and "hermes_cluster_connected 0.0" in metrics
+                # the owner: B's vehicles inactive once their last statuses are stale, A1 active
+                await until(
+                    lambda: [s.connectionStatus for s in cars[0].latest().statuses] == [1, 0, 0], 2, "A: B's stale"
+                )
+                await asyncio.sleep(0.5)
+                for c in cars[1:]:
+                    after = [u for u in c.updates if u.received > t_cut + 0.1]
+                    assert after and all(u.tu.connectedNodes == 0 for u in after)
+                cut_epoch = cars[1].latest().tu.serverEpoch
+                await proxy.restore()
+                await until(lambda: all(sees_all(c, 3) for c in cars), 5, "all active again after the cut")
+                assert not b.cluster_info()["cutOff"]
+                assert cars[1].latest().tu.serverEpoch > cut_epoch > epoch  # no vehicle's epoch went back
+                assert INTER in b.cluster_info()["owned"]  # B took its groups over on its return
+                assert b.counters["cluster_cutoffs"] == 1
+            finally:
+                for c in cars:
+                    await c.stop()
+    finally:
+        await proxy.close()
+
+
+async def test_whoami_unique_across_sites_redundant_link_accepted(nats: NatsServer) -> None:
+    """A whoami connected at one site is refused at another with 4409 (linkSession 0, or another one); a
+    Subscribe with the subscription's linkSession is its redundant link and is accepted with its nodeId."""
+    async with sites([nats.url], "A", "B") as (a, b):
+        x = await Car(a.url, "X").start()
+        y = await Car(a.url, "Y", link_session=77).start()
+        extra: list[Car] = []
+        try:
+            for whoami, session in (("X", 0), ("X", 5), ("Y", 0), ("Y", 78)):
+                dup = VehicleLink(b.url, whoami, intersection=INTER, link_session=session)
+                ack = await dup.open(expect_accept=False)
+                assert not ack.accepted and "another site" in ack.reason
+                assert dup.ws is not None
+                with pytest.raises(ConnectionClosed):
+                    await asyncio.wait_for(dup.ws.recv(), 5)
+                assert dup.ws.close_code == 4409
+            assert b.counters["rejected_duplicate_remote"] == 4
+            y2 = Car(b.url, "Y", link_session=77)
+            await y2.start()
+            extra.append(y2)
+            assert y2.node_id == y.node_id
+            await until(lambda: all(sees_all(c, 2) for c in (x, y, y2)), 5, "Y's two links see X and Y")
+            assert [s.whoami for s in y2.latest().statuses] == ["X", "Y"]
+            await y2.stop()
+            # with one of its two links left, Y is still connected at A: still refused at B without its session
+            dup = VehicleLink(b.url, "Y", intersection=INTER)
+            assert not (await dup.open(expect_accept=False)).accepted
+            await dup.close()
+            for c in (x, y):
+                assert c.updates and all(u.tu.serverEpoch == c.updates[0].tu.serverEpoch for u in c.updates)
+        finally:
+            for c in (x, y, *extra):
+                await c.stop()
+
+
+async def test_handover_keeps_node_id_and_place(nats: NatsServer) -> None:
+    """A vehicle that leaves one site and subscribes at another, as when it changes cells, keeps its nodeId
+    and its place in the group, in every vehicle's update."""
+    async with sites([nats.url], "A", "B") as (a, b):
+        cars = [await Car(a.url, "P").start(), await Car(a.url, "Q").start(), await Car(b.url, "R").start()]
+        try:
+            await until(lambda: all(sees_all(c, 3) for c in cars), 5, "every car sees the three")
+            order = [e.sender_stamp for e in cars[0].latest().envelopes[1:]]
+            assert order == [c.node_id for c in cars]
+            q = cars[1]
+            epoch = q.latest().tu.serverEpoch
+            for target in (b, a, b):  # to the other site, back, and away again: always the same place
+                node = q.node_id
+                await q.move_to(target.url)
+                assert q.node_id == node
+                await until(lambda: all(sees_all(c, 3) for c in cars), 3, "every car sees the three again")
+                for c in cars:
+                    assert [e.sender_stamp for e in c.latest().envelopes[1:]] == order, c.whoami
+                    assert [s.whoami for s in c.latest().statuses] == ["P", "Q", "R"]
+            assert all(c.latest().tu.serverEpoch == epoch for c in cars)  # the owner never changed
         finally:
             for c in cars:
                 await c.stop()
