@@ -140,6 +140,9 @@ class ClusterLink(Protocol):
 
     def join(self, cg: ClusterGroup) -> None: ...
 
+    def leave(self, cg: ClusterGroup, owned: bool) -> None:
+        """The site no longer takes part in the group (give the lease up if ``owned``)."""
+
     def claim(self, whoami: str, link_session: int, done: Callable[[int | None, str], None]) -> None:
         """Claim ``whoami`` for this site; ``done(nodeId, "")``, or ``done(None, "duplicate" | why)``."""
 
@@ -213,6 +216,7 @@ class ClusterGroup:
         "renewed",
         "busy",
         "owner_site",
+        "idle_since",
     )
 
     def __init__(self, name: str, site: str) -> None:
@@ -235,6 +239,7 @@ class ClusterGroup:
         self.renewed = -math.inf
         self.busy = False  # a lease operation is in flight
         self.owner_site = ""
+        self.idle_since = math.inf  # since when no vehicle or monitor anywhere is in it
 
 
 class ClusterHub(Hub):
@@ -266,7 +271,8 @@ class ClusterHub(Hub):
         return g
 
     def _maybe_drop_group(self, g: Group) -> None:
-        """A site keeps every group it has joined (its roster holds the places of vehicles that left)."""
+        """A site keeps a group while its roster holds anyone (the places of vehicles that left included),
+        and for the handover grace after that: see :meth:`_sweep`."""
 
     def _slot(self, cg: ClusterGroup, node_id: int, whoami: str) -> Slot:
         s = cg.slots.get(node_id)
@@ -609,6 +615,7 @@ class ClusterHub(Hub):
         grace = self.cluster.handover_grace_s
         if self.cut_off:  # nothing is learnt while cut off: nothing is forgotten either
             return
+        idle: list[ClusterGroup] = []
         for cg in self.cgroups.values():
             gone = []
             for node_id, s in cg.slots.items():
@@ -620,6 +627,19 @@ class ClusterHub(Hub):
                     gone.append(node_id)
             for node_id in gone:
                 del cg.slots[node_id]
+            g = self.groups.get(cg.name)
+            if g is not None and (g.members or g.monitors or g.configured or cg.slots or cg.name in self.controls):
+                cg.idle_since = math.inf
+            elif cg.idle_since == math.inf:
+                cg.idle_since = now
+            elif now - cg.idle_since > grace:  # no one anywhere for a while: leave it (and its lease)
+                idle.append(cg)
+        for cg in idle:
+            del self.cgroups[cg.name]
+            del self.by_token[cg.token]
+            self.groups.pop(cg.name, None)
+            owned, cg.owner = cg.owner, False
+            self.link.leave(cg, owned)
         for site in [s for s, t in self.sites_seen.items() if now - t > 10 * self.cluster.site_timeout_s]:
             del self.sites_seen[site]
 
@@ -725,6 +745,7 @@ class NatsCluster:
         self._tasks: set[asyncio.Task[Any]] = set()
         self._loops: list[asyncio.Task[Any]] = []
         self._joined: list[ClusterGroup] = []
+        self._subs: dict[str, list[Any]] = {}  # NATS subscriptions by group
         self.disconnected_at: float | None = None
         self.closing = False
 
@@ -830,6 +851,19 @@ class NatsCluster:
         if self._loops:
             self._spawn(self._subscribe(cg))
 
+    def leave(self, cg: ClusterGroup, owned: bool) -> None:
+        if cg in self._joined:
+            self._joined.remove(cg)
+        self._spawn(self._leave(cg, owned))
+
+    async def _leave(self, cg: ClusterGroup, owned: bool) -> None:
+        for sub in self._subs.pop(cg.name, ()):
+            with contextlib.suppress(Exception):
+                await sub.unsubscribe()
+        if owned:
+            with contextlib.suppress(Exception):
+                await self.owners.delete(cg.lease_key, last=cg.rev)
+
     def claim(self, whoami: str, link_session: int, done: Callable[[int | None, str], None]) -> None:
         self._spawn(self._claim(whoami, link_session, done))
 
@@ -890,9 +924,10 @@ class NatsCluster:
         async def on_update(msg: Any) -> None:
             hub.on_update(token, msg.data)
 
-        await self.nc.subscribe(f"{PREFIX}.{token}.status.*", cb=on_status)
-        await self.nc.subscribe(f"{PREFIX}.{token}.members.*", cb=on_members)
-        await self.nc.subscribe(cg.update_subject, cb=on_update)
+        subs = self._subs.setdefault(cg.name, [])
+        subs.append(await self.nc.subscribe(f"{PREFIX}.{token}.status.*", cb=on_status))
+        subs.append(await self.nc.subscribe(f"{PREFIX}.{token}.members.*", cb=on_members))
+        subs.append(await self.nc.subscribe(cg.update_subject, cb=on_update))
 
     async def _on_heartbeat(self, msg: Any) -> None:
         site = msg.subject[len(PREFIX) + 6 :]

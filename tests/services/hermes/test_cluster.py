@@ -26,10 +26,12 @@ from typing import Any
 import pytest
 from websockets.exceptions import ConnectionClosed
 
+from odvd import TimeStamp
+from odvd.codec import frame_payload
 from services.hermes.server import HermesConfig, HermesServer
 from tests.support.nats import NatsServer, TcpProxy, nats_cluster
 
-from .helpers import Update, VehicleLink
+from .helpers import MS, Update, VehicleLink, parse_update, status_frame, subscribe_frame
 
 pytestmark = pytest.mark.timeout(60)
 ROOT = Path(__file__).resolve().parents[3]
@@ -162,6 +164,126 @@ def sees_all(car: Car, n: int, epoch: int | None = None) -> bool:
 def pct(xs: list[float], p: float) -> float:
     xs = sorted(xs)
     return xs[min(len(xs) - 1, int(p * len(xs)))]
+
+
+# --- the site's hub without sockets or NATS ---------------------------------------------------------------
+class FakeLink:
+    """A ClusterLink that records what the hub publishes and gives every whoami claim the next nodeId."""
+
+    def __init__(self) -> None:
+        self.published: list[tuple[str, bytes]] = []
+        self.joined: list[str] = []
+        self.left: list[tuple[str, bool]] = []
+        self.released: list[str] = []
+        self.next_node = 7
+
+    def publish(self, subject: str, data: bytes) -> None:
+        self.published.append((subject, data))
+
+    def join(self, cg: Any) -> None:
+        self.joined.append(cg.name)
+
+    def leave(self, cg: Any, owned: bool) -> None:
+        self.left.append((cg.name, owned))
+
+    def claim(self, whoami: str, link_session: int, done: Any) -> None:
+        self.next_node += 1
+        done(self.next_node, "")
+
+    def release(self, whoami: str) -> None:
+        self.released.append(whoami)
+
+
+def status_with_received(whoami: str, seq: int, node_id: int, received_us: int) -> bytes:
+    """A status as another site forwards it: senderStamp = its nodeId, received = when that site took it."""
+    msg = MS.new("cic.VehicleStatus", whoami=whoami, localSequence=seq, localTimestamp=received_us, connectionStatus=1)
+    t = TimeStamp.from_micros(received_us)
+    return frame_payload(
+        MS.id_of("cic.VehicleStatus"), MS.encode(msg), sender_stamp=node_id, sent=t, received=t, sample=t
+    )
+
+
+def last_update(tr: Any) -> Update:
+    data = tr.sent[-1][1]
+    assert isinstance(data, bytes)
+    return parse_update(data)
+
+
+def test_cluster_hub_builds_one_update_from_both_sites_and_never_shows_stale_as_fresh() -> None:
+    from services.hermes.cluster import ClusterConfig, ClusterHub
+    from services.hermes.hub import Client
+    from tests.support.hermes import RecordingTransport
+
+    t = [100.0]
+    wall = lambda: int((1_700_000_000 + t[0]) * 1e6)  # noqa: E731
+    tr, link = RecordingTransport(), FakeLink()
+    hub = ClusterHub(
+        tr,
+        site="A",
+        link=link,
+        config=ClusterConfig(servers=("nats://127.0.0.1:1",), site="A"),
+        mono=lambda: t[0],
+        wall_us=wall,
+        stale_ms=STALE_MS,
+    )
+    car = Client("vehicle", peer="car")
+    hub.connect(car)
+    hub.on_message(car, subscribe_frame("P", intersection=INTER))
+    assert car.vehicle is not None and car.vehicle.node_id == 8 and INTER in link.joined
+    cg = hub.cgroups[INTER]
+    hub.became_owner(cg, 5000, 1)
+    hub.on_message(car, status_frame("P", 0))
+    hub.on_members(cg.token, "B", b'[[42, "R"]]')
+    hub.on_status(cg.token, "B", status_with_received("R", 0, 42, wall()))
+    hub.on_status(cg.token, "B", status_with_received("R", 0, 42, wall()))  # a copy: not newer
+    hub.tick()
+    upd = last_update(tr)
+    assert (upd.tu.serverEpoch, upd.tu.globalSequence, upd.tu.connectedNodes) == (5000, 0, 2)
+    assert [(e.sender_stamp, s.whoami) for e, s in zip(upd.envelopes[1:], upd.statuses, strict=True)] == [
+        (8, "P"),
+        (42, "R"),
+    ]
+    assert [s for s, _ in link.published][-1] == f"cic.{INTER}.update"
+    assert f"cic.{INTER}.status.A" in [s for s, _ in link.published]
+    # a status NATS delivers late (accepted at B 0.6 s ago) is stale at once: never shown as fresh
+    t[0] += 0.3
+    hub.on_message(car, status_frame("P", 1))
+    hub.on_status(cg.token, "B", status_with_received("R", 1, 42, wall() - 600_000))
+    hub.tick()
+    upd = last_update(tr)
+    assert [s.connectionStatus for s in upd.statuses] == [1, 0] and upd.tu.connectedNodes == 1
+    # cut off: an epoch of its own, every vehicle inactive
+    hub.set_cut_off(True)
+    hub.tick()
+    upd = last_update(tr)
+    assert upd.tu.serverEpoch > 5000 and upd.tu.globalSequence == 0 and upd.tu.connectedNodes == 0
+    assert [s.connectionStatus for s in upd.statuses] == [0, 0]
+    # B goes silent and its vehicle leaves: hidden at once, forgotten after the handover grace
+    hub.set_cut_off(False)
+    hub.became_owner(cg, 9_000_000_000_000_000, 2)
+    hub.on_members(cg.token, "B", b"[]")
+    hub.tick()
+    assert [s.whoami for s in last_update(tr).statuses] == ["P"]
+    assert 42 in cg.slots
+    for _ in range(20 * 5):  # the sweep runs once a second; the grace is 3 s
+        t[0] += 0.05
+        hub.tick()
+    assert 42 not in cg.slots
+
+
+def test_without_nats_no_cluster_code_is_loaded() -> None:
+    """A single-site Hermes imports neither the cluster module nor the NATS client."""
+    code = (
+        "import asyncio, sys\n"
+        "from services.hermes.server import HermesServer\n"
+        "async def main():\n"
+        "    async with HermesServer(host='127.0.0.1', port=0) as h:\n"
+        "        await asyncio.sleep(0.1)\n"
+        "        assert type(h.hub).__name__ == 'Hub' and h.cluster is None\n"
+        "asyncio.run(main())\n"
+        "assert 'services.hermes.cluster' not in sys.modules and 'nats' not in sys.modules\n"
+    )
+    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True, timeout=30, capture_output=True)
 
 
 @pytest.fixture
