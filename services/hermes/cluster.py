@@ -123,6 +123,7 @@ class ClusterConfig:
     kv_timeout_s: float = 1.0
     kv_replicas: int = 1  # replicas of the key-value buckets (3 on a 3-node NATS cluster)
     connect_timeout_s: float = 2.0
+    startup_timeout_s: float = 10.0  # to reach NATS and open the buckets when the site starts
 
     def validate(self) -> None:
         if not self.servers:
@@ -754,39 +755,47 @@ class NatsCluster:
         self.hub = hub
 
     async def connect(self) -> None:
+        """Connect (giving up after :attr:`ClusterConfig.startup_timeout_s`: a site that cannot reach NATS
+        when it starts is misconfigured; later outages are reconnected), open the buckets, listen."""
         import nats
         from nats.errors import NoServersError
 
         cfg = self.config
         try:
-            self.nc = await nats.connect(
-                servers=list(cfg.servers),
-                name=f"hermes-{cfg.site}",
-                no_echo=True,  # a site's own statuses and updates are not sent back to it
-                allow_reconnect=True,
-                max_reconnect_attempts=-1,
-                reconnect_time_wait=0.1,
-                connect_timeout=cfg.connect_timeout_s,
-                ping_interval=1,
-                max_outstanding_pings=2,
-                pending_size=0,  # nothing is buffered while disconnected: 20 Hz state is not worth replaying
-                disconnected_cb=self._disconnected,
-                reconnected_cb=self._reconnected,
-                error_cb=self._error,
+            self.nc = await asyncio.wait_for(
+                nats.connect(
+                    servers=list(cfg.servers),
+                    name=f"hermes-{cfg.site}",
+                    no_echo=True,  # a site's own statuses and updates are not sent back to it
+                    allow_reconnect=True,
+                    max_reconnect_attempts=-1,
+                    reconnect_time_wait=0.1,
+                    connect_timeout=cfg.connect_timeout_s,
+                    ping_interval=1,
+                    max_outstanding_pings=2,
+                    pending_size=0,  # nothing is buffered while disconnected: 20 Hz state is not worth replaying
+                    disconnected_cb=self._disconnected,
+                    reconnected_cb=self._reconnected,
+                    error_cb=self._error,
+                ),
+                cfg.startup_timeout_s,
             )
         except (NoServersError, OSError, TimeoutError) as exc:
-            raise ClusterError(f"cannot connect to NATS at {','.join(cfg.servers)}: {exc}") from exc
+            raise ClusterError(
+                f"cannot connect to NATS at {','.join(cfg.servers)} within {cfg.startup_timeout_s:g} s: {exc!r}"
+            ) from exc
         self.js = self.nc.jetstream(timeout=cfg.kv_timeout_s)
         self.owners = await self._bucket(OWNERS_BUCKET, "Hermes: each intersection's owner site")
         self.vehicles = await self._bucket(VEHICLES_BUCKET, "Hermes: where each whoami is connected, its nodeId")
         await self.nc.subscribe(f"{PREFIX}.site.*", cb=self._on_heartbeat)
-        log.info("site %s on NATS %s", cfg.site, self.nc.connected_url.netloc if self.nc.connected_url else "?")
+        url = self.nc.connected_url
+        log.info("site %s on NATS at %s", cfg.site, url.netloc if url else "?")
 
     async def _bucket(self, name: str, description: str) -> Any:
         from nats.js.api import KeyValueConfig, StorageType
         from nats.js.errors import BucketNotFoundError
 
-        deadline = time.monotonic() + 10.0  # a NATS cluster that has just started elects its JetStream leader
+        deadline = time.monotonic() + self.config.startup_timeout_s  # a new NATS cluster elects its leaders
         while True:
             try:
                 try:
