@@ -90,6 +90,7 @@ CLUSTER_COUNTERS = (
     "cluster_stepdowns",
     "cluster_cutoffs",
     "cluster_kv_errors",
+    "cluster_site_name_clashes",
     "rejected_duplicate_remote",
     "rejected_cluster_unavailable",
 )
@@ -940,8 +941,14 @@ class NatsCluster:
 
     async def _on_heartbeat(self, msg: Any) -> None:
         site = msg.subject[len(PREFIX) + 6 :]
-        if self.hub is not None and site != self.site:
-            self.hub.on_heartbeat(site)
+        if self.hub is None:
+            return
+        if site == self.site:  # never this process's own (no_echo): another one has taken its name
+            self.hub.counters["cluster_site_name_clashes"] += 1
+            if self.hub.counters["cluster_site_name_clashes"] == 1:
+                log.error("another Hermes process calls itself site %s: every site needs a name of its own", site)
+            return
+        self.hub.on_heartbeat(site)
 
     # -- connection state ---------------------------------------------------------------------------
     async def _disconnected(self) -> None:

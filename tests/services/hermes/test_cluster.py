@@ -586,3 +586,22 @@ async def test_handover_keeps_node_id_and_place(nats: NatsServer) -> None:
         finally:
             for c in cars:
                 await c.stop()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--nats", "nats://127.0.0.1:4222"], "--nats and --site go together"),
+        (["--site", "A"], "--nats and --site go together"),
+        (["--nats", "nats://127.0.0.1:4222", "--site", "A.1"], "--site must be"),
+    ],
+)
+def test_cli_refuses_a_half_configured_site(args: list[str], message: str) -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "tools.cli", "hermes", "--port", "0", *args],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert r.returncode == 2 and message in r.stderr, r.stderr
