@@ -455,9 +455,12 @@ async def test_nats_cluster_node_killed_statuses_keep_flowing(tmp_path: Path) ->
                     assert sees_all(c, 4), c.whoami
                     after = [u for u in c.updates[n:] if u.received > t_kill]
                     gaps = [y.received - x.received for x, y in zip(after, after[1:], strict=False)]
-                    assert len(after) > 40 and max(gaps) < 1.0, (c.whoami, len(after), max(gaps, default=0))
+                    assert len(after) > 40 and max(gaps) < 0.5, (c.whoami, len(after), max(gaps, default=0))
                     # every vehicle saw the others active again after the kill
                     assert any(u.tu.connectedNodes == 4 for u in after[-10:])
+                    epochs = sorted({u.tu.serverEpoch for u in after})
+                    print(f"{c.whoami}: largest gap {1000 * max(gaps):.0f} ms, epochs {len(epochs)}")
+                assert a.counters["cluster_cutoffs"] == 0 and b.counters["cluster_cutoffs"] == 0
             finally:
                 for c in cars:
                     await c.stop()
