@@ -11,6 +11,8 @@ Subjects (``<i>``: the intersection's subject token, :func:`subject_token`; ``<s
   site, on every change and every second.
 * ``cic.<i>.update``: the traffic update of the intersection's owner, the message its vehicles get.
 * ``cic.site.<site>``: a heartbeat, 4 per second: a site silent for 1.5 s is taken for gone.
+* ``cic.<i>.control``: an operator's control-side info (POST /v1/control at any site) with the time it was
+  set; every site takes the latest, and republishes what it knows every second for sites that join later.
 
 Key-value buckets:
 
@@ -74,6 +76,8 @@ NODE_ID_KEY = "next-node-id"
 #: s a Subscribe of a whoami held by another site waits for that site to release it (a vehicle that closed
 #: its link there and subscribes here at once) before it is refused
 DUPLICATE_PATIENCE_S = 0.3
+CONTROL_SUBJECT = PREFIX + ".{}.control"
+MAX_CONTROL_STAMPS = 2048  # intersections whose control-side info (or its clearing) every site republishes
 PENDING = 3  # a vehicle link whose Subscribe waits for the registry (another site may hold its whoami)
 _PLAIN_TOKEN = re.compile(r"[A-Za-z0-9_-]{1,64}")
 SITE_NAME = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -258,6 +262,7 @@ class ClusterHub(Hub):
         self.cut_off = False
         self.isolated_epoch = 0
         self._sweep_tick = 0
+        self.control_at: dict[str, int] = {}  # intersection -> µs its control-side info was set (anywhere)
         super().__init__(transport, **kw)
         self.started_mono = self.mono()
         for name in CLUSTER_COUNTERS:
@@ -448,6 +453,35 @@ class ClusterHub(Hub):
 
     def on_heartbeat(self, site: str) -> None:
         self.sites_seen[site] = self.mono()
+
+    # -- control-side info -------------------------------------------------------------------------
+    def set_control(self, body: Any) -> dict[str, Any]:
+        """An operator's POST at any site: applied here and sent to every site (the owner's goes in the
+        updates), stamped with the time it was set so that the latest wins everywhere."""
+        result = super().set_control(body)
+        name = result["intersection"]
+        self.control_at[name] = at = max(self.wall_us(), self.control_at.get(name, 0) + 1)
+        while len(self.control_at) > MAX_CONTROL_STAMPS:
+            del self.control_at[next(iter(self.control_at))]
+        self.link.publish(CONTROL_SUBJECT.format(subject_token(name)), self.control_doc(name, at))
+        return result
+
+    def control_doc(self, name: str, at: int) -> bytes:
+        return json.dumps({**self.control_of(name), "setAt": at}, separators=(",", ":")).encode()
+
+    def on_control(self, data: bytes) -> None:
+        """Another site's control-side info of an intersection: taken if it was set later than ours."""
+        try:
+            doc = json.loads(data)
+            at = int(doc.pop("setAt"))
+            name = doc["intersection"]
+            if not isinstance(name, str) or at <= self.control_at.get(name, 0):
+                return
+            super().set_control(doc)
+        except (ValueError, TypeError, KeyError):  # ControlError is a ValueError
+            self.counters["cluster_dropped_malformed"] += 1
+            return
+        self.control_at[name] = at
 
     # -- updates ------------------------------------------------------------------------------------
     def on_update(self, token: str, data: bytes) -> None:
@@ -789,6 +823,7 @@ class NatsCluster:
         self.owners = await self._bucket(OWNERS_BUCKET, "Hermes: each intersection's owner site")
         self.vehicles = await self._bucket(VEHICLES_BUCKET, "Hermes: where each whoami is connected, its nodeId")
         await self.nc.subscribe(f"{PREFIX}.site.*", cb=self._on_heartbeat)
+        await self.nc.subscribe(CONTROL_SUBJECT.format("*"), cb=self._on_control)
         url = self.nc.connected_url
         log.info("site %s on NATS at %s", cfg.site, url.netloc if url else "?")
 
@@ -916,6 +951,8 @@ class NatsCluster:
                     next_members = now + cfg.members_s
                     for cg in list(hub.cgroups.values()):
                         self.publish(cg.members_subject, hub.members_doc(cg))
+                    for name, at in list(hub.control_at.items()):  # for sites that joined since
+                        self.publish(CONTROL_SUBJECT.format(subject_token(name)), hub.control_doc(name, at))
             await asyncio.sleep(cfg.heartbeat_s)
 
     # -- subscriptions ------------------------------------------------------------------------------
@@ -938,6 +975,10 @@ class NatsCluster:
         subs.append(await self.nc.subscribe(f"{PREFIX}.{token}.status.*", cb=on_status))
         subs.append(await self.nc.subscribe(f"{PREFIX}.{token}.members.*", cb=on_members))
         subs.append(await self.nc.subscribe(cg.update_subject, cb=on_update))
+
+    async def _on_control(self, msg: Any) -> None:
+        if self.hub is not None:
+            self.hub.on_control(msg.data)
 
     async def _on_heartbeat(self, msg: Any) -> None:
         site = msg.subject[len(PREFIX) + 6 :]

@@ -269,6 +269,15 @@ def test_cluster_hub_builds_one_update_from_both_sites_and_never_shows_stale_as_
         t[0] += 0.05
         hub.tick()
     assert 42 not in cg.slots
+    # control-side info from other sites: the latest set wins, an older one arriving late does not
+    newer = {"intersection": INTER, "priorityVehicle": "P", "forcedOrder": ["P"], "setAt": wall() + 10}
+    older = {"intersection": INTER, "priorityVehicle": "R", "forcedOrder": [], "setAt": wall() + 5}
+    hub.on_control(json.dumps(newer).encode())
+    hub.on_control(json.dumps(older).encode())
+    hub.on_control(b"not json")
+    assert hub.control_of(INTER)["priorityVehicle"] == "P" and hub.counters["cluster_dropped_malformed"] == 1
+    hub.set_control({"intersection": INTER, "priorityVehicle": ""})  # set here: later than both
+    assert hub.control_at[INTER] > wall() + 10 and link.published[-1][0] == f"cic.{INTER}.control"
 
 
 def test_without_nats_no_cluster_code_is_loaded() -> None:
@@ -327,6 +336,20 @@ async def test_two_sites_one_group_one_sequence(nats: NatsServer) -> None:
                     f"p99 {1000 * pct(far, 0.99):.2f} ms (n = {len(near)}, {len(far)})"
                 )
             assert b.counters["cluster_updates_received"] > 20 and a.counters["cluster_statuses_received"] > 20
+            # an operator's control-side info, posted at the site that does not own the intersection
+            body = json.dumps({"intersection": INTER, "priorityVehicle": "B1", "forcedOrder": ["B1", "A2"]})
+            req = urllib.request.Request(b.http_url + "/v1/control", data=body.encode(), method="POST")
+            req.add_header("Content-Type", "application/json")
+            with await asyncio.to_thread(urllib.request.urlopen, req) as r:
+                assert r.status == 200
+            await until(
+                lambda: all(
+                    (c.latest().tu.priorityVehicle, c.latest().tu.forcedOrder) == ("B1", "B1,A2") for c in cars
+                ),
+                2,
+                "every car sees the control-side info",
+            )
+            assert a.hub.control_of(INTER)["forcedOrder"] == ["B1", "A2"]
         finally:
             for c in cars:
                 await c.stop()
