@@ -223,6 +223,7 @@ class ClusterGroup:
         "busy",
         "owner_site",
         "idle_since",
+        "members_from",
     )
 
     def __init__(self, name: str, site: str) -> None:
@@ -246,6 +247,7 @@ class ClusterGroup:
         self.busy = False  # a lease operation is in flight
         self.owner_site = ""
         self.idle_since = math.inf  # since when no vehicle or monitor anywhere is in it
+        self.members_from: set[str] = set()  # sites whose members list of this group has come
 
 
 class ClusterHub(Hub):
@@ -425,7 +427,9 @@ class ClusterHub(Hub):
         self.counters["cluster_statuses_received"] += 1
         self.sites_seen[site] = now = self.mono()
         s = self._slot(cg, env.sender_stamp, str(msg.whoami))
-        if site not in s.listed:  # a site sends the statuses of its own vehicles: it has this one
+        if site not in s.listed and site not in cg.members_from:
+            # a site sends the statuses of its own vehicles, so it has this one; once its members list has
+            # come, that list says (a status still in flight when the vehicle left must not bring it back)
             s.listed.add(site)
             s.hidden_since = math.inf
         seq, ts = int(msg.localSequence), int(msg.localTimestamp)
@@ -443,6 +447,7 @@ class ClusterHub(Hub):
             self.counters["cluster_dropped_malformed"] += 1
             return
         self.sites_seen[site] = self.mono()
+        cg.members_from.add(site)
         for node_id, s in cg.slots.items():
             if site in s.listed and node_id not in members:
                 s.listed.discard(site)
@@ -678,6 +683,8 @@ class ClusterHub(Hub):
             self.link.leave(cg, owned)
         for site in [s for s, t in self.sites_seen.items() if now - t > 10 * self.cluster.site_timeout_s]:
             del self.sites_seen[site]
+            for cg in self.cgroups.values():
+                cg.members_from.discard(site)
 
     # -- ownership ----------------------------------------------------------------------------------
     def became_owner(self, cg: ClusterGroup, epoch: int, rev: int) -> None:

@@ -609,6 +609,16 @@ async def test_handover_keeps_node_id_and_place(nats: NatsServer) -> None:
                     assert [e.sender_stamp for e in c.latest().envelopes[1:]] == order, c.whoami
                     assert [s.whoami for s in c.latest().statuses] == ["P", "Q", "R"]
             assert all(c.latest().tu.serverEpoch == epoch for c in cars)  # the owner never changed
+            # a vehicle that leaves and does not come back is gone from everyone's next updates
+            await cars[2].stop()
+            t_left = time.time()
+            await until(
+                lambda: all([s.whoami for s in c.latest().statuses] == ["P", "Q"] for c in cars[:2]),
+                0.5,
+                "R gone at every site",
+            )
+            for c in cars[:2]:
+                assert all(u.tu.vehicleCount == 2 for u in c.updates if u.received > t_left + 0.2)
         finally:
             for c in cars:
                 await c.stop()
