@@ -641,3 +641,52 @@ def test_cli_refuses_a_half_configured_site(args: list[str], message: str) -> No
         timeout=30,
     )
     assert r.returncode == 2 and message in r.stderr, r.stderr
+
+
+#: OD4 CIDs of this file's vehicle LANs (the comm_5g suite has 120-139, the controller's 140-159)
+COMM_CIDS = (180, 181, 182)
+
+
+async def test_comm_5g_with_a_link_to_each_site_rides_through_the_owner_going_away(nats: NatsServer) -> None:
+    """The real comm_5g, each vehicle with one link to each of two sites (one subscription across them,
+    by its linkSession): the owner site goes away, the other takes over with a new epoch, and every
+    vehicle's LAN has the others' states of the new epoch within 2 s; no update reaches a LAN twice or out
+    of order, and no epoch goes back."""
+    from tests.services.comm_5g.helpers import INTERSECTION, fleet, vehicles_url, wait_until
+
+    async with sites([nats.url], "A", "B") as (a, b):
+        specs = [
+            ("FH16", COMM_CIDS[0], "west_east", -220.0),
+            ("XC90", COMM_CIDS[1], "south_north", -235.0),
+            ("S90", COMM_CIDS[2], "north_south", -250.0),
+        ]
+        urls = (vehicles_url(a.url), vehicles_url(b.url))
+        async with fleet(specs, urls, failover_after_s=0.5) as vs:
+            names = {v.whoami for v in vs}
+
+            def hears_all(v: Any, since: float, newer_than: int = 0) -> bool:
+                got = {n.msg.status.whoami for n in v.lan.neighbours(since) if n.msg.serverEpoch > newer_than}
+                return got == names - {v.whoami}
+
+            await wait_until(lambda: all(v.comm.active_links() == 2 for v in vs), 5)
+            t0 = time.monotonic()
+            await wait_until(lambda: all(hears_all(v, t0) for v in vs), 5)
+            assert len(a.hub.vehicles) == len(b.hub.vehicles) == 3
+            for w in names:  # one nodeId per vehicle, whichever site its link is at
+                assert a.hub.vehicles[w].node_id == b.hub.vehicles[w].node_id
+            followed = vs[0].lan.updates()[-1].msg.serverEpoch
+            t_stop = time.monotonic()
+            await a.close()  # the owner site goes away
+            took = await wait_until(lambda: all(hears_all(v, t_stop, followed) for v in vs), 3)
+            assert took < 2.0, f"back after {took:.2f} s"
+            print(f"comm_5g: every LAN hears the others in the new epoch {1000 * took:.0f} ms after the owner left")
+            assert INTERSECTION.name in b.cluster_info()["owned"]
+            for v in vs:
+                ups = [(u.msg.serverEpoch, u.msg.globalSequence) for u in v.lan.updates()]
+                assert len(ups) == len(set(ups)), "an update reached the LAN twice"
+                epochs = [e for e, _ in ups]
+                assert epochs == sorted(epochs), "an epoch went back"
+                for e in set(epochs):
+                    seqs = [g for ee, g in ups if ee == e]
+                    assert seqs == sorted(seqs), "an update reached the LAN out of order"
+                assert v.comm.active_links() == 1
