@@ -760,10 +760,17 @@ class ClusterHub(Hub):
 
     def cluster_info(self) -> dict[str, Any]:
         now = self.mono()
+        silent_after = 4 * self.cluster.takeover_s
+        silent = []  # groups with vehicles here that have had no update for a while (no owner has the lease)
+        for cg in self.cgroups.values():
+            g = self.groups.get(cg.name)
+            if not cg.owner and now - cg.last_update > silent_after and g is not None and g.clients:
+                silent.append(cg.name)
         return {
             "site": self.site,
             "cutOff": self.cut_off,
             "owned": sorted(cg.name for cg in self.cgroups.values() if cg.owner and not self.cut_off),
+            "silent": sorted(silent),
             "sites": sorted(
                 [self.site, *(s for s, t in self.sites_seen.items() if now - t < self.cluster.site_timeout_s)]
             ),

@@ -871,6 +871,7 @@ class HermesServer:
             out["cluster_cut_off"] = float(info["cutOff"])
             out["cluster_owned_groups"] = float(len(info["owned"]))
             out["cluster_sites_alive"] = float(len(info["sites"]))
+            out["cluster_groups_silent"] = float(len(info["silent"]))
             c = self.hub.counters
             out.update((k, float(v)) for k, v in c.items() if k not in _HUB_COUNTERS)  # the cluster's own
         return out

@@ -136,6 +136,8 @@ async def run(args: argparse.Namespace, stop: asyncio.Event, health: Health) -> 
                 info = server.cluster_info() or {}
                 if info.get("cutOff"):
                     return False, f"site {site} cut off from NATS: its vehicles get inactive updates"
+                if info.get("silent"):
+                    return False, f"site {site}: no owner's updates for {', '.join(info['silent'][:5])}"
                 return True, f"serving {server.url} as site {site} (owns {len(info.get('owned', []))} groups)"
 
             health.status_source = status

@@ -278,6 +278,11 @@ def test_cluster_hub_builds_one_update_from_both_sites_and_never_shows_stale_as_
     assert hub.control_of(INTER)["priorityVehicle"] == "P" and hub.counters["cluster_dropped_malformed"] == 1
     hub.set_control({"intersection": INTER, "priorityVehicle": ""})  # set here: later than both
     assert hub.control_at[INTER] > wall() + 10 and link.published[-1][0] == f"cic.{INTER}.control"
+    # no owner's update for 2 s (no site could take the lease): the site says which of its groups are silent
+    hub.step_down(cg, "test")
+    assert hub.cluster_info()["silent"] == []
+    t[0] += 2.5
+    assert hub.cluster_info()["silent"] == [INTER]
 
 
 def test_without_nats_no_cluster_code_is_loaded() -> None:
