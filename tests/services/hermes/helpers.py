@@ -115,7 +115,10 @@ class VehicleLink:
     async def recv_update(self, timeout: float = 5.0) -> Update:
         assert self.ws is not None
         while True:
-            data = await asyncio.wait_for(self.ws.recv(), timeout)
+            # asyncio.timeout, not wait_for: on 3.11, wait_for swallows a cancellation that lands as recv()
+            # completes, and a reader task cancelled that way reads on for ever (a test's stop() then hangs)
+            async with asyncio.timeout(timeout):
+                data = await self.ws.recv()
             assert isinstance(data, bytes)
             env = next(iter_frames(data))
             if env.data_type == ID_TU:
