@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.support import REPO, calibrate, free_port, proc_cpu, proc_rss_mb
-from tools.demo.plan import child_commands, plan_demo
+from tools.demo.plan import child_commands, hermes_command, plan_demo
 from tools.demo.procs import Child, ProcessGroup
 
 SERVICES = ("gnss_proxy", "can_proxy", "controller", "actuation", "comm_5g")
@@ -98,22 +98,7 @@ def run_once(a: argparse.Namespace, out: Path) -> dict[str, Any]:
     try:
         hermes_health = plan.health_file("hermes")
         t0 = time.monotonic()
-        hermes = procs.start(
-            "hermes",
-            [
-                "hermes",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(plan.hermes_port),
-                "--intersection",
-                str(plan.intersection_file),
-                "--log",
-                str(out / "hermes.log"),
-                "--health-file",
-                str(hermes_health),
-            ],
-        )
+        hermes = procs.start("hermes", hermes_command(plan, out / "hermes.log", hermes_health))
         startup["hermes"] = _wait_healthy(hermes, hermes_health, t0)
         url = f"ws://127.0.0.1:{plan.hermes_port}"
         prefix = f"{a.vehicle}-"

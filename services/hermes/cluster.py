@@ -528,11 +528,7 @@ class ClusterHub(Hub):
             self._monitors(g, cg, shown, flags, active, gseq, int(tu.globalTimestamp), epoch)
 
     def tick(self) -> int:
-        seq = self.global_sequence
-        self.global_sequence = seq + 1
-        self.counters["ticks"] += 1
-        ts_us = self.wall_us()
-        self.last_tick_wall_us = ts_us
+        seq, ts_us = self._tick_stamp()
         self._sweep_tick += 1
         if self._sweep_tick >= self.rate:
             self._sweep_tick = 0

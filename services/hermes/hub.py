@@ -789,13 +789,17 @@ class Hub:
         return f
 
     # -- ticks --------------------------------------------------------------------------------------
-    def tick(self) -> int:
-        """Send one traffic update to every group; returns the globalSequence it used."""
+    def _tick_stamp(self) -> tuple[int, int]:
+        """A tick's globalSequence (taken) and wall time (µs, kept as the last tick's)."""
         seq = self.global_sequence
         self.global_sequence = seq + 1
         self.counters["ticks"] += 1
-        ts_us = self.wall_us()
-        self.last_tick_wall_us = ts_us
+        ts_us = self.last_tick_wall_us = self.wall_us()
+        return seq, ts_us
+
+    def tick(self) -> int:
+        """Send one traffic update to every group; returns the globalSequence it used."""
+        seq, ts_us = self._tick_stamp()
         stale_before = self.mono() - self.stale_s
         tick_ts = TimeStamp.from_micros(ts_us)
         all_monitors = self.all_monitors

@@ -58,7 +58,7 @@ from odvd import Envelope
 from odvd.flags import normalise_flags
 from services.common import lan
 from services.controller.law import ROBUST_LAW
-from tools.demo.plan import SIM_START_DELAY_S, DemoPlan, LinkShape, child_commands, plan_demo
+from tools.demo.plan import SIM_START_DELAY_S, DemoPlan, LinkShape, child_commands, hermes_command, plan_demo
 from tools.demo.procs import ProcessGroup
 from tools.demo.report import analyse, verdict
 from tools.demo.timewarp import ENV as WARP_ENV
@@ -222,20 +222,7 @@ class Demo:
     async def start_hermes(self) -> None:
         plan = self.plan
         hf = plan.health_file("hermes")
-        args = [
-            "hermes",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(plan.hermes_port),
-            "--intersection",
-            str(plan.intersection_file),
-            "--log",
-            str(plan.out / "hermes.log"),
-            "--health-file",
-            str(hf),
-        ]
-        self.procs.start("hermes", args)
+        self.procs.start("hermes", hermes_command(plan, plan.out / "hermes.log", hf))
         t0 = time.monotonic()
         while time.monotonic() - t0 < STARTUP_TIMEOUT_S:
             self._died()

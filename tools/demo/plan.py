@@ -22,6 +22,7 @@ __all__ = [
     "LinkShape",
     "VehiclePlan",
     "child_commands",
+    "hermes_command",
     "law_flags",
     "plan_demo",
 ]
@@ -167,6 +168,24 @@ def plan_demo(
         link or LinkShape(),
         gnss_binary,
     )
+
+
+def hermes_command(plan: DemoPlan, log_file: Path, health_file: Path) -> list[str]:
+    """The ``cic hermes`` argv of a demo: on 127.0.0.1 at the plan's port, with its intersection for the
+    monitor page."""
+    return [
+        "hermes",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(plan.hermes_port),
+        "--intersection",
+        str(plan.intersection_file),
+        "--log",
+        str(log_file),
+        "--health-file",
+        str(health_file),
+    ]
 
 
 def child_commands(

@@ -312,20 +312,27 @@ class CanPort:
             if msg is None:
                 continue
             consecutive = 0
-            self._backoff.reset()
-            if msg.is_error_frame:
-                self.counters.error_frames += 1
-                self._post(self.on_error_frame, msg)
-                if msg.arbitration_id & CAN_ERR_BUSOFF:
-                    self.counters.bus_off += 1
-                    what = "%s: CAN bus %s is bus-off (reopening with backoff)"
-                    self._warn("busoff", logging.WARNING, what, self.name, self.config.describe())
-                    self._close_bus()
-                    self._halt.wait(self._backoff.next())
-                continue
-            self.counters.rx_frames += 1
-            self.last_rx = time.time()
-            self._post(self.on_frame, msg)
+            if not self._received(msg, self._post):
+                self._close_bus()
+                self._halt.wait(self._backoff.next())
+
+    def _received(self, msg: Any, deliver: Callable[[Callable[[Any], None] | None, Any], None]) -> bool:
+        """Count one received frame and hand it to its callback with ``deliver`` (from the thread or on the
+        event loop); False when it says the bus is off (the caller reopens it)."""
+        self._backoff.reset()
+        if msg.is_error_frame:
+            self.counters.error_frames += 1
+            deliver(self.on_error_frame, msg)
+            if msg.arbitration_id & CAN_ERR_BUSOFF:
+                self.counters.bus_off += 1
+                what = "%s: CAN bus %s is bus-off (reopening with backoff)"
+                self._warn("busoff", logging.WARNING, what, self.name, self.config.describe())
+                return False
+            return True
+        self.counters.rx_frames += 1
+        self.last_rx = time.time()
+        deliver(self.on_frame, msg)
+        return True
 
     # -- reading on the event loop (buses with a file descriptor) -----------------------------------------
     def _read_on_loop(self, bus: Any, fd: int) -> None:
@@ -391,20 +398,9 @@ class CanPort:
             if msg is None:
                 return
             self._consecutive = 0
-            self._backoff.reset()
-            if msg.is_error_frame:
-                self.counters.error_frames += 1
-                self._call(self.on_error_frame, msg)
-                if msg.arbitration_id & CAN_ERR_BUSOFF:
-                    self.counters.bus_off += 1
-                    what = "%s: CAN bus %s is bus-off (reopening with backoff)"
-                    self._warn("busoff", logging.WARNING, what, self.name, self.config.describe())
-                    self._lost()
-                    return
-                continue
-            self.counters.rx_frames += 1
-            self.last_rx = time.time()
-            self._call(self.on_frame, msg)
+            if not self._received(msg, self._call):
+                self._lost()
+                return
 
     # -- handing frames to the event loop (buses read in the thread) ---------------------------------------
     def _post(self, fn: Callable[[Any], None] | None, msg: Any) -> None:
