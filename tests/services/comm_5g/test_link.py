@@ -143,7 +143,10 @@ def test_stale_inputs_and_controller_state_reach_the_others(run, cids) -> None:
             # the GNSS stops: after the freshness bound, the status is flagged, still sent
             fh.lan.feeding = False
             t_stop = time.monotonic()
-            seen = await xc.lan.wait_for(lambda s: s.env.data_type == ID_NEIGHBOUR and s.msg.status.inputsStale, 2)
+            # (since t_stop: a status sent while the link came up, before the first fix, is flagged too)
+            seen = await xc.lan.wait_for(
+                lambda s: s.env.data_type == ID_NEIGHBOUR and s.msg.status.inputsStale, 2, since=t_stop
+            )
             assert 0.3 <= seen.t - t_stop < 0.3 + 0.3
             assert seen.msg.active  # the link is fine; only the inputs are old
             assert fh.comm.counters()["statuses_inputs_stale"] > 0
