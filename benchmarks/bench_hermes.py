@@ -36,6 +36,7 @@ import sys
 import threading
 import time
 from array import array
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +54,7 @@ def start_hermes(
     *,
     server: str = "hermes",
     event_loop: str | None = None,
+    extra: Sequence[str] = (),
 ) -> tuple[subprocess.Popen[str], int, list[str]]:
     """``cic hermes`` of this checkout, or of the checkout ``tree`` (an older commit, for a before/after run
     under one load generator: its command line module is ``tools.cli``, or ``services.cli`` before the tools
@@ -83,6 +85,7 @@ def start_hermes(
         ]
     if event_loop:
         cmd += ["--event-loop", event_loop]
+    cmd += list(extra)
     env = None if tree is None or server == "bare" else {**os.environ, "PYTHONPATH": str(root)}
     p = subprocess.Popen(cmd, cwd=root, stderr=subprocess.PIPE, text=True, env=env)
     assert p.stderr is not None

@@ -214,10 +214,13 @@ async def run_worker(cfg: dict[str, Any], conn: Any) -> None:
     ids = cfg["ids"]
     group_size = cfg["group_size"]
 
+    ports: dict[int, int] = cfg.get("ports") or {}  # a vehicle's own server (several Hermes sites)
+
     async def connect_one(i: int) -> SimVehicle:
+        at = ports.get(i, port)
         for attempt in range(4):  # a busy machine may time a handshake out: try again, as comm_5g would
             _t, p = await loop.create_connection(
-                lambda: SimVehicle(stats, host, port, f"V{i:05d}", f"g{i // group_size}", relay), host, port
+                lambda: SimVehicle(stats, host, at, f"V{i:05d}", f"g{i // group_size}", relay), host, at
             )
             try:
                 await p.accepted
@@ -377,9 +380,16 @@ def _subscribe(sock: socket.socket, rest: bytes, whoami: str, group: str) -> Non
 class BulkFleet:
     """Many vehicles in one process at little CPU: see the module's docstring."""
 
-    def __init__(self, host: str, port: int, names: list[tuple[str, str]], *, read_every: float = 0.2) -> None:
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        names: list[tuple[str, str]] | list[tuple[str, str, int]],
+        *,
+        read_every: float = 0.2,
+    ) -> None:
         self.host, self.port = host, port
-        self.names = names  # (whoami, group)
+        self.names = names  # (whoami, group) or (whoami, group, the port of its own server)
         self.read_every = read_every
         self.vehicles: list[_Bulk] = []
         self.errors: list[str] = []
@@ -389,12 +399,14 @@ class BulkFleet:
         self._view = memoryview(self._buf)
 
     def connect(self) -> None:
-        for whoami, group in self.names:
+        for name in self.names:
+            whoami, group = name[0], name[1]
+            port = name[2] if len(name) > 2 else self.port
             for attempt in range(4):  # a busy machine may time a handshake out: try again, as comm_5g would
-                sock = socket.create_connection((self.host, self.port), timeout=30)
+                sock = socket.create_connection((self.host, port), timeout=30)
                 sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
                 try:
-                    _subscribe(sock, _handshake(sock, self.host, self.port), whoami, group)
+                    _subscribe(sock, _handshake(sock, self.host, port), whoami, group)
                     break
                 except (ConnectionError, OSError):
                     sock.close()
