@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import re
 import signal
@@ -40,7 +39,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from benchmarks.hermes_load import bulk_main, worker_main
+from benchmarks.hermes_load import LoadWorkers, bulk_main, worker_main
 from benchmarks.support import REPO, calibrate, hermes_metrics, pct, proc_cpu, proc_cpu_split, proc_rss_mb
 
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -152,42 +151,29 @@ def run_one(
     """One load run: ``probes`` measuring vehicles in one asyncio process, the others a bulk fleet (plain
     sockets, pre-encoded frames) over ``procs`` processes; ``server`` is ``hermes`` or the ``bare`` relay."""
     hermes, port, log_lines = start_hermes(relay, rate, profile, hermes_from, server=server, event_loop=event_loop)
-    ctx = mp.get_context("spawn")
-    workers = []
+    load = LoadWorkers()
     probe = probe_ids(n, group_size, probes)
     bulk = sorted(set(range(n)) - set(probe))
     try:
-        parent, child = ctx.Pipe()
-        cfg: dict[str, Any] = {
-            "host": "127.0.0.1",
-            "port": port,
-            "relay": relay,
-            "rate": rate,
-            "group_size": group_size,
-            "ids": probe,
-        }
-        w = ctx.Process(target=worker_main, args=(cfg, child), daemon=True)
-        w.start()
-        workers.append((w, parent))
+        load.start(
+            worker_main,
+            {
+                "host": "127.0.0.1",
+                "port": port,
+                "relay": relay,
+                "rate": rate,
+                "group_size": group_size,
+                "ids": probe,
+            },
+        )
         procs = max(1, min(procs, len(bulk))) if bulk else 0
         for k in range(procs):
-            parent, child = ctx.Pipe()
             names = [(f"V{i:05d}", f"g{i // group_size}") for i in bulk[k::procs]]
-            bcfg = {"host": "127.0.0.1", "port": port, "rate": rate, "names": names}
-            w = ctx.Process(target=bulk_main, args=(bcfg, child), daemon=True)
-            w.start()
-            workers.append((w, parent))
-        connect_s = max(120.0, 0.25 * n)
-        for _w, conn in workers:
-            if not conn.poll(connect_s):
-                raise RuntimeError(f"a load worker did not connect its vehicles in {connect_s:.0f} s")
-            kind, info = conn.recv()
-            if kind != "ready":
-                raise RuntimeError(f"load worker failed: {info}; the server said: {''.join(log_lines[-5:])}")
+            load.start(bulk_main, {"host": "127.0.0.1", "port": port, "rate": rate, "names": names})
+        load.ready(max(120.0, 0.25 * n), f"; the server said: {''.join(log_lines[-5:])}")
         t_start = time.time() + warmup
         t_end = t_start + window
-        for _w, conn in workers:
-            conn.send((t_start, t_end))
+        load.go(t_start, t_end)
         time.sleep(max(0.0, t_start - time.time()))
         cpu0, t_cpu0 = proc_cpu(hermes.pid), time.time()
         c0 = hermes_metrics(port) if server == "hermes" else {}  # an overloaded Hermes answers late:
@@ -200,19 +186,9 @@ def run_one(
         cpu1c = proc_cpu(hermes.pid)
         sys1 = proc_cpu_split(hermes.pid)[1]
         delta = {k: v - c0.get(k, 0.0) for k, v in counters.items()}
-        results = []
-        for _w, conn in workers:
-            if not conn.poll(60):
-                raise RuntimeError("a load worker did not report")
-            kind, info = conn.recv()
-            if kind != "done":
-                raise RuntimeError(f"load worker failed: {info}")
-            results.append(info)
+        results = load.results()
     finally:
-        for w, _conn in workers:
-            w.join(timeout=10)
-            if w.is_alive():
-                w.kill()
+        load.stop()
         hermes.send_signal(signal.SIGTERM)
         try:
             hermes.wait(timeout=30)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import signal
 import subprocess
 import tempfile
@@ -26,7 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from benchmarks.bench_hermes import probe_ids, start_hermes
-from benchmarks.hermes_load import bulk_main, worker_main
+from benchmarks.hermes_load import LoadWorkers, bulk_main, worker_main
 from benchmarks.support import REPO, calibrate, pct, proc_cpu
 from tests.support.nats import NatsServer
 
@@ -40,7 +39,7 @@ def run_sites(
     with tempfile.TemporaryDirectory(prefix="cic-sites-") as tmp:
         server = NatsServer(Path(tmp)).start() if nats else None
         hermes: list[tuple[subprocess.Popen[str], int]] = []
-        workers: list[tuple[Any, Any]] = []
+        load = LoadWorkers()
         try:
             for k in range(sites):
                 extra = ["--nats", server.url, "--site", f"S{k}"] if server is not None else []
@@ -51,36 +50,24 @@ def run_sites(
             port_of = {i: hermes[site_of[i]][1] for i in range(n)}
             probe = probe_ids(n, group_size, probes)
             bulk = sorted(set(range(n)) - set(probe))
-            ctx = mp.get_context("spawn")
-            parent, child = ctx.Pipe()
-            cfg: dict[str, Any] = {
-                "host": "127.0.0.1",
-                "port": hermes[0][1],
-                "ports": {i: port_of[i] for i in probe},
-                "relay": "periodic",
-                "rate": RATE,
-                "group_size": group_size,
-                "ids": probe,
-            }
-            w = ctx.Process(target=worker_main, args=(cfg, child), daemon=True)
-            w.start()
-            workers.append((w, parent))
+            load.start(
+                worker_main,
+                {
+                    "host": "127.0.0.1",
+                    "port": hermes[0][1],
+                    "ports": {i: port_of[i] for i in probe},
+                    "relay": "periodic",
+                    "rate": RATE,
+                    "group_size": group_size,
+                    "ids": probe,
+                },
+            )
             names = [(f"V{i:05d}", f"g{i // group_size}", port_of[i]) for i in bulk]
-            parent, child = ctx.Pipe()
-            bcfg = {"host": "127.0.0.1", "port": hermes[0][1], "rate": RATE, "names": names}
-            w = ctx.Process(target=bulk_main, args=(bcfg, child), daemon=True)
-            w.start()
-            workers.append((w, parent))
-            for _w, conn in workers:
-                if not conn.poll(180):
-                    raise RuntimeError("a load worker did not connect its vehicles in 180 s")
-                kind, info = conn.recv()
-                if kind != "ready":
-                    raise RuntimeError(f"load worker failed: {info}")
+            load.start(bulk_main, {"host": "127.0.0.1", "port": hermes[0][1], "rate": RATE, "names": names})
+            load.ready(180.0)
             t_start = time.time() + warmup
             t_end = t_start + window
-            for _w, conn in workers:
-                conn.send((t_start, t_end))
+            load.go(t_start, t_end)
             time.sleep(max(0.0, t_start - time.time()))
             pids = [p.pid for p, _ in hermes]
             cpu0 = [proc_cpu(pid) for pid in pids]
@@ -88,19 +75,9 @@ def run_sites(
             time.sleep(max(0.0, t_end - time.time()))
             cpu1 = [proc_cpu(pid) for pid in pids]
             nats1 = proc_cpu(server.proc.pid) if server is not None and server.proc is not None else 0.0
-            results = []
-            for _w, conn in workers:
-                if not conn.poll(60):
-                    raise RuntimeError("a load worker did not report")
-                kind, info = conn.recv()
-                if kind != "done":
-                    raise RuntimeError(f"load worker failed: {info}")
-                results.append(info)
+            results = load.results()
         finally:
-            for w, _conn in workers:
-                w.join(timeout=10)
-                if w.is_alive():
-                    w.kill()
+            load.stop()
             for p, _port in hermes:
                 p.send_signal(signal.SIGTERM)
             for p, _port in hermes:

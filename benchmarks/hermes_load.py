@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import base64
+import multiprocessing as mp
 import os
 import socket
 import time
@@ -598,3 +599,49 @@ def bulk_main(cfg: dict[str, Any], conn: Any) -> None:
         conn.send(("done", result))
     except Exception as exc:  # report, do not hang the parent
         conn.send(("error", repr(exc)))
+
+
+class LoadWorkers:
+    """The load generator's processes (probes, bulk fleets), spawned, started together, and collected."""
+
+    def __init__(self) -> None:
+        self._ctx = mp.get_context("spawn")
+        self.workers: list[tuple[Any, Any]] = []
+
+    def start(self, target: Any, cfg: dict[str, Any]) -> None:
+        """A process running ``target(cfg, conn)`` (:func:`worker_main` or :func:`bulk_main`)."""
+        parent, child = self._ctx.Pipe()
+        w = self._ctx.Process(target=target, args=(cfg, child), daemon=True)
+        w.start()
+        self.workers.append((w, parent))
+
+    def ready(self, timeout: float, why: str = "") -> None:
+        """Wait until every worker has connected its vehicles."""
+        for _w, conn in self.workers:
+            if not conn.poll(timeout):
+                raise RuntimeError(f"a load worker did not connect its vehicles in {timeout:.0f} s")
+            kind, info = conn.recv()
+            if kind != "ready":
+                raise RuntimeError(f"load worker failed: {info}{why}")
+
+    def go(self, t_start: float, t_end: float) -> None:
+        for _w, conn in self.workers:
+            conn.send((t_start, t_end))
+
+    def results(self, timeout: float = 60.0) -> list[dict[str, Any]]:
+        """Every worker's report, in the order they were started."""
+        out = []
+        for _w, conn in self.workers:
+            if not conn.poll(timeout):
+                raise RuntimeError("a load worker did not report")
+            kind, info = conn.recv()
+            if kind != "done":
+                raise RuntimeError(f"load worker failed: {info}")
+            out.append(info)
+        return out
+
+    def stop(self) -> None:
+        for w, _conn in self.workers:
+            w.join(timeout=10)
+            if w.is_alive():
+                w.kill()
