@@ -601,8 +601,11 @@ async def test_handover_keeps_node_id_and_place(nats: NatsServer) -> None:
         cars = [await Car(a.url, "P").start(), await Car(a.url, "Q").start(), await Car(b.url, "R").start()]
         try:
             await until(lambda: all(sees_all(c, 3) for c in cars), 5, "every car sees the three")
+            # the place each vehicle has in the group: the order the owner lists them in (which site's status
+            # came first decides it), the same in every vehicle's update
             order = [e.sender_stamp for e in cars[0].latest().envelopes[1:]]
-            assert order == [c.node_id for c in cars]
+            assert sorted(order) == sorted(c.node_id for c in cars)
+            names = [s.whoami for s in cars[0].latest().statuses]
             q = cars[1]
             epoch = q.latest().tu.serverEpoch
             for target in (b, a, b):  # to the other site, back, and away again: always the same place
@@ -612,13 +615,15 @@ async def test_handover_keeps_node_id_and_place(nats: NatsServer) -> None:
                 await until(lambda: all(sees_all(c, 3) for c in cars), 3, "every car sees the three again")
                 for c in cars:
                     assert [e.sender_stamp for e in c.latest().envelopes[1:]] == order, c.whoami
-                    assert [s.whoami for s in c.latest().statuses] == ["P", "Q", "R"]
+                    assert [s.whoami for s in c.latest().statuses] == names
             assert all(c.latest().tu.serverEpoch == epoch for c in cars)  # the owner never changed
             # a vehicle that leaves and does not come back is gone from everyone's next updates
             await cars[2].stop()
             t_left = time.time()
             await until(
-                lambda: all([s.whoami for s in c.latest().statuses] == ["P", "Q"] for c in cars[:2]),
+                lambda: all(
+                    [s.whoami for s in c.latest().statuses] == [w for w in names if w != "R"] for c in cars[:2]
+                ),
                 0.5,
                 "R gone at every site",
             )
