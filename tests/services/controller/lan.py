@@ -69,6 +69,10 @@ class LanStandIn:
     publish_gnss: bool = True
     publish_can: bool = True
     link_status: int | None = 1  # None: publish no LinkStatus
+    #: the own vehicle moves at its speed between publications (its fixes agree with its wheels); else it stands
+    #: where it is while its wheels say v, which the controller's odometry check flags after a second
+    moving: bool = False
+    _t_published: float = 0.0
     server_epoch: int = 1
     global_sequence: int = 0
     received: dict[str, list[Received]] = field(default_factory=dict)
@@ -197,6 +201,9 @@ class LanStandIn:
 
     def publish_once(self) -> None:
         now = time.time()
+        if self.moving and self._t_published:
+            self.own.p += self.own.v * (now - self._t_published)
+        self._t_published = now
         self.global_sequence += 1
         if self.publish_gnss:
             self.send_gnss(now)

@@ -49,7 +49,7 @@ def test_main_runs_publishes_and_fills_the_health_record(cid: int, run: Any, tmp
         inter = Intersection.load(INTERSECTION_FILE)
         own, nbs = paper_vehicles()
         async with OD4Session(cid, mcast_if="127.0.0.1") as od4:
-            lan = LanStandIn(od4, inter, own, nbs).start()
+            lan = LanStandIn(od4, inter, own, nbs, moving=True).start()
             try:
                 st = await lan.wait_state(lambda m: m.mode == Mode.COOPERATIVE and m.platoonRank == 1, timeout=15)
                 assert st.env.sender_stamp == 9 and st.msg.platoonSize == 3
@@ -91,7 +91,7 @@ def test_main_runs_publishes_and_fills_the_health_record(cid: int, run: Any, tmp
     # INFO lines: lifecycle and every mode change
     # (the first fix may come before the first LinkStatus: idle -> fallback -> cooperative is legitimate)
     assert "XC90: mode idle -> " in err and "-> cooperative: " in err
-    assert "mode cooperative -> fallback: link inactive" in err
+    assert "mode cooperative -> fallback: link inactive" in err, [ln for ln in err.splitlines() if " mode " in ln]
     assert "stopped" in err
 
 
