@@ -54,7 +54,7 @@ def program(data_types: Iterable[int]) -> list[Insn]:
     """The filter (code, jt, jf, k) that passes frames of ``data_types`` and anything it does not recognise
     (no types: it drops every frame it recognises)."""
     ids = sorted(set(data_types))
-    if len(ids) > MAX_TYPES or (ids and (ids[0] < 0 or ids[-1] > MAX_TYPE_ID)):
+    if not expressible(ids):
         raise ValueError(f"a filter takes up to {MAX_TYPES} dataTypes in 0..{MAX_TYPE_ID}, got {ids[:5]}...")
     head: list[Insn] = [
         (_LD_W_LEN, 0, 0, 0),
