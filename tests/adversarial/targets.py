@@ -172,12 +172,27 @@ def run_target(target: Target, n: int, *, slow_s: float = 0.050, keep: int = 5) 
 
 
 GC_EVERY = 1000
+# An input over the limit is timed again, after the run, RETIMES times, and its time is the least of them: on
+# a virtual machine a vCPU the host takes away still runs the guest's thread clock, so one measurement of
+# 100 ms CPU on a 30-byte Envelope is the host's doing, while an input that is slow every time stays slow.
+RETIMES = 3
+RETIME_AT_MOST = 50  # beyond that, the target is slow: the rest stand as measured
+
+
+def _time_one(target: Target, data: Any) -> float:
+    t0 = time.thread_time()
+    try:
+        target.feed(data)
+    except Exception:  # counted in the run; here only the time matters
+        pass
+    return time.thread_time() - t0
 
 
 def _run(target: Target, n: int, slow_s: float, keep: int) -> FuzzResult:
     r = FuzzResult(target.name)
     allowed = target.allowed
     total = 0.0
+    over: list[tuple[str, Any, float]] = []  # inputs over slow_s, to be timed again
     cpu = time.thread_time
     wall = time.perf_counter
     for i in range(n):
@@ -200,10 +215,10 @@ def _run(target: Target, n: int, slow_s: float, keep: int) -> FuzzResult:
         total += w
         if w > r.max_wall_s:
             r.max_wall_s = w
-        if dt_s > r.max_s:
+        if dt_s > slow_s and len(over) < RETIME_AT_MOST:
+            over.append((kind, data, dt_s))
+        elif dt_s > r.max_s:
             r.max_s, r.max_kind = dt_s, kind
-        if dt_s > slow_s and len(r.slow) < keep:
-            r.slow.append(f"{kind}: {dt_s * 1e3:.1f} ms on {target.describe(data)[:200]}")
         if i % target.valid_every == 0:
             r.valid += 1
             try:
@@ -217,6 +232,13 @@ def _run(target: Target, n: int, slow_s: float, keep: int) -> FuzzResult:
                 r.lost.append(f"after input {i} ({kind}): {problem}")
             elif problem is not None:
                 r.lost.append("...")
+    for kind, data, first_s in over:
+        dt_s = min(first_s, *(_time_one(target, data) for _ in range(RETIMES)))
+        if dt_s > r.max_s:
+            r.max_s, r.max_kind = dt_s, kind
+        if dt_s > slow_s and len(r.slow) < keep:
+            shown = target.describe(data)[:200]
+            r.slow.append(f"{kind}: {dt_s * 1e3:.1f} ms (first {first_s * 1e3:.1f} ms) on {shown}")
     r.inputs = n
     r.seconds = total
     r.valid += target.inline_valid

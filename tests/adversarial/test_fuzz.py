@@ -15,10 +15,12 @@ splices) and random bytes, from a fixed seed, so a failure is the same on every 
 from __future__ import annotations
 
 import os
+import time
+from collections import Counter
 
 import pytest
 
-from tests.adversarial.targets import TARGETS, FuzzResult, run_target
+from tests.adversarial.targets import TARGETS, FuzzResult, Target, run_target
 
 INPUTS = int(os.environ.get("FUZZ_INPUTS", "100000"))
 SEED = int(os.environ.get("FUZZ_SEED", "20261215"))
@@ -99,3 +101,34 @@ def test_the_mutations_reach_every_layer() -> None:
         r = result(name)
         kinds = set(r.kinds)
         assert {"bitflip", "truncate", "random"} <= kinds, (name, kinds)
+
+
+class _Burner(Target):
+    """Inputs 0..n: input ``slow`` burns 60 ms of CPU every time it is fed, input ``once`` only the first."""
+
+    name = "burner"
+
+    def __init__(self, slow: int, once: int) -> None:
+        super().__init__(0)
+        self.i = -1
+        self.slow, self.once = slow, once
+        self.fed: Counter[int] = Counter()
+
+    def next_input(self) -> tuple[str, int]:
+        self.i += 1
+        return "n", self.i
+
+    def feed(self, data: int) -> None:
+        self.fed[data] += 1
+        if data == self.slow or (data == self.once and self.fed[data] == 1):
+            end = time.thread_time() + 0.060
+            while time.thread_time() < end:
+                pass
+
+
+def test_an_input_slow_every_time_is_found_and_a_one_off_stall_is_not() -> None:
+    """The harness' own rule: the stall of a vCPU the host took away is not a finding, a slow decoder is."""
+    r = run_target(_Burner(slow=-1, once=7), 50, slow_s=SLOW_S)
+    assert r.max_s < SLOW_S and not r.slow, r.slow
+    r = run_target(_Burner(slow=7, once=-1), 50, slow_s=SLOW_S)
+    assert r.max_s >= SLOW_S and len(r.slow) == 1 and r.slow[0].startswith("n: 6"), r.slow
