@@ -22,7 +22,6 @@ from services.common import lan
 from services.common.canbus.flags import add_can_args, can_config_from_args, mapping_from_args
 from services.common.canbus.mapping import CanMapping, MappingError
 from services.common.canbus.port import CanBusConfig, CanConfigError, CanPort
-from services.common.health import write_when_healthy
 from services.common.runtime import Component, ConfigError, Health, add_od4_args, run_service, service_parser
 
 if TYPE_CHECKING:
@@ -163,11 +162,7 @@ async def run(args: argparse.Namespace, stop: asyncio.Event, health: Health) -> 
     )
     health.counter_sources.append(lambda: proxy.counters)
     health.status_source = proxy.health
-    ready = asyncio.create_task(write_when_healthy(health), name="health ready")
-    try:
-        await proxy.run(stop)
-    finally:
-        ready.cancel()
+    await proxy.run(stop)
     return 0
 
 

@@ -11,17 +11,10 @@ import json
 import os
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-if TYPE_CHECKING:
-    from services.common.runtime import Health
-
-__all__ = ["check_health", "default_health_file", "health_main", "write_when_healthy"]
-
-#: how often :func:`write_when_healthy` looks at a starting service
-READY_POLL_S = 0.01
+__all__ = ["check_health", "default_health_file", "health_main"]
 
 
 def default_health_file(service: str) -> Path:
@@ -53,26 +46,3 @@ def health_main(argv: Sequence[str] | None = None) -> int:
     ok, why = check_health(path, args.max_age)
     print(why)
     return 0 if ok else 1
-
-
-async def write_when_healthy(health: Health, *, timeout: float = 5.0) -> bool:
-    """Write ``health``'s record the moment its status source first says ok (at most ``timeout`` s from now).
-
-    The runtime writes the record about once a second, and a service's first one is written before it is
-    up (not ok); without this the record said ok up to a second after the service was.  True if it did.
-    """
-    import asyncio
-
-    source: Callable[[], tuple[bool, str]] | None = health.status_source
-    loop = asyncio.get_running_loop()
-    deadline = loop.time() + timeout
-    while loop.time() < deadline:
-        try:
-            ok = source()[0] if source is not None else health.ok
-        except Exception:  # Health.write reports a broken source; this only waits
-            ok = False
-        if ok:
-            health.write()
-            return True
-        await asyncio.sleep(READY_POLL_S)
-    return False

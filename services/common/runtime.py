@@ -55,6 +55,8 @@ class ConfigError(ValueError):
 
 
 EVENT_LOOPS = ("asyncio", "uvloop")
+READY_POLL_S = 0.01  # how often Health.run looks at a starting service's status source
+READY_TIMEOUT_S = 5.0  # and for how long, at most
 
 
 def service_parser(prog: str, description: str, *, event_loop: str = "asyncio") -> argparse.ArgumentParser:
@@ -240,10 +242,35 @@ class Health:
         except OSError as exc:
             log.debug("cannot write health file %s: %s", self.path, exc)
 
-    async def run(self, period: float = 1.0) -> None:
+    def _source_ok(self) -> bool:
+        """Whether the status source says ok now (False: no source yet, or a broken one; write reports it)."""
+        if self.status_source is None:
+            return False
+        try:
+            return bool(self.status_source()[0])
+        except Exception:
+            return False
+
+    async def run(self, period: float = 1.0, *, ready_timeout: float = READY_TIMEOUT_S) -> None:
+        """Write the record every ``period`` s; while the service starts (at most ``ready_timeout`` s), also
+        the moment its status source first says ok, so that the record says ok when the service is, not up to
+        a period later (the first record is written before the service is up)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + ready_timeout
+        self.write()
+        next_at = loop.time() + period
+        while loop.time() < deadline:
+            await asyncio.sleep(READY_POLL_S)
+            ready = self._source_ok()
+            if ready or loop.time() >= next_at:
+                self.write()
+                next_at = loop.time() + period
+            if ready:
+                break
         while True:
+            await asyncio.sleep(max(0.0, next_at - loop.time()))
             self.write()
-            await asyncio.sleep(period)
+            next_at = loop.time() + period
 
 
 class Component:

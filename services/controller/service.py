@@ -28,7 +28,6 @@ from typing import Any
 
 from services.common import lan
 from services.common.geometry import Intersection, IntersectionError
-from services.common.health import write_when_healthy
 from services.common.runtime import ConfigError, Health, add_od4_args, run_service, service_parser
 from services.controller.core import ControllerConfig
 from services.controller.law import LawConfig, LawError
@@ -317,11 +316,7 @@ async def run(args: argparse.Namespace, stop: asyncio.Event, health: Health) -> 
     health.counter_sources.append(lambda: node.counters)
     health.counter_sources.append(node.status)
     health.status_source = node.health
-    ready = asyncio.create_task(write_when_healthy(health), name="health ready")
-    try:
-        await node.run(stop)
-    finally:
-        ready.cancel()
+    await node.run(stop)
     return 0
 
 

@@ -21,7 +21,6 @@ from typing import Any
 from odvd import TimeStamp, typed
 from odvd.session import OD4Session
 from odvd.types.opendlv_proxy import GeodeticHeadingReading, GeodeticWgs84Reading, GroundSpeedReading
-from services.common.health import write_when_healthy
 from services.common.nmea import MAX_LINE, LineFramer
 from services.common.runtime import ConfigError, Health, add_od4_args, run_service, service_parser
 from services.gnss_proxy.core import Heading, NmeaDecoder, Position, Reading, Speed
@@ -226,13 +225,10 @@ async def run(args: argparse.Namespace, stop: asyncio.Event, health: Health) -> 
     )
     health.counter_sources.append(lambda: proxy.counters)
     health.status_source = proxy.health
-    ready = asyncio.create_task(write_when_healthy(health), name="health ready")
     try:
         await proxy.run(stop)
     except SourceError as exc:
         raise ConfigError(str(exc)) from exc
-    finally:
-        ready.cancel()
     return 0
 
 
