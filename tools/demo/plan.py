@@ -20,16 +20,29 @@ __all__ = [
     "OPENDLV_GNSS",
     "DemoPlan",
     "LinkShape",
+    "SitePlan",
     "VehiclePlan",
     "child_commands",
     "hermes_command",
     "law_flags",
+    "nats_command",
     "plan_demo",
 ]
 
 CAN_GROUP = "239.74.163.2"
 CAN_PORT_BASE = 43100  # + CID: each vehicle its own CAN bus
 SIM_START_DELAY_S = 3.0  # real seconds from the simulators' release to the vehicles' start (gnss_proxy connects)
+MAX_SITES = 8
+
+
+@dataclass(frozen=True)
+class SitePlan:
+    """One Hermes site of a ``--sites N`` demo: its name in the cluster, its port on 127.0.0.1 (0: any) and
+    the vehicles attached to it."""
+
+    name: str
+    port: int
+    whoamis: tuple[str, ...]
 
 
 @dataclass(frozen=True)
@@ -94,6 +107,23 @@ class DemoPlan:
     link: LinkShape = LinkShape()
     #: the real OpenDLV GNSS proxy (opendlv-device-gps-nmea) in place of ``cic gnss-proxy``, if set
     gnss_binary: Path | None = None
+    #: with more than one, every site its own ``cic hermes --nats --site``, all on one nats-server
+    sites: tuple[SitePlan, ...] = ()
+    nats_port: int = 0
+
+    @property
+    def multi_site(self) -> bool:
+        return len(self.sites) > 1
+
+    @property
+    def nats_url(self) -> str:
+        return f"nats://127.0.0.1:{self.nats_port}"
+
+    def site_of(self, whoami: str) -> SitePlan:
+        return next(s for s in self.sites if whoami in s.whoamis)
+
+    def hermes_log(self, site: SitePlan | None = None) -> Path:
+        return self.out / ("hermes.log" if site is None or not self.multi_site else f"hermes-{site.name}.log")
 
     @property
     def gnss(self) -> str:
@@ -143,7 +173,12 @@ def plan_demo(
     law_overrides: dict[str, Any] | None = None,
     link: LinkShape | None = None,
     gnss_binary: Path | None = None,
+    sites: int = 1,
 ) -> DemoPlan:
+    """``sites``: the number of Hermes sites; vehicle k is attached to site k mod ``sites`` (``e1``, ``e2``, ...),
+    the first site on ``port``, the others on any free port."""
+    if not 1 <= sites <= MAX_SITES:
+        raise ValueError(f"--sites must be in 1..{MAX_SITES}, got {sites}")
     vehicles = []
     for i, vs in enumerate(scenario.vehicles):
         cid = cid_base + i
@@ -157,6 +192,12 @@ def plan_demo(
     flags = law_flags(law_overrides or {})
     if gnss_binary is not None and time_scale != 1.0:
         raise ValueError(f"{OPENDLV_GNSS} runs on the real clock: the demo with it needs --time-scale 1")
+    site_plans: tuple[SitePlan, ...] = ()
+    if sites > 1:
+        site_plans = tuple(
+            SitePlan(f"e{k + 1}", port if k == 0 else 0, tuple(v.whoami for v in vehicles[k::sites]))
+            for k in range(sites)
+        )
     return DemoPlan(
         scenario_file.resolve(),
         inter,
@@ -167,24 +208,46 @@ def plan_demo(
         flags,
         link or LinkShape(),
         gnss_binary,
+        site_plans,
+        free_port() if site_plans else 0,
     )
 
 
-def hermes_command(plan: DemoPlan, log_file: Path, health_file: Path) -> list[str]:
+def hermes_command(plan: DemoPlan, log_file: Path, health_file: Path, *, site: SitePlan | None = None) -> list[str]:
     """The ``cic hermes`` argv of a demo: on 127.0.0.1 at the plan's port, with its intersection for the
-    monitor page."""
-    return [
+    monitor page; with ``site``, that site of the cluster on the plan's nats-server, at the site's port."""
+    argv = [
         "hermes",
         "--host",
         "127.0.0.1",
         "--port",
-        str(plan.hermes_port),
+        str(plan.hermes_port if site is None else site.port),
         "--intersection",
         str(plan.intersection_file),
         "--log",
         str(log_file),
         "--health-file",
         str(health_file),
+    ]
+    if site is not None:
+        argv += ["--nats", plan.nats_url, "--site", site.name]
+    return argv
+
+
+def nats_command(plan: DemoPlan, binary: Path) -> list[str]:
+    """The nats-server argv of a ``--sites`` demo: on 127.0.0.1 only, JetStream on (the sites' leases and
+    whoami registry), its store in the output folder."""
+    return [
+        str(binary),
+        "-a",
+        "127.0.0.1",
+        "-p",
+        str(plan.nats_port),
+        "-n",
+        "cic-demo",
+        "-js",
+        "-sd",
+        str(plan.out / "nats"),
     ]
 
 
