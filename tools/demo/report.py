@@ -24,12 +24,15 @@ def _expected_order(scenario: Any) -> list[str]:
     return list(virtual_platoon_order(infos))
 
 
-def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True) -> dict[str, Any]:
+def analyse(
+    scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True, sites: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """metrics.json and the figures from the recordings; returns the metrics.
 
     The analysis is ``cic report --scenario``'s (:mod:`tools.analysis.report`: the same reading, the same
     identification of each recording's vehicle, the same metrics and figures); the run's own facts are added
-    (the emulated link, wall time, time scale, the expected order, each vehicle's CID)."""
+    (the emulated link, wall time, time scale, the expected order, each vehicle's CID and, with ``sites``,
+    its Hermes site and what NATS added to the state RTT, :func:`tools.demo.sites.nats_extra`)."""
     from services.controller.law import LawConfig
     from tools.analysis.report import analyse_recordings, identify, read_tracks
 
@@ -48,17 +51,22 @@ def analyse(scenario: Any, plan: DemoPlan, *, wall_s: float, plots: bool = True)
         **common,
         "gnss_proxy": plan.gnss,
         "comm": {
-            "hermes": "cic hermes (local)",
+            "hermes": "cic hermes (local)"
+            if sites is None
+            else f"{sites['count']} cic hermes sites on one nats-server (local)",
             "link": {**dataclasses.asdict(plan.link), "emulated": plan.link.emulated},
             **common["comm"],
         },
         "wall_time_s": round(wall_s, 3),
         "time_scale": plan.time_scale,
         "expected_order": _expected_order(scenario),
-        "hermes_log": "hermes.log",
+        "hermes_log": plan.hermes_log().name if sites is None else sites["hermes_logs"][0],
     }
+    if sites is not None:
+        metrics["sites"] = sites
     for v in plan.vehicles:
-        metrics["vehicles"][v.whoami] = {"cid": v.cid, **metrics["vehicles"][v.whoami]}
+        site = {"site": plan.site_of(v.whoami).name} if plan.multi_site else {}
+        metrics["vehicles"][v.whoami] = {"cid": v.cid, **site, **metrics["vehicles"][v.whoami]}
     text = json.dumps(metrics, indent=2, allow_nan=False)  # strict JSON, as cic report writes it
     (plan.out / "metrics.json").write_text(text, encoding="utf-8")
     return metrics
