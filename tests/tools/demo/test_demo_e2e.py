@@ -293,3 +293,78 @@ def test_the_demo_with_the_real_opendlv_gnss_proxy_in_every_vehicle(tmp_path: Pa
     span = {o["vehicle"]: o["exit_s"] - o["enter_s"] for o in metrics["ca_occupancy"]}
     for o in got["ca_occupancy"]:
         assert o["exit_s"] - o["enter_s"] == pytest.approx(span[o["vehicle"]], abs=0.1), o
+
+
+def _sequences_on_the_lan(rec: Path) -> list[tuple[int, int]]:
+    """(serverEpoch, globalSequence) of every cic.LinkStatus comm_5g put on the vehicle's LAN, in order."""
+    from odvd import default_message_set
+    from odvd.rec import read_recording
+
+    ms = default_message_set()
+    link_status = ms.id_of("cic.LinkStatus")
+    out = []
+    for env in read_recording(rec):
+        if env.data_type == link_status:
+            msg = ms.unpack(env)
+            if int(msg.serverEpoch):  # 0: no update yet
+                out.append((int(msg.serverEpoch), int(msg.globalSequence)))
+    return out
+
+
+@pytest.mark.timeout(120)
+def test_the_demo_over_three_hermes_sites_on_nats_crosses_as_with_one(tmp_path: Path) -> None:
+    """``cic demo --sites 3``: a real nats-server on 127.0.0.1 and three ``cic hermes --nats --site`` processes,
+    each vehicle attached to its own site.  The paper's claim must hold as with one Hermes (PASS, settled
+    before the conflict area, the expected order); each site had its own vehicle only; on every vehicle's LAN
+    the traffic updates' serverEpoch never went back, nor globalSequence within an epoch; and metrics.json
+    has the extra state RTT that NATS added, as measured on the run."""
+    out = tmp_path / "demo"
+    t0 = time.monotonic()
+    proc = _demo(out, 220, "--no-monitor", "--sites", "3", time_scale=2.0)
+    stdout, stderr = proc.communicate(timeout=100)
+    wall = time.monotonic() - t0
+    print(f"cic demo --sites 3: {wall:.1f} s wall time")
+    assert proc.returncode == 0, f"exit {proc.returncode}\n{stdout[-3000:]}\n{stderr[-3000:]}"
+    assert "PASS" in stdout and "settled before the conflict area" in stdout, stdout[-2000:]
+    assert "3 Hermes sites on nats-server nats://127.0.0.1:" in stdout
+    assert "extra state RTT through NATS p50" in stdout
+
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["crossing_order"] == EXPECTED == metrics["expected_order"]
+    assert metrics["ca_conflicts"] == 0 and metrics["settled_before_ca"]
+    assert metrics["min_gap_at_ca_entry_m"] >= metrics["law"]["r"]
+    assert 19.0 <= metrics["comm"]["update_rate_hz_measured"] <= 21.0
+    sites = metrics["sites"]
+    where = {"FH16": "e1", "XC90": "e2", "S90": "e3"}
+    assert sites["count"] == 3 and sites["vehicles"] == where and sites["probe_errors"] == []
+    assert {w: v["site"] for w, v in metrics["vehicles"].items()} == where
+    (owner,) = sites["updates_by_owner"]  # one owner all along: no takeover in a healthy run
+    through_nats = [w for w, s in where.items() if s != owner]
+    assert sorted(sites["by_vehicle"]) == sorted(through_nats)
+    extra = sites["extra_state_rtt_ms"]
+    # measured: as many statuses as the vehicles through NATS sent over the run, each a positive hop
+    assert extra["samples"] >= 0.8 * 20 * len(through_nats) * metrics["first_ca_entry_s"]
+    assert 0.0 < extra["p50"] <= extra["p99"] <= extra["max"] < 1000.0
+    assert all(h["p50"] > 0.0 for h in sites["update_hop_ms"].values())
+    # the owner's own vehicle never crosses NATS: its statuses make their tick as at one Hermes
+    own = sites["owner_site_statuses_that_missed_a_tick"]
+    assert own["of"] > 100 and own["missed"] <= 0.01 * own["of"], own
+
+    # each site's log: the vehicle attached there subscribed there, and nowhere else
+    for site, log_name in zip(("e1", "e2", "e3"), sites["hermes_logs"], strict=True):
+        assert log_name == f"hermes-{site}.log"
+        events = [json.loads(line) for line in (out / log_name).read_text().splitlines() if line.strip()]
+        assert [e["whoami"] for e in events if e.get("event") == "subscribe"] == [
+            w for w, s in where.items() if s == site
+        ]
+
+    # every vehicle's LAN: updates of one increasing globalSequence within each epoch, epochs never back
+    for w in EXPECTED:
+        seqs = _sequences_on_the_lan(out / f"{w}.rec")
+        assert len(seqs) > 100, w
+        for (e0, s0), (e1, s1) in zip(seqs, seqs[1:], strict=False):
+            assert e1 >= e0, f"{w}: serverEpoch went back from {e0} to {e1}"
+            assert e1 > e0 or s1 >= s0, f"{w}: globalSequence went back from {s0} to {s1} in epoch {e0}"
+        assert seqs[-1][1] - seqs[0][1] > 20 * 10, w  # the sequence moved on: updates all along
+
+    assert not _processes_naming(str(out)), "children (nats-server, the sites) outlived the demo"
