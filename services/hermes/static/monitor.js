@@ -1,10 +1,14 @@
 // Hermes Traffic Monitor: a live view of /v1/monitor (JSON, one object per intersection group per tick).
 // No libraries, no network but Hermes itself.  Every string from the wire goes through textContent.
+// A site of a Hermes cluster (--nats) says which site it is, which site owns the intersection, whether it
+// is cut off from NATS, and for each vehicle the sites it is connected at: the page then shows the vehicles
+// of every site ("all sites") or those of one site (?site=NAME, or the selector).
 "use strict";
 (function () {
   const params = new URLSearchParams(location.search);
   const token = params.get("token") || "";
   let selected = params.get("intersection") || "";
+  let siteFilter = params.get("site") || "";  // "": all sites
   let guessed = false;  // selected is only the first group an update came for: a configured one wins
   const TYPES = ["unknown", "car", "truck", "bus", "emergency"];
   const AUTOMATION = ["unknown", "autonomous", "human"];
@@ -16,6 +20,9 @@
   const arrivals = [];             // receipt times of the selected group's updates
   const $ = (id) => document.getElementById(id);
   const select = $("group");
+  const siteSelect = $("site");
+  const siteNames = new Set();
+  let clusterMode = false;  // a site of a cluster: its documents name it
   let colourOf = new Map();
 
   function authHeaders() { return token ? { Authorization: "Bearer " + token } : {}; }
@@ -42,6 +49,28 @@
   }
   select.addEventListener("change", () => { selected = select.value; guessed = false; arrivals.length = 0; rtt.clear(); draw(); });
 
+  function noteSites(doc) {
+    if (typeof doc.site !== "string") return;  // a single Hermes: no sites
+    clusterMode = true;
+    document.body.classList.add("cluster");
+    const names = [doc.site, doc.owner];
+    for (const v of doc.vehicles || []) for (const s of v.sites || []) names.push(s);
+    let added = false;
+    for (const n of names) {
+      if (typeof n === "string" && n && !siteNames.has(n)) { siteNames.add(n); added = true; }
+    }
+    if (siteFilter && !siteNames.has(siteFilter)) { siteNames.add(siteFilter); added = true; }
+    if (!added) return;
+    const keep = siteSelect.options[0];
+    const opts = [...siteNames].sort().map((n) => {
+      const o = document.createElement("option"); o.value = n; o.textContent = n; return o;
+    });
+    siteSelect.replaceChildren(keep, ...opts);
+    siteSelect.value = siteFilter;
+  }
+  siteSelect.addEventListener("change", () => { siteFilter = siteSelect.value; draw(); });
+  const atSite = (v) => !clusterMode || !siteFilter || (v.sites || []).includes(siteFilter);
+
   function connect() {
     const q = new URLSearchParams();
     if (token) q.set("token", token);
@@ -60,6 +89,7 @@
       groups.set(doc.intersection, doc);
       if (!selected) { selected = doc.intersection; guessed = true; }
       if (isNew) refreshSelect();
+      noteSites(doc);
       if (doc.intersection === selected) onUpdate(doc);
     };
   }
@@ -92,7 +122,13 @@
   function draw() {
     const doc = groups.get(selected);
     const geo = geometry.get(selected);
-    $("nodes").textContent = doc ? String(doc.connectedNodes) : "0";
+    const vehicles = doc ? (doc.vehicles || []).filter(atSite) : [];
+    // the group's connected nodes; of one site's vehicles, those of them that are active
+    $("nodes").textContent = !doc ? "0" : clusterMode && siteFilter ? String(vehicles.filter((v) => v.active).length) : String(doc.connectedNodes);
+    const cluster = doc && typeof doc.site === "string";
+    $("here").textContent = cluster ? doc.site : "-";
+    $("owner").textContent = cluster ? doc.owner || "none" : "-";
+    $("cutoff").textContent = cluster && doc.cutOff ? "cut off from NATS" : "";
     $("seq").textContent = doc ? String(doc.globalSequence) : "-";
     $("epoch").textContent = doc ? String(doc.serverEpoch) : "-";
     $("rate-set").textContent = doc ? "(set " + doc.rate + ")" : "";
@@ -103,11 +139,10 @@
     if (ctl.priorityVehicle) parts.push("priority " + ctl.priorityVehicle);
     if (ctl.forcedOrder && ctl.forcedOrder.length) parts.push("order " + ctl.forcedOrder.join(" > "));
     $("control").textContent = parts.join(", ");
-    const vehicles = doc ? doc.vehicles || [] : [];
     vehicles.forEach((v, i) => { if (!colourOf.has(v.whoami)) colourOf.set(v.whoami, COLOURS[colourOf.size % COLOURS.length]); });
     drawMap(vehicles, geo);
     drawTable(vehicles);
-    drawRtt();
+    drawRtt(new Set(vehicles.map((v) => v.whoami)));
   }
 
   function centreOf(vehicles, geo) {
@@ -152,7 +187,8 @@
       g.lineTo(-wid / 2 + 1, -len / 2 + wid); g.closePath(); g.fill();
       g.restore();
       g.fillStyle = v.active ? "#1d232b" : "#9aa3ad";
-      g.fillText(v.whoami, X(e) + 7, Y(n) - 7);
+      const where = !siteFilter && v.sites && v.sites.length ? " @" + v.sites.join(",") : "";
+      g.fillText(v.whoami + where, X(e) + 7, Y(n) - 7);
     });
   }
 
@@ -176,18 +212,20 @@
       cell(tr, Number(v.latency).toFixed(1));
       cell(tr, String(v.localSequence));
       cell(tr, MODES[v.controlMode] || String(v.controlMode));
+      cell(tr, (v.sites || []).join(", "));
+      tr.lastChild.className = "site-only";
       tr.firstChild.style.borderLeft = "6px solid " + (colourOf.get(v.whoami) || "#999");
       rows.push(tr);
     }
     tbody.replaceChildren(...rows);
   }
 
-  function drawRtt() {
+  function drawRtt(shown) {
     const cv = $("rtt"), g = cv.getContext("2d"), W = cv.width, H = cv.height, L = 40, B = 18;
     g.clearRect(0, 0, W, H);
     const t1 = Date.now() / 1000, t0 = t1 - 30;
     let ymax = 10;
-    for (const s of rtt.values()) for (const [, y] of s) ymax = Math.max(ymax, y * 1.15);
+    for (const [who, s] of rtt) if (shown.has(who)) for (const [, y] of s) ymax = Math.max(ymax, y * 1.15);
     g.strokeStyle = "#e3e6ea"; g.fillStyle = "#555"; g.font = "11px system-ui";
     for (let i = 0; i <= 4; i++) {
       const y = H - B - ((H - B - 6) * i) / 4;
@@ -197,6 +235,7 @@
     g.fillText("-30 s", L, H - 4); g.fillText("now", W - 24, H - 4);
     const legend = $("rtt-legend"); const items = [];
     for (const [who, s] of rtt) {
+      if (!shown.has(who)) continue;
       g.strokeStyle = colourOf.get(who) || "#999"; g.lineWidth = 1.5; g.beginPath();
       s.forEach(([t, y], i) => {
         const X = L + ((t - t0) / 30) * (W - L), Y = H - B - (y / ymax) * (H - B - 6);

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import json
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -166,7 +167,7 @@ FLEET = (  # the paper's scenario: whoami, type, automation, path, length, p0, v
 
 
 async def run_fleet(
-    url: str,
+    url: str | Mapping[str, str],
     intersection_file: str,
     stop: asyncio.Event,
     *,
@@ -174,12 +175,20 @@ async def run_fleet(
     intersection: str = "astazero",
     speedup: float = 1.0,
 ) -> None:
-    """Drive the three vehicles of the paper's scenario along their paths until ``stop`` is set."""
+    """Drive the three vehicles of the paper's scenario along their paths until ``stop`` is set; ``url``:
+    Hermes' for all of them, or each whoami's (sites of a cluster)."""
     from services.common.geometry import Intersection
 
     inter = Intersection.load(intersection_file)
     links = [
-        VehicleLink(url, w, intersection=intersection, vehicle_type=t, automation=a, length=ln)
+        VehicleLink(
+            url if isinstance(url, str) else url[w],
+            w,
+            intersection=intersection,
+            vehicle_type=t,
+            automation=a,
+            length=ln,
+        )
         for w, t, a, _p, ln, _p0, _v0 in FLEET
     ]
     for link in links:
