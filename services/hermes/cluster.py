@@ -529,6 +529,7 @@ class ClusterHub(Hub):
 
     def tick(self) -> int:
         seq, ts_us = self._tick_stamp()
+        tick_mono = self.mono()
         self._sweep_tick += 1
         if self._sweep_tick >= self.rate:
             self._sweep_tick = 0
@@ -571,7 +572,7 @@ class ClusterHub(Hub):
                 self.transport.fanout(g.clients, data)
                 sent += len(g.clients)
             if g.monitors or self.all_monitors:
-                self._monitors(g, cg, shown, flags, active, gseq, ts_us, epoch)
+                self._monitors(g, cg, shown, flags, active, gseq, ts_us, epoch, at=tick_mono)
         self.counters["updates_sent"] += sent
         return seq
 
@@ -611,8 +612,12 @@ class ClusterHub(Hub):
         gseq: int,
         ts_us: int,
         epoch: int,
+        *,
+        at: float | None = None,
     ) -> None:
-        now = self.mono()
+        """The monitors' JSON of an update; ``at``: the monotonic time the update was made (the owner's tick),
+        which each vehicle's ``ageMs`` is taken at (default now, the update's arrival from the owner)."""
+        now = self.mono() if at is None else at
         vehicles = []
         for s, fresh in zip(shown, flags, strict=True):
             base = s.json_base
