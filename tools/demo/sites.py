@@ -10,7 +10,7 @@ the monitor page gets, one document per update) on 127.0.0.1, in a thread of its
 * the update hop: for every (serverEpoch, globalSequence), when a site's document came minus when the
   owner's came (both are sent right after the site hands the update to its vehicles);
 * the status hop, as it matters to the round trip: the owner's documents say, for each vehicle's status,
-  the tick that first carried it and its age there (``ageMs``: since the vehicle's site accepted it), so
+  the tick that first carried it and its age at that tick (``ageMs``: since the vehicle's site accepted it), so
   the tick a single Hermes would have put it in is the first owner tick at or after that acceptance.  A
   status that NATS made miss that tick waits one tick period more; one that did not, nothing.
 
@@ -187,12 +187,12 @@ def nats_extra(
     vehicle_site: Mapping[str, str],
     *,
     time_scale: float = 1.0,
-    tick_slack_ms: float = 0.5,
+    tick_slack_ms: float = 0.1,
 ) -> dict[str, Any]:
     """What NATS added to the state RTT of the vehicles at the sites that did not own their intersection
     (module doc): p50/p99 of the extra per status, and its two parts.  ``vehicle_site``: whoami -> site.
     ``tick_slack_ms``: a status accepted this close before an owner tick is taken to have made it (the
-    monitor's ageMs is rounded to 0.1 ms, and the tick's stamp is taken as the tick starts)."""
+    owner's ageMs is the status' age at its tick, rounded to 0.1 ms)."""
     by_key: dict[tuple[str, int, int], dict[str, MonitorSample]] = {}
     for s in samples:
         by_key.setdefault((s.intersection, s.epoch, s.seq), {})[s.site] = s
