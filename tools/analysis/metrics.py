@@ -23,6 +23,7 @@ from services.controller.law import LawConfig
 __all__ = [
     "SETTLE_SPACING_M",
     "SETTLE_SPEED_MPS",
+    "UNSETTLED_BY",
     "SimResult",
     "agreement",
     "binomial_upper_bound",
@@ -37,6 +38,10 @@ BoolArray = npt.NDArray[np.bool_]
 
 SETTLE_SPACING_M = 0.5
 SETTLE_SPEED_MPS = 0.1
+#: why a run did not settle before the conflict area (``unsettled_by``): it crossed in another order than
+#: its platoon's (a yield to a human-driven follower), a spacing error was 0.5 m or more at the last
+#: unsettled sample, only a speed difference was 0.1 m/s or more there, or no vehicle entered the area
+UNSETTLED_BY = ("order", "spacing", "speed", "no_entry")
 STEADY_WINDOW_S = 5.0  # chatter metrics over this window before the first conflict-area entry
 
 
@@ -82,7 +87,8 @@ def compute_metrics(res: SimResult) -> list[dict[str, Any]]:
 
     * ``settling_time_s``: from then until the first vehicle enters the conflict area, every spacing error
       is below 0.5 m and every speed difference to the predecessor below 0.1 m/s (None: not settled).
-    * ``first_ca_entry_s``, ``settled_before_ca``.
+    * ``first_ca_entry_s``, ``settled_before_ca``; ``unsettled_by`` (None if settled): what held the run
+      back at the first entry, one of :data:`UNSETTLED_BY`.
     * ``ca_occupancy``: ``[{vehicle, enter_s, exit_s}]``, occupied while front > ca_entry and rear
       (front - length) < ca_exit; ``ca_conflicts``: overlapping pairs; ``crossing_order``;
       ``virtual_platoon_order``.
@@ -128,6 +134,9 @@ def compute_metrics(res: SimResult) -> list[dict[str, Any]]:
     last_bad = np.where(any_bad, s_len - 1 - np.argmax(bad[::-1], axis=0), -1)
     settled = last_bad < s_first
     settling = np.where(settled, (last_bad + 1) * dt, np.nan)
+    # what held an unsettled run back at its last bad sample: spacing errors, or the speed differences alone
+    s_last = np.clip(last_bad, 0, s_len - 1)
+    spacing_bad = (np.abs(e[s_last, np.arange(k)]) >= SETTLE_SPACING_M).any(axis=-1)  # (K,)
     # gaps between consecutive platoon members while the follower is before its exit
     kk = np.arange(k)[:, None]
     p_r = res.p[:, kk, res.order]
@@ -168,15 +177,25 @@ def compute_metrics(res: SimResult) -> list[dict[str, Any]]:
             for i in range(n)
         ]
         crossing = [res.names[i] for i in np.argsort(en[r], kind="stable") if np.isfinite(en[r, i])]
+        platoon = [res.names[i] for i in res.order[r]]
+        if settled[r] and np.isfinite(first_entry[r]):
+            unsettled_by = None
+        elif not np.isfinite(first_entry[r]):
+            unsettled_by = "no_entry"
+        elif len(crossing) == n and crossing != platoon:
+            unsettled_by = "order"
+        else:
+            unsettled_by = "spacing" if spacing_bad[r] else "speed"
         out.append(
             {
                 "settling_time_s": _json_num(settling[r]),
                 "first_ca_entry_s": _json_num(first_entry[r]),
                 "settled_before_ca": bool(settled[r] and np.isfinite(first_entry[r])),
+                "unsettled_by": unsettled_by,
                 "ca_occupancy": occ,
                 "ca_conflicts": int(conflicts[r]),
                 "crossing_order": crossing,
-                "virtual_platoon_order": [res.names[i] for i in res.order[r]],
+                "virtual_platoon_order": platoon,
                 "min_gap_m": _json_num(min_gap[r]),
                 "max_abs_accel": _json_num(max_acc[r]),
                 "min_gap_at_ca_entry_m": _json_num(min_gap_entry[r]),
@@ -271,6 +290,9 @@ def summarise_monte_carlo(metrics: Sequence[Mapping[str, Any]]) -> dict[str, Any
         if m.get("crossing_order") and not any(o["exit_s"] is None for o in m.get("ca_occupancy") or ())
     )
     extra: dict[str, Any] = {}
+    if metrics and "unsettled_by" in metrics[0]:
+        why = Counter(str(m["unsettled_by"]) for m in metrics if m["unsettled_by"] is not None)
+        extra["unsettled_by"] = {k: why.get(k, 0) for k in UNSETTLED_BY}
     if metrics and "fallback" in metrics[0]:
         outcomes = Counter(str(m["fallback"]) for m in metrics)
         extra["fallback_outcomes"] = {k: outcomes.get(k, 0) for k in ("none", "recovered", "stopped", "continued")}

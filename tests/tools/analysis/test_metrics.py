@@ -2,9 +2,20 @@
 
 from __future__ import annotations
 
+from typing import Any
+
+import numpy as np
 import pytest
 
-from tools.analysis.metrics import agreement, binomial_upper_bound
+from services.controller.law import LawConfig
+from tools.analysis.metrics import (
+    UNSETTLED_BY,
+    SimResult,
+    agreement,
+    binomial_upper_bound,
+    compute_metrics,
+    summarise_monte_carlo,
+)
 
 SIM = {  # the deployed-code simulation of the paper scenario at 70 ms (tests/tools/demo runs the real one)
     "crossing_order": ["FH16", "XC90", "S90"],
@@ -47,3 +58,55 @@ def test_the_conflict_bound_is_clopper_pearsons() -> None:
     assert binomial_upper_bound(5, 100) == pytest.approx(0.10225, abs=1e-5)
     assert binomial_upper_bound(3, 3) == 1.0 and binomial_upper_bound(0, 0) == 1.0
     assert binomial_upper_bound(0, 1000, 0.99) == pytest.approx(1 - 0.01 ** (1 / 1000))
+
+
+def _two_vehicles(
+    *, follower_off_m: float = 0.0, follower_dv: float = 0.0, order: tuple[int, int] = (0, 1), ca_entry: float = -5.0
+) -> SimResult:
+    """A leader at 10 m/s and a follower at its gap (r + h v + L) behind, ``follower_off_m`` nearer and
+    ``follower_dv`` faster (level with its gap at 19 s), on one axis for 30 s; the conflict area starts at
+    ``ca_entry``."""
+    cfg = LawConfig()
+    t = np.arange(0.0, 30.0, 0.1)
+    length = np.array([4.0, 4.0])
+    v_lead = np.full_like(t, 10.0)
+    p_lead = -200.0 + 10.0 * t
+    gap = cfg.r + cfg.h * 10.0 + length[0]
+    p_fol = p_lead - gap + follower_off_m + follower_dv * (t - 19.0)  # the leader enters at 19.5 s
+    p = np.stack([p_lead, p_fol], axis=1)[:, None, :]
+    v = np.stack([v_lead, v_lead + follower_dv], axis=1)[:, None, :]
+    return SimResult(
+        t=t,
+        p=p,
+        v=v,
+        a=np.zeros_like(v),
+        u=np.zeros_like(v),
+        order=np.array([order], dtype=np.intp),
+        names=["lead", "follow"],
+        length=length,
+        human=np.array([False, False]),
+        ca_entry=np.array([ca_entry, ca_entry]),
+        ca_exit=np.array([ca_entry + 20.0, ca_entry + 20.0]),
+        p0=p[:1, :, :].reshape(1, 2),
+        v0=v[:1, :, :].reshape(1, 2),
+        law=cfg,
+    )
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "why"),
+    [
+        ({}, None),
+        ({"follower_off_m": 2.0}, "spacing"),
+        # 0.15 m/s faster all along: the error is within 0.5 m around the entry, the speeds are not common
+        ({"follower_dv": 0.15, "follower_off_m": 0.0}, "speed"),
+        ({"order": (1, 0)}, "order"),
+        ({"ca_entry": 500.0}, "no_entry"),
+    ],
+)
+def test_an_unsettled_run_says_what_held_it_back(kwargs: dict[str, Any], why: str | None) -> None:
+    m = compute_metrics(_two_vehicles(**kwargs))[0]
+    assert m["unsettled_by"] == why, m
+    assert m["settled_before_ca"] is (why is None)
+    s = summarise_monte_carlo([m, compute_metrics(_two_vehicles())[0]])
+    assert sum(s["unsettled_by"].values()) == (why is not None) and set(s["unsettled_by"]) == set(UNSETTLED_BY)
