@@ -8,6 +8,14 @@
 * Hermes on ``g5`` (``internal: true``), the network that joins it and the comm_5g containers only, and on
   ``edge``, from which its monitor is published on 127.0.0.1 only.
 
+With ``--sites N`` the one Hermes becomes N Hermes sites (``e1`` .. ``eN``, ``cic hermes --nats --site``) that
+share the intersection over one nats-server (its image: ``scripts/build-nats-image``), the vehicles assigned
+to the sites in turn.  Each site has its own networks: ``g5_<site>`` (internal) joins its Hermes and the comm_5g
+containers of its vehicles, ``edge_<site>`` publishes its monitor (127.0.0.1, ``--port`` + site index - 1);
+``backhaul`` (internal) joins the nats-server and every Hermes, and nothing else.  A vehicle reaches only its
+own site's Hermes (the alias ``hermes`` on its ``g5_<site>``, the same URL as with one Hermes); what it learns
+of the vehicles at other sites comes through NATS, in the owner site's traffic updates.
+
 comm_5g is on its LAN and on ``g5``; ``g5`` has no gateway, so its default route -- where OD4 multicast
 goes -- is its LAN.  Multicast therefore never leaves a vehicle's bridge, and nothing leaves the host.
 
@@ -29,6 +37,7 @@ import re
 import shutil
 import subprocess
 import sys
+import textwrap
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -53,8 +62,15 @@ if TYPE_CHECKING:
 __all__ = ["FleetPlan", "build_parser", "fleet_compose", "main", "project_name"]
 
 DEFAULT_PROJECT = "cic-fleet"
+NATS_IMAGE = "cic-nats:latest"
+NATS_PORT = 4222
+NATS_HEALTH_S = 2  # the nats-server's health check period: the Hermes sites start once it passes
+MAX_SITES = 16
+NO_HEALTH_RECORD = ("recorder", "nats")  # services that keep no cic health record (docker's health check only)
 DEFAULT_CID_BASE = 221
 HERMES_PORT_IN_CONTAINER = 8080
+DEFAULT_PORT = 8080  # Hermes' monitor on 127.0.0.1 (with --sites: the first site's; the next ones count up)
+LABEL_SITE = "cic.site"
 NMEA_PORT = 5000
 CAN_GROUP = "239.74.163.2"
 SIM_START_DELAY_S = 6.0  # real s between the simulators' release and their start: gnss_proxy (re)connects
@@ -78,6 +94,21 @@ HEADER = """\
 # the internal network g5.  Settings (environment): CIC_IMAGE, CIC_HERMES_PORT, CIC_FLEET_OUT,
 # CIC_SCENARIO_DIR, CIC_FLEET_START_FILE, CIC_SIM_START_DELAY, CIC_TIME_WARP (tools/containers/fleet.py).
 """
+HEADER_SITES = """\
+# {title}
+# Generated from the scenario file by `cic fleet compose {scenario} --sites {n}`: do not edit, regenerate.
+#
+#     cic fleet up {scenario} --sites {n}        # or: docker compose -f {this} up -d
+#     cic fleet down {scenario} --sites {n}
+#
+{monitors}
+# Recordings and the Hermes logs: the folder CIC_FLEET_OUT (cic fleet up: out/fleet), else the volume
+# cic-fleet-data.
+# Each vehicle's services are on its own bridge network (its LAN); each site's Hermes and the comm_5g containers
+# of its vehicles share the site's internal network g5_<site>; the nats-server and every Hermes share the internal
+# network backhaul.  Settings (environment): CIC_IMAGE, CIC_NATS_IMAGE, CIC_HERMES_PORT_<SITE>, CIC_FLEET_OUT,
+# CIC_SCENARIO_DIR, CIC_FLEET_START_FILE, CIC_SIM_START_DELAY, CIC_TIME_WARP (tools/containers/fleet.py).
+"""
 
 
 def project_name(text: str) -> str:
@@ -92,6 +123,11 @@ def _slug(whoami: str) -> str:
     return project_name(whoami).replace("_", "-")
 
 
+def site_names(n: int) -> tuple[str, ...]:
+    """The Hermes sites of a fleet of ``n`` sites: ``e1`` .. ``en`` (edge sites, as in docs/scaling.md)."""
+    return tuple(f"e{k}" for k in range(1, n + 1))
+
+
 @dataclass(frozen=True)
 class FleetVehicle:
     whoami: str
@@ -101,6 +137,7 @@ class FleetVehicle:
     automation: str
     length: float
     path: str
+    site: str = ""  # the Hermes site its comm_5g links to ("": the fleet's one Hermes)
 
 
 @dataclass(frozen=True)
@@ -109,9 +146,11 @@ class FleetPlan:
     scenario_file: str  # file name inside the scenario folder
     intersection_file: str  # path relative to the scenario folder
     vehicles: tuple[FleetVehicle, ...]
+    sites: tuple[str, ...] = ()  # Hermes sites over NATS; (): one Hermes, no NATS
 
     @classmethod
-    def from_scenario(cls, scenario_file: Path, *, cid_base: int = DEFAULT_CID_BASE) -> FleetPlan:
+    def from_scenario(cls, scenario_file: Path, *, cid_base: int = DEFAULT_CID_BASE, sites: int = 0) -> FleetPlan:
+        """The fleet of a scenario; ``sites`` > 0: that many Hermes sites, the vehicles assigned in turn."""
         from services.common.geometry import IntersectionError
         from services.common.scenario import Scenario, ScenarioError
 
@@ -123,6 +162,9 @@ class FleetPlan:
             ref = (yaml.safe_load(fh) or {}).get("intersection")
         if not isinstance(ref, str):
             raise DeployError(f"{scenario_file}: the fleet needs 'intersection' to name a file next to it")
+        if not 0 <= sites <= MAX_SITES:
+            raise DeployError(f"--sites must be in 1..{MAX_SITES}, got {sites}")
+        names = site_names(sites)
         vehicles = []
         slugs = set()
         for i, v in enumerate(sc.vehicles):
@@ -134,8 +176,9 @@ class FleetPlan:
                 raise DeployError(f"two vehicles map to the same service prefix {slug!r}")
             slugs.add(slug)
             vtype = v.type if v.type in ("car", "truck", "bus", "emergency") else "car"
-            vehicles.append(FleetVehicle(v.whoami, slug, cid, vtype, v.automation, v.length, v.path))
-        return cls(sc.name, Path(scenario_file).name, ref, tuple(vehicles))
+            site = names[i % sites] if sites else ""
+            vehicles.append(FleetVehicle(v.whoami, slug, cid, vtype, v.automation, v.length, v.path, site))
+        return cls(sc.name, Path(scenario_file).name, ref, tuple(vehicles), names)
 
 
 # `cic health` on the record's file time instead of its (possibly warped) ts, as a shell one-liner: a Python
@@ -167,6 +210,25 @@ def _base(vehicle: str, service: str, command: list[str], networks: Any, env: di
     }
 
 
+def port_variable(site: str) -> str:
+    """The environment variable of a site's monitor port on 127.0.0.1."""
+    return f"CIC_HERMES_PORT_{site.upper()}"
+
+
+def _nats() -> dict[str, Any]:
+    """The nats-server of the sites: JetStream on (the leases and the whoami registry), on ``backhaul`` only."""
+    return {
+        "image": "${CIC_NATS_IMAGE:-" + NATS_IMAGE + "}",
+        "command": ["--jetstream", "--store_dir", "/var/lib/nats", "--http_port", "8222", "--server_name", "nats"],
+        "restart": "unless-stopped",
+        "stop_grace_period": "10s",
+        "labels": {LABEL_SERVICE: "nats"},
+        "networks": {"backhaul": {}},
+        # the image's probe (GET /healthz on 8222), at the image's period
+        "logging": {"driver": "json-file", "options": {"max-size": "10m", "max-file": "3"}},
+    }
+
+
 def fleet_compose(plan: FleetPlan, *, law_flags: Sequence[str] = ()) -> dict[str, Any]:
     """The compose document of a fleet (see the module doc)."""
     from services.common import lan as stamps
@@ -176,30 +238,32 @@ def fleet_compose(plan: FleetPlan, *, law_flags: Sequence[str] = ()) -> dict[str
     inter = f"/etc/cic/scenario/{plan.intersection_file}"
     can = ["--can-interface", "udp_multicast", "--can-channel", CAN_GROUP]
     services: dict[str, Any] = {}
-    networks: dict[str, Any] = {
-        "g5": {"internal": True},  # comm_5g <-> Hermes only: no gateway, so no default route through it
-        "edge": {},  # Hermes' published monitor port
-    }
-    services["hermes"] = _base(
-        "",
-        "hermes",
-        [
-            "hermes",
-            "--host",
-            "0.0.0.0",
-            "--port",
-            str(HERMES_PORT_IN_CONTAINER),
-            "--intersection",
-            inter,
-            "--log",
-            f"{DATA_DIR}/hermes.log",
-        ],
-        {"g5": {"aliases": ["hermes"]}, "edge": {}},
-        {},
-    )
-    services["hermes"]["labels"] = {LABEL_SERVICE: "hermes"}
-    services["hermes"]["ports"] = [f"127.0.0.1:${{CIC_HERMES_PORT:-8080}}:{HERMES_PORT_IN_CONTAINER}"]
-    services["hermes"]["volumes"].append(DATA_VOLUME)
+    networks: dict[str, Any] = {}
+    hermes = ["hermes", "--host", "0.0.0.0", "--port", str(HERMES_PORT_IN_CONTAINER), "--intersection", inter]
+    if not plan.sites:
+        networks["g5"] = {"internal": True}  # comm_5g <-> Hermes only: no gateway, so no default route through it
+        networks["edge"] = {}  # Hermes' published monitor port
+        services["hermes"] = _base(
+            "", "hermes", [*hermes, "--log", f"{DATA_DIR}/hermes.log"], {"g5": {"aliases": ["hermes"]}, "edge": {}}, {}
+        )
+        services["hermes"]["labels"] = {LABEL_SERVICE: "hermes"}
+        services["hermes"]["ports"] = [f"127.0.0.1:${{CIC_HERMES_PORT:-8080}}:{HERMES_PORT_IN_CONTAINER}"]
+        services["hermes"]["volumes"].append(DATA_VOLUME)
+    else:
+        networks["backhaul"] = {"internal": True}  # the nats-server and every site's Hermes, nothing else
+        services["nats"] = _nats()
+        for k, site in enumerate(plan.sites):
+            networks[f"g5_{site}"] = {"internal": True}  # the site's Hermes and its vehicles' comm_5g
+            networks[f"edge_{site}"] = {}  # the site's published monitor port
+            cmd = [*hermes, "--log", f"{DATA_DIR}/hermes-{site}.log", "--nats", f"nats://nats:{NATS_PORT}"]
+            nets = {f"g5_{site}": {"aliases": ["hermes"]}, f"edge_{site}": {}, "backhaul": {}}
+            svc = _base("", "hermes", [*cmd, "--site", site], nets, {})
+            svc["labels"] = {LABEL_SERVICE: "hermes", LABEL_SITE: site}
+            default_port = DEFAULT_PORT + k
+            svc["ports"] = [f"127.0.0.1:${{{port_variable(site)}:-{default_port}}}:{HERMES_PORT_IN_CONTAINER}"]
+            svc["volumes"].append(DATA_VOLUME)
+            svc["depends_on"] = {"nats": {"condition": "service_healthy"}}
+            services[f"hermes-{site}"] = svc
     for v in plan.vehicles:
         lan = f"lan_{v.slug.replace('-', '_')}"
         networks[lan] = {}
@@ -210,7 +274,9 @@ def fleet_compose(plan: FleetPlan, *, law_flags: Sequence[str] = ()) -> dict[str
             return [args[0], "--cid", cid, "--id", str(sender), *args[1:]]
 
         def add(name: str, command: list[str], nets: Any, env: dict[str, str] | None = None, v: Any = v) -> None:
-            services[f"{v.slug}-{name}"] = _base(v.whoami, name, command, nets, env or {})
+            services[f"{v.slug}-{name}"] = svc = _base(v.whoami, name, command, nets, env or {})
+            if v.site:
+                svc["labels"][LABEL_SITE] = v.site
 
         sim = [
             "vehicle-sim",
@@ -273,8 +339,9 @@ def fleet_compose(plan: FleetPlan, *, law_flags: Sequence[str] = ()) -> dict[str
             "--controller-id",
             str(stamps.CONTROLLER),
         ]
-        add("comm_5g", od4(*link, sender=stamps.COMM_5G), {lan: {}, "g5": {}})
-        services[f"{v.slug}-comm_5g"]["depends_on"] = ["hermes"]
+        g5, hermes_service = (f"g5_{v.site}", f"hermes-{v.site}") if v.site else ("g5", "hermes")
+        add("comm_5g", od4(*link, sender=stamps.COMM_5G), {lan: {}, g5: {}})
+        services[f"{v.slug}-comm_5g"]["depends_on"] = [hermes_service]
         rec = f"{DATA_DIR}/{v.whoami}.rec"
         add("recorder", ["od4", "record", "--cid", cid, "-o", rec], on_lan)
         services[f"{v.slug}-recorder"]["volumes"].append(DATA_VOLUME)
@@ -291,8 +358,23 @@ def fleet_compose(plan: FleetPlan, *, law_flags: Sequence[str] = ()) -> dict[str
 
 def render_compose(plan: FleetPlan, doc: dict[str, Any], *, scenario_ref: str, this: str) -> str:
     names = ", ".join(v.whoami for v in plan.vehicles)
-    title = f"The fleet of scenario {plan.scenario_name}: Hermes and {names}."
-    head = HEADER.format(title=title, scenario=scenario_ref, this=this)
+    if not plan.sites:
+        title = f"The fleet of scenario {plan.scenario_name}: Hermes and {names}."
+        head = HEADER.format(title=title, scenario=scenario_ref, this=this)
+    else:
+        at = "; ".join(
+            f"{s}: {', '.join(v.whoami for v in plan.vehicles if v.site == s) or 'no vehicle'}" for s in plan.sites
+        )
+        title = f"The fleet of scenario {plan.scenario_name} over {len(plan.sites)} Hermes sites and NATS ({at})."
+        ports = ", ".join(f"{s} ${{{port_variable(s)}:-{DEFAULT_PORT + k}}}" for k, s in enumerate(plan.sites))
+        monitors = textwrap.fill(
+            f"Each site's monitor: http://127.0.0.1:PORT/ with the site's PORT: {ports}.",
+            width=110,
+            initial_indent="# ",
+            subsequent_indent="# ",
+            break_on_hyphens=False,
+        )
+        head = HEADER_SITES.format(title=title, scenario=scenario_ref, this=this, n=len(plan.sites), monitors=monitors)
     return head + yaml.dump(doc, Dumper=_Dumper, sort_keys=False, default_flow_style=False, width=110)
 
 
@@ -331,17 +413,33 @@ def build_parser() -> argparse.ArgumentParser:
             default="robust",
             help="robust (default: predict, boundary layers) or the scenario's law",
         )
+        s.add_argument(
+            "--sites",
+            type=int,
+            default=0,
+            help="N Hermes sites (e1..eN) over one nats-server instead of one Hermes; the vehicles in turn",
+        )
         if name == "compose":
             s.add_argument("-o", "--output", type=Path, default=None, help="write here instead of stdout")
         if name == "up":
             s.add_argument("--image", default=os.environ.get("CIC_IMAGE", "cic:latest"), help="service image")
+            s.add_argument(
+                "--nats-image",
+                default=os.environ.get("CIC_NATS_IMAGE", NATS_IMAGE),
+                help=f"nats-server image of --sites (default {NATS_IMAGE}: scripts/build-nats-image)",
+            )
             s.add_argument(
                 "--out",
                 type=Path,
                 default=Path("out") / "fleet",
                 help="recordings and the Hermes log (default out/fleet)",
             )
-            s.add_argument("--port", type=int, default=8080, help="monitor port on 127.0.0.1 (default 8080)")
+            s.add_argument(
+                "--port",
+                type=int,
+                default=DEFAULT_PORT,
+                help=f"monitor port on 127.0.0.1 (default {DEFAULT_PORT}; --sites: site k's is PORT+k-1)",
+            )
             s.add_argument("--time-scale", type=float, default=1.0, help="run the fleet faster (default 1)")
             s.add_argument("--timeout", type=float, default=180.0, help="seconds to wait for the fleet")
             s.add_argument("--no-wait", action="store_true", help="return once the containers are started")
@@ -389,10 +487,13 @@ def prepare(args: argparse.Namespace, plan: FleetPlan) -> FleetFiles:
     doc = fleet_compose(plan, law_flags=_law_flags(args.law))
     compose.write_text(render_compose(plan, doc, scenario_ref=str(args.scenario), this=str(compose)))
     scale = float(getattr(args, "time_scale", 1.0))
+    port = int(getattr(args, "port", DEFAULT_PORT))
     env = dict(os.environ)
+    env.update({port_variable(site): str(port + k) for k, site in enumerate(plan.sites)})
     env.update(
         CIC_IMAGE=str(getattr(args, "image", "cic:latest")),
-        CIC_HERMES_PORT=str(getattr(args, "port", 8080)),
+        CIC_NATS_IMAGE=str(getattr(args, "nats_image", NATS_IMAGE)),
+        CIC_HERMES_PORT=str(port),
         CIC_FLEET_OUT=str(out),
         CIC_SCENARIO_DIR=str(Path(args.scenario).resolve().parent),
         CIC_SIM_START_DELAY=f"{SIM_START_DELAY_S * scale:g}",
@@ -420,7 +521,7 @@ def _wait(cl: DockerClient, project: str, names: Sequence[str], timeout: float, 
                 pending.append(c.name)
             elif healthy and health_of(c.attrs) != "healthy":
                 pending.append(f"{c.name} ({health_of(c.attrs)})")
-            elif not healthy and c.labels.get(LABEL_SERVICE) != "recorder" and read_health_record(c) is None:
+            elif not healthy and c.labels.get(LABEL_SERVICE) not in NO_HEALTH_RECORD and read_health_record(c) is None:
                 pending.append(c.name)
         if not pending:
             return
@@ -432,17 +533,24 @@ def _wait(cl: DockerClient, project: str, names: Sequence[str], timeout: float, 
 def up(args: argparse.Namespace) -> int:
     from tools.demo.timewarp import release
 
-    plan = FleetPlan.from_scenario(args.scenario, cid_base=args.cid_base)
+    plan = _plan(args)
     if not 0.1 <= args.time_scale <= 10.0:
         raise DeployError(f"--time-scale must be in 0.1..10, got {args.time_scale}")
+    if not 1 <= args.port <= 65535 - max(0, len(plan.sites) - 1):
+        raise DeployError(f"--port {args.port} leaves no room for {len(plan.sites) or 1} monitor port(s)")
     files = prepare(args, plan)
-    for old in [files.out / "hermes.log", *(files.out / f"{v.whoami}.rec" for v in plan.vehicles)]:
+    logs = [files.out / f"hermes-{s}.log" for s in plan.sites] or [files.out / "hermes.log"]
+    for old in [*logs, *(files.out / f"{v.whoami}.rec" for v in plan.vehicles)]:
         old.unlink(missing_ok=True)  # this run's outputs replace the last run's (Hermes appends to its log)
     cl = connect()
-    try:
-        cl.images.get(args.image)
-    except Exception as exc:
-        raise DeployError(f"image {args.image} is not on this machine: build it (scripts/build-image)") from exc
+    images = [(args.image, "scripts/build-image")]
+    if plan.sites:
+        images.append((args.nats_image, "scripts/build-nats-image"))
+    for image, script in images:
+        try:
+            cl.images.get(image)
+        except Exception as exc:
+            raise DeployError(f"image {image} is not on this machine: build it ({script})") from exc
     doc = yaml.safe_load(files.compose.read_text())
     names = list(doc["services"])
     sims = [n for n in names if n.endswith("-vehicle_sim")]
@@ -464,7 +572,13 @@ def up(args: argparse.Namespace) -> int:
         f"fleet {args.project}: {len(names)} containers; the vehicles start at "
         f"{time.strftime('%H:%M:%S', time.localtime(move_at))}"
     )
-    print(f"monitor: http://127.0.0.1:{args.port}/   recordings: {files.out}")
+    if plan.sites:
+        for k, site in enumerate(plan.sites):
+            at = ", ".join(v.whoami for v in plan.vehicles if v.site == site) or "no vehicle"
+            print(f"site {site} ({at}): monitor http://127.0.0.1:{args.port + k}/")
+        print(f"recordings: {files.out}")
+    else:
+        print(f"monitor: http://127.0.0.1:{args.port}/   recordings: {files.out}")
     if args.no_wait:
         return 0
     _wait(cl, args.project, names, args.timeout, healthy=True)
@@ -476,6 +590,7 @@ def up(args: argparse.Namespace) -> int:
                 "start_at": start_at,
                 "move_at": move_at,
                 "time_scale": args.time_scale,
+                "sites": {s: args.port + k for k, s in enumerate(plan.sites)},
                 "vehicles": [v.__dict__ for v in plan.vehicles],
             },
             indent=2,
@@ -484,8 +599,12 @@ def up(args: argparse.Namespace) -> int:
     return 0
 
 
+def _plan(args: argparse.Namespace) -> FleetPlan:
+    return FleetPlan.from_scenario(args.scenario, cid_base=args.cid_base, sites=args.sites)
+
+
 def down(args: argparse.Namespace) -> int:
-    plan = FleetPlan.from_scenario(args.scenario, cid_base=args.cid_base)
+    plan = _plan(args)
     args.out = Path(os.environ.get("CIC_FLEET_OUT", "")) if os.environ.get("CIC_FLEET_OUT") else None
     import tempfile
 
@@ -494,15 +613,19 @@ def down(args: argparse.Namespace) -> int:
             args.out = Path(tmp)
         files = prepare(args, plan)
         _compose(["-p", args.project, "-f", str(files.compose), "down", "--remove-orphans", "-t", "10"], env=files.env)
-    # containers a swap parked (renamed, stopped) still carry the project label
+    # containers a swap parked (renamed, stopped) still carry the project label, and so do the networks of a
+    # fleet brought up with another --sites than this file's
     cl = connect()
-    for c in cl.containers.list(all=True, filters={"label": f"com.docker.compose.project={args.project}"}):
+    label = {"label": f"com.docker.compose.project={args.project}"}
+    for c in cl.containers.list(all=True, filters=label):
         c.remove(force=True)
+    for n in cl.networks.list(filters=label):
+        n.remove()
     return 0
 
 
 def compose_only(args: argparse.Namespace) -> int:
-    plan = FleetPlan.from_scenario(args.scenario, cid_base=args.cid_base)
+    plan = _plan(args)
     doc = fleet_compose(plan, law_flags=_law_flags(args.law))
     this = str(args.output) if args.output else "FILE"
     text = render_compose(plan, doc, scenario_ref=str(args.scenario), this=this)

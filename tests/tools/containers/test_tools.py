@@ -121,6 +121,25 @@ def test_the_fleet_plan_of_the_paper_scenario() -> None:
         FleetPlan.from_scenario(REPO / "scenarios" / "astazero.yaml", cid_base=253)
 
 
+def test_the_sites_plan_assigns_the_vehicles_to_the_sites_in_turn() -> None:
+    scenario = REPO / "scenarios" / "astazero.yaml"
+    plan = FleetPlan.from_scenario(scenario, sites=2)
+    assert plan.sites == ("e1", "e2")
+    assert [(v.whoami, v.site) for v in plan.vehicles] == [("FH16", "e1"), ("XC90", "e2"), ("S90", "e1")]
+    doc = fleet_compose(plan)
+    assert len(doc["services"]) == 1 + 2 + 3 * 7  # nats, a Hermes per site, the vehicles
+    assert "hermes" not in doc["services"] and "g5" not in doc["networks"]
+    assert set(doc["services"]["s90-comm_5g"]["networks"]) == {"lan_s90", "g5_e1"}
+    assert doc["services"]["s90-comm_5g"]["depends_on"] == ["hermes-e1"]
+    # more sites than vehicles: the last one has none, and still follows the intersection
+    assert [v.site for v in FleetPlan.from_scenario(scenario, sites=4).vehicles] == ["e1", "e2", "e3"]
+    assert FleetPlan.from_scenario(scenario).sites == ()
+    with pytest.raises(DeployError, match="--sites"):
+        FleetPlan.from_scenario(scenario, sites=-1)
+    with pytest.raises(DeployError, match="--sites"):
+        FleetPlan.from_scenario(scenario, sites=17)
+
+
 def test_without_an_engine_the_tools_say_so(tmp_path: Path) -> None:
     env = dict(os.environ, DOCKER_HOST=f"unix://{tmp_path}/no-such.sock", PYTHONPATH=str(REPO))
     cic = [sys.executable, "-m", "tools.cli"]
