@@ -230,7 +230,7 @@ class ClusterGroup:
         self.name = name
         t = self.token = subject_token(name)
         self.status_subject = f"{PREFIX}.{t}.status.{site}"
-        self.update_subject = f"{PREFIX}.{t}.update"
+        self.update_subject = f"{PREFIX}.{t}.update"  # .<site> of the owner that sends it
         self.members_subject = f"{PREFIX}.{t}.members.{site}"
         self.lease_key = f"i.{t}"
         self.slots: dict[int, Slot] = {}  # by nodeId, in the group's order
@@ -489,8 +489,8 @@ class ClusterHub(Hub):
         self.control_at[name] = at
 
     # -- updates ------------------------------------------------------------------------------------
-    def on_update(self, token: str, data: bytes) -> None:
-        """The owner's traffic update: delivered to this site's vehicles and monitors as it is."""
+    def on_update(self, token: str, site: str, data: bytes) -> None:
+        """The owner's (``site``'s) traffic update: delivered to this site's vehicles and monitors as it is."""
         cg = self.by_token.get(token)
         if cg is None or self.cut_off:
             return
@@ -517,6 +517,7 @@ class ClusterHub(Hub):
         cg.last_seq = gseq
         cg.last_update = self.mono()
         cg.last_update_bytes = data
+        cg.owner_site = site
         g = self.groups.get(cg.name)
         if g is None:
             return
@@ -565,7 +566,7 @@ class ClusterHub(Hub):
             parts[0] = frame_payload(self.id_tu, self.ms.encode(tu), sent=tick_ts, received=tick_ts, sample=tick_ts)
             data = b"".join(parts)
             if not self.cut_off:
-                self.link.publish(cg.update_subject, data)
+                self.link.publish(f"{cg.update_subject}.{self.site}", data)
                 self.counters["cluster_updates_published"] += 1
                 cg.last_update = self.mono()
             if g.clients:
@@ -719,6 +720,7 @@ class ClusterHub(Hub):
         if not cg.owner:
             return
         cg.owner = False
+        cg.owner_site = ""  # not known until the new owner's first update (or the lease) names it
         cg.last_update = self.mono()
         self.counters["cluster_stepdowns"] += 1
         log.warning("site %s no longer owns intersection %s: %s", self.site, cg.name, why)
@@ -740,6 +742,7 @@ class ClusterHub(Hub):
             self.isolated_epoch = max(self.wall_us(), latest + 1, self.server_epoch)
             for cg in self.cgroups.values():
                 cg.owner = False
+                cg.owner_site = ""  # who owns it now cannot be known from here
                 cg.iso_seq = 0
             self.cut_off = True
             self.counters["cluster_cutoffs"] += 1
@@ -983,13 +986,15 @@ class NatsCluster:
         async def on_members(msg: Any) -> None:
             hub.on_members(token, msg.subject[site_at + 1 :], msg.data)
 
+        update_at = len(cg.update_subject) + 1
+
         async def on_update(msg: Any) -> None:
-            hub.on_update(token, msg.data)
+            hub.on_update(token, msg.subject[update_at:], msg.data)
 
         subs = self._subs.setdefault(cg.name, [])
         subs.append(await self.nc.subscribe(f"{PREFIX}.{token}.status.*", cb=on_status))
         subs.append(await self.nc.subscribe(f"{PREFIX}.{token}.members.*", cb=on_members))
-        subs.append(await self.nc.subscribe(cg.update_subject, cb=on_update))
+        subs.append(await self.nc.subscribe(f"{cg.update_subject}.*", cb=on_update))
 
     async def _on_control(self, msg: Any) -> None:
         if self.hub is not None:

@@ -243,7 +243,7 @@ def test_cluster_hub_builds_one_update_from_both_sites_and_never_shows_stale_as_
         (8, "P"),
         (42, "R"),
     ]
-    assert [s for s, _ in link.published][-1] == f"cic.{INTER}.update"
+    assert [s for s, _ in link.published][-1] == f"cic.{INTER}.update.A"
     assert f"cic.{INTER}.status.A" in [s for s, _ in link.published]
     # a status NATS delivers late (accepted at B 0.6 s ago) is stale at once: never shown as fresh
     t[0] += 0.3
@@ -283,6 +283,64 @@ def test_cluster_hub_builds_one_update_from_both_sites_and_never_shows_stale_as_
     assert hub.cluster_info()["silent"] == []
     t[0] += 2.5
     assert hub.cluster_info()["silent"] == [INTER]
+
+
+def test_a_monitor_at_any_site_names_the_owner_the_updates_come_from() -> None:
+    """The monitor's ``owner``: this site while it owns the intersection; another site's name from its first
+    update on (a site that never looked at the lease showed "", one that stepped down itself); none while cut
+    off from NATS."""
+    from services.hermes.cluster import ClusterConfig, ClusterHub
+    from services.hermes.hub import Client
+    from tests.support.hermes import RecordingTransport
+
+    t = [100.0]
+    wall = lambda: int((1_700_000_000 + t[0]) * 1e6)  # noqa: E731
+    hubs, links, monitors = {}, {}, {}
+    for site in ("A", "B"):
+        tr, link = RecordingTransport(), FakeLink()
+        hub = ClusterHub(
+            tr,
+            site=site,
+            link=link,
+            config=ClusterConfig(servers=("nats://127.0.0.1:1",), site=site),
+            mono=lambda: t[0],
+            wall_us=wall,
+            stale_ms=STALE_MS,
+        )
+        car = Client("vehicle", peer=f"car-{site}")
+        hub.connect(car)
+        hub.on_message(car, subscribe_frame(f"P{site}", intersection=INTER))
+        mon = Client("monitor", peer=f"monitor-{site}")
+        hub.connect(mon)
+        hubs[site], links[site], monitors[site] = hub, (tr, link), mon
+
+    def owner_seen_at(site: str) -> str:
+        tr = links[site][0]
+        docs = [json.loads(d) for c, d in tr.sent if c is monitors[site] and isinstance(d, str)]
+        return str(docs[-1]["owner"])
+
+    a, b = hubs["A"], hubs["B"]
+    a.became_owner(a.cgroups[INTER], 5000, 1)
+    a.tick()
+    assert owner_seen_at("A") == "A"
+    subject, data = links["A"][1].published[-1]
+    assert subject == f"cic.{INTER}.update.A"
+    b.on_update(b.cgroups[INTER].token, "A", data)
+    assert owner_seen_at("B") == "A"
+    # A loses the lease to B: A names no one until B's first update, then B
+    b.became_owner(b.cgroups[INTER], 6000, 2)
+    t[0] += 0.05
+    b.tick()
+    assert owner_seen_at("B") == "B"
+    a.step_down(a.cgroups[INTER], "test")
+    a.on_update(a.cgroups[INTER].token, "B", links["B"][1].published[-1][1])
+    assert owner_seen_at("A") == "B"
+    # cut off from NATS, a site knows no owner (and says it is cut off), not the one it saw last
+    b.set_cut_off(True)
+    b.tick()
+    tr = links["B"][0]
+    doc = [json.loads(d) for c, d in tr.sent if c is monitors["B"] and isinstance(d, str)][-1]
+    assert doc["owner"] == "" and doc["cutOff"] is True
 
 
 def test_without_nats_no_cluster_code_is_loaded() -> None:
