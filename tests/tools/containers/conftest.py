@@ -16,7 +16,8 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[3]
-IMAGE_INPUTS = ("Dockerfile", ".dockerignore", "pyproject.toml", "odvd", "services", "scenarios")
+# what the image is built from (the wheel holds odvd, services and tools)
+IMAGE_INPUTS = ("Dockerfile", ".dockerignore", "pyproject.toml", "odvd", "services", "tools", "scenarios")
 
 
 def docker_or_skip() -> object:
