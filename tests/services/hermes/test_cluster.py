@@ -750,11 +750,67 @@ async def test_comm_5g_with_a_link_to_each_site_rides_through_the_owner_going_aw
             print(f"comm_5g: every LAN hears the others in the new epoch {1000 * took:.0f} ms after the owner left")
             assert INTERSECTION.name in b.cluster_info()["owned"]
             for v in vs:
-                ups = [(u.msg.serverEpoch, u.msg.globalSequence) for u in v.lan.updates()]
-                assert len(ups) == len(set(ups)), "an update reached the LAN twice"
-                epochs = [e for e, _ in ups]
-                assert epochs == sorted(epochs), "an epoch went back"
-                for e in set(epochs):
-                    seqs = [g for ee, g in ups if ee == e]
-                    assert seqs == sorted(seqs), "an update reached the LAN out of order"
+                assert_lan_in_order(v)
                 assert v.comm.active_links() == 1
+
+
+def assert_lan_in_order(v: Any) -> None:
+    """On ``v``'s LAN recording: no update twice, no serverEpoch back, no globalSequence back within one."""
+    ups = [(u.msg.serverEpoch, u.msg.globalSequence) for u in v.lan.updates()]
+    assert ups, f"{v.whoami}: no update on the LAN"
+    assert len(ups) == len(set(ups)), f"{v.whoami}: an update reached the LAN twice"
+    epochs = [e for e, _ in ups]
+    assert epochs == sorted(epochs), f"{v.whoami}: an epoch went back"
+    for e in set(epochs):
+        seqs = [g for ee, g in ups if ee == e]
+        assert seqs == sorted(seqs), f"{v.whoami}: an update reached the LAN out of order in epoch {e}"
+
+
+async def test_comm_5g_at_a_site_cut_off_from_nats_never_sees_a_stale_state_as_fresh(nats: NatsServer) -> None:
+    """The real comm_5g: FH16 at site A, XC90 and S90 at site B, which reaches NATS through a proxy that is
+    then cut.  From the LAN recordings: once the cut is known, no vehicle's LAN gets a state of a vehicle
+    across the cut marked active (B's vehicles still hear the others, inactive; A's hears B's go inactive,
+    then no more of them once B is silent); when the proxy is
+    back every LAN hears the others active again; and on every LAN no update comes twice, no epoch goes back
+    and no globalSequence goes back within an epoch."""
+    from tests.services.comm_5g.helpers import fleet, vehicles_url, wait_until
+
+    proxy = await TcpProxy(nats.port).start()
+    try:
+        async with sites([nats.url], "A") as (a,), sites([proxy.url], "B") as (b,):
+            specs = [
+                ("FH16", COMM_CIDS[0], "west_east", -220.0),
+                ("XC90", COMM_CIDS[1], "south_north", -235.0),
+                ("S90", COMM_CIDS[2], "north_south", -250.0),
+            ]
+            urls = (vehicles_url(a.url), vehicles_url(b.url), vehicles_url(b.url))
+            async with fleet(specs, lambda i: (urls[i],)) as vs:
+                names = {v.whoami for v in vs}
+
+                def active_heard(v: Any, since: float) -> set[str]:
+                    return {n.msg.status.whoami for n in v.lan.neighbours(since) if n.msg.active}
+
+                t0 = time.monotonic()
+                await wait_until(lambda: all(active_heard(v, t0) == names - {v.whoami} for v in vs), 5)
+                t_cut = time.monotonic()
+                await proxy.cut()
+                # known at B at once (its own epoch, every vehicle inactive); at A once B's statuses are stale
+                await wait_until(lambda: b.cluster_info()["cutOff"], 2)
+                await asyncio.sleep(1.0)
+                t_known = time.monotonic()
+                await asyncio.sleep(1.0)
+                for v in vs:
+                    across = {"FH16"} if v.whoami != "FH16" else {"XC90", "S90"}
+                    fresh = active_heard(v, t_known) & across
+                    assert not fresh, f"{v.whoami}'s LAN got {fresh} as active across the cut"
+                    if v.whoami != "FH16":  # B's own updates still list every vehicle, all inactive
+                        heard = {n.msg.status.whoami for n in v.lan.neighbours(t_known)}
+                        assert heard == names - {v.whoami}, f"{v.whoami}'s LAN heard only {heard} while cut off"
+                await proxy.restore()
+                t_back = time.monotonic()
+                took = await wait_until(lambda: all(active_heard(v, t_back) == names - {v.whoami} for v in vs), 5)
+                print(f"comm_5g: cut {1000 * (t_known - t_cut):.0f} ms before checking; all active {took:.2f} s after")
+                for v in vs:
+                    assert_lan_in_order(v)
+    finally:
+        await proxy.close()

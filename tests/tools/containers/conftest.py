@@ -7,11 +7,15 @@ reuses it; it is also tagged ``cic:test``.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import subprocess
+import sys
 import time
+from collections.abc import Iterator, Sequence
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -122,3 +126,41 @@ def opendlv_gnss_image(docker_client: object) -> str:
     if r.returncode != 0:
         pytest.fail(f"scripts/build-opendlv-image failed:\n{r.stderr[-3000:]}")
     return r.stdout.strip().splitlines()[-1]
+
+
+CIC = [sys.executable, "-m", "tools.cli"]
+
+
+def project_leftovers(cl: Any, project: str) -> list[str]:
+    """The containers, networks and volumes of compose project ``project`` still on the engine."""
+    label = {"label": f"com.docker.compose.project={project}"}
+    return (
+        [f"container {c.name}" for c in cl.containers.list(all=True, filters=label)]
+        + [f"network {n.name}" for n in cl.networks.list(filters=label)]
+        + [f"volume {v.name}" for v in cl.volumes.list(filters=label)]
+    )
+
+
+@contextlib.contextmanager
+def fleet_running(
+    docker_client: Any, scenario: Path, project: str, args: Sequence[str], *, up_timeout_s: float, label: str
+) -> Iterator[None]:
+    """``cic fleet up scenario --project project *args`` (after a ``down`` of what a run killed half-way
+    left), then, also on failure, ``down``: it must succeed and leave nothing of the project behind."""
+    opts = [i for i, a in enumerate(args) if a == "--sites"]
+    sites = list(args[opts[0] : opts[0] + 2]) if opts else []
+    down = [*CIC, "fleet", "down", str(scenario), *sites, "--project", project]
+    subprocess.run(down, cwd=REPO, capture_output=True, timeout=120)
+    up = [*CIC, "fleet", "up", str(scenario), "--project", project, *args]
+    t0 = time.monotonic()
+    try:
+        r = subprocess.run(up, cwd=REPO, capture_output=True, text=True, timeout=up_timeout_s)
+        print(f"{label}: {time.monotonic() - t0:.0f} s\n{r.stdout}")
+        assert r.returncode == 0, f"{label} failed ({r.returncode}):\n{r.stdout}\n{r.stderr[-4000:]}"
+        yield
+    finally:
+        t1 = time.monotonic()
+        r = subprocess.run(down, cwd=REPO, capture_output=True, text=True, timeout=180)
+        print(f"cic fleet down: {time.monotonic() - t1:.0f} s")
+        left = project_leftovers(docker_client, project)
+        assert r.returncode == 0 and not left, f"teardown left {left}: {r.stderr[-2000:]}"

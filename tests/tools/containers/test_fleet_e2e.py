@@ -14,7 +14,6 @@ import asyncio
 import io
 import json
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -28,7 +27,7 @@ from tools.analysis.recordings import crossing_metrics, load_track
 from tools.containers.engine import find_containers, health_of, read_health_record
 from tools.net import free_port
 
-from .conftest import REPO
+from .conftest import CIC, REPO, fleet_running
 from .monitor import watch
 
 pytestmark = [pytest.mark.docker, pytest.mark.timeout(900)]
@@ -44,7 +43,6 @@ BOUNDS = {
     for v in SCENARIO.vehicles
 }
 PROJECT = "cic-fleet-test"
-CIC = [sys.executable, "-m", "tools.cli"]
 
 
 @dataclass
@@ -58,47 +56,13 @@ class Fleet:
         return f"ws://127.0.0.1:{self.port}/v1/monitor?intersection={SCENARIO.intersection.name}"
 
 
-def _leftovers(cl: Any) -> list[str]:
-    label = f"com.docker.compose.project={PROJECT}"
-    return [c.name for c in cl.containers.list(all=True, filters={"label": label})] + [
-        n.name for n in cl.networks.list(filters={"label": label})
-    ]
-
-
 @pytest.fixture(scope="module")
 def fleet(cic_image: str, docker_client: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Fleet]:
     out = tmp_path_factory.mktemp("fleet")
     f = Fleet(PROJECT, out, free_port())
-    down = [*CIC, "fleet", "down", str(SCENARIO_FILE), "--project", PROJECT]
-    subprocess.run(down, cwd=REPO, capture_output=True, timeout=120)  # a run killed half-way left some
-    up = [
-        *CIC,
-        "fleet",
-        "up",
-        str(SCENARIO_FILE),
-        "--project",
-        PROJECT,
-        "--image",
-        cic_image,
-        "--out",
-        str(out),
-        "--port",
-        str(f.port),
-        "--timeout",
-        "300",
-    ]
-    t0 = time.monotonic()
-    try:
-        r = subprocess.run(up, cwd=REPO, capture_output=True, text=True, timeout=600)
-        print(f"cic fleet up: {time.monotonic() - t0:.0f} s\n{r.stdout}")
-        assert r.returncode == 0, f"cic fleet up failed ({r.returncode}):\n{r.stdout}\n{r.stderr[-4000:]}"
+    args = ["--image", cic_image, "--out", str(out), "--port", str(f.port), "--timeout", "300"]
+    with fleet_running(docker_client, SCENARIO_FILE, PROJECT, args, up_timeout_s=600, label="cic fleet up"):
         yield f
-    finally:
-        t1 = time.monotonic()
-        r = subprocess.run(down, cwd=REPO, capture_output=True, text=True, timeout=180)
-        print(f"cic fleet down: {time.monotonic() - t1:.0f} s")
-        left = _leftovers(docker_client)
-        assert r.returncode == 0 and not left, f"teardown left {left}: {r.stderr[-2000:]}"
 
 
 def test_the_fleet_crosses_in_order_and_every_container_is_healthy(fleet: Fleet, docker_client: Any) -> None:

@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import subprocess
-import sys
 import time
 from collections import defaultdict
 from collections.abc import Iterator
@@ -31,7 +29,7 @@ from tools.analysis.recordings import Track, crossing_metrics, load_track
 from tools.containers.engine import find_containers, health_of
 from tools.net import free_port, port_free
 
-from .conftest import REPO
+from .conftest import REPO, fleet_running
 
 pytestmark = [pytest.mark.docker, pytest.mark.timeout(600)]
 
@@ -40,7 +38,6 @@ SCENARIO = Scenario.load(SCENARIO_FILE)
 EXPECTED = [v.whoami for v in sorted(SCENARIO.vehicles, key=lambda v: -v.p0)]  # closest to the centre first
 SITES = {"e1": "FH16", "e2": "XC90", "e3": "S90"}  # `--sites 3`: the vehicles in turn, one per site
 PROJECT = "cic-fleet-sites-test"
-CIC = [sys.executable, "-m", "tools.cli"]
 MIN_SHARED_UPDATES = 400  # 20 s at 20 Hz (of the crossing's ~30 s) of updates every vehicle got with both others
 
 
@@ -62,55 +59,16 @@ def _free_ports(n: int) -> int:
     raise AssertionError(f"no {n} consecutive free ports on 127.0.0.1")
 
 
-def _leftovers(cl: Any) -> list[str]:
-    label = {"label": f"com.docker.compose.project={PROJECT}"}
-    return (
-        [f"container {c.name}" for c in cl.containers.list(all=True, filters=label)]
-        + [f"network {n.name}" for n in cl.networks.list(filters=label)]
-        + [f"volume {v.name}" for v in cl.volumes.list(filters=label)]
-    )
-
-
 @pytest.fixture(scope="module")
 def sites_fleet(
     cic_image: str, nats_image: str, docker_client: Any, tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[SitesFleet]:
     out = tmp_path_factory.mktemp("fleet-sites")
     f = SitesFleet(out, _free_ports(len(SITES)))
-    down = [*CIC, "fleet", "down", str(SCENARIO_FILE), "--sites", "3", "--project", PROJECT]
-    subprocess.run(down, cwd=REPO, capture_output=True, timeout=120)  # a run killed half-way left some
-    up = [
-        *CIC,
-        "fleet",
-        "up",
-        str(SCENARIO_FILE),
-        "--sites",
-        "3",
-        "--project",
-        PROJECT,
-        "--image",
-        cic_image,
-        "--nats-image",
-        nats_image,
-        "--out",
-        str(out),
-        "--port",
-        str(f.port),
-        "--timeout",
-        "240",
-    ]
-    t0 = time.monotonic()
-    try:
-        r = subprocess.run(up, cwd=REPO, capture_output=True, text=True, timeout=420)
-        print(f"cic fleet up --sites 3: {time.monotonic() - t0:.0f} s\n{r.stdout}")
-        assert r.returncode == 0, f"cic fleet up failed ({r.returncode}):\n{r.stdout}\n{r.stderr[-4000:]}"
+    args = ["--sites", "3", "--image", cic_image, "--nats-image", nats_image, "--out", str(out)]
+    args += ["--port", str(f.port), "--timeout", "240"]
+    with fleet_running(docker_client, SCENARIO_FILE, PROJECT, args, up_timeout_s=420, label="cic fleet up --sites 3"):
         yield f
-    finally:
-        t1 = time.monotonic()
-        r = subprocess.run(down, cwd=REPO, capture_output=True, text=True, timeout=180)
-        print(f"cic fleet down: {time.monotonic() - t1:.0f} s")
-        left = _leftovers(docker_client)
-        assert r.returncode == 0 and not left, f"teardown left {left}: {r.stderr[-2000:]}"
 
 
 async def _documents(url: str, seconds: float) -> list[dict[str, Any]]:
