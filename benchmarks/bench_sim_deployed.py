@@ -52,6 +52,7 @@ def _row(label: str, s: dict[str, Any], wall: float) -> str:
     return (
         f"{label:24s} conflicts {s['runs_with_conflict']:4d}/{s['runs']:<5d} (95 % bound {bound:5.2f} %)"
         f" | settled before CA {s['settled_before_ca_rate'] * 100:5.1f} %"
+        f" (formed {s['formed_before_ca_rate'] * 100:5.1f} %)"
         f" | settling p50 {st['p50']} s p95 {st['p95']} s | jerk RMS {s['steady_jerk_rms_mean']:.3f} m/s^3"
         f" | min gap at entry {s['min_gap_at_ca_entry_m']} m | fallback {s.get('fallback_outcomes')}"
         f" | not all crossed {s['runs_not_all_crossed']} | reordered {s['runs_crossed_out_of_platoon_order']}"

@@ -42,6 +42,7 @@ SETTLE_SPEED_MPS = 0.1
 #: its platoon's (a yield to a human-driven follower), a spacing error was 0.5 m or more at the last
 #: unsettled sample, only a speed difference was 0.1 m/s or more there, or no vehicle entered the area
 UNSETTLED_BY = ("order", "spacing", "speed", "no_entry")
+FORMATION_RATE_WINDOW_S = 0.5  # the spacing errors' rate is their change over this window
 STEADY_WINDOW_S = 5.0  # chatter metrics over this window before the first conflict-area entry
 
 
@@ -89,6 +90,10 @@ def compute_metrics(res: SimResult) -> list[dict[str, Any]]:
       is below 0.5 m and every speed difference to the predecessor below 0.1 m/s (None: not settled).
     * ``first_ca_entry_s``, ``settled_before_ca``; ``unsettled_by`` (None if settled): what held the run
       back at the first entry, one of :data:`UNSETTLED_BY`.
+    * ``formation_time_s`` / ``formed_before_ca``: the same with the spacing errors' rate of change in place
+      of the speed differences (|e| < 0.5 m and |de/dt| < 0.1 m/s).  At a constant speed the two agree; a
+      formation that follows a human-driven member changing speed at ``a`` has speed differences of
+      ``h_k a`` by its own definition (the gap grows with the follower's speed), so it is formed, not settled.
     * ``ca_occupancy``: ``[{vehicle, enter_s, exit_s}]``, occupied while front > ca_entry and rear
       (front - length) < ca_exit; ``ca_conflicts``: overlapping pairs; ``crossing_order``;
       ``virtual_platoon_order``.
@@ -127,16 +132,31 @@ def compute_metrics(res: SimResult) -> list[dict[str, Any]]:
     conflicts = overlap[:, iu[0], iu[1]].sum(axis=1)
     # settling: all spacing errors < 0.5 m and speed differences < 0.1 m/s from then until the first entry
     e, dv = spacing_error_series(res)
-    ok = (np.abs(e) < SETTLE_SPACING_M).all(axis=-1) & (np.abs(dv) < SETTLE_SPEED_MPS).all(axis=-1)  # (S, K)
+    close: BoolArray = np.asarray((np.abs(e) < SETTLE_SPACING_M).all(axis=-1))  # (S, K)
+    ok: BoolArray = close & np.asarray((np.abs(dv) < SETTLE_SPEED_MPS).all(axis=-1))
     steps_idx = np.arange(s_len)[:, None]
-    bad = ~ok & (steps_idx <= s_first[None, :])
-    any_bad = bad.any(axis=0)
-    last_bad = np.where(any_bad, s_len - 1 - np.argmax(bad[::-1], axis=0), -1)
-    settled = last_bad < s_first
+
+    def held_from(ok_sk: BoolArray) -> tuple[IntArray, BoolArray]:
+        """The last sample up to the first entry at which ``ok_sk`` fails (-1: none), and whether that is
+        before the entry."""
+        bad = ~ok_sk & (steps_idx <= s_first[None, :])
+        last = np.where(bad.any(axis=0), s_len - 1 - np.argmax(bad[::-1], axis=0), -1)
+        return last, last < s_first
+
+    last_bad, settled = held_from(ok)
     settling = np.where(settled, (last_bad + 1) * dt, np.nan)
+    # the formation of the law's own coordinates: |e| and its rate |de/dt| = |dv + h_k a_k| (over
+    # FORMATION_RATE_WINDOW_S); the same as ``settled`` at a constant speed, but while a human-driven member
+    # changes speed the formation itself asks for dv = -h_k a_k, which the 0.1 m/s test above refuses
+    half = max(1, int(round(FORMATION_RATE_WINDOW_S / 2 / max(dt, 1e-12))))
+    hi, lo = np.minimum(np.arange(s_len) + half, s_len - 1), np.maximum(np.arange(s_len) - half, 0)
+    span = np.maximum(hi - lo, 1)[:, None, None] * max(dt, 1e-12)
+    e_rate = (e[hi] - e[lo]) / span
+    last_unformed, formed = held_from(close & np.asarray((np.abs(e_rate) < SETTLE_SPEED_MPS).all(axis=-1)))
+    formation = np.where(formed, (last_unformed + 1) * dt, np.nan)
     # what held an unsettled run back at its last bad sample: spacing errors, or the speed differences alone
     s_last = np.clip(last_bad, 0, s_len - 1)
-    spacing_bad = (np.abs(e[s_last, np.arange(k)]) >= SETTLE_SPACING_M).any(axis=-1)  # (K,)
+    spacing_bad: BoolArray = np.asarray((np.abs(e[s_last, np.arange(k)]) >= SETTLE_SPACING_M).any(axis=-1))  # (K,)
     # gaps between consecutive platoon members while the follower is before its exit
     kk = np.arange(k)[:, None]
     p_r = res.p[:, kk, res.order]
@@ -192,6 +212,8 @@ def compute_metrics(res: SimResult) -> list[dict[str, Any]]:
                 "first_ca_entry_s": _json_num(first_entry[r]),
                 "settled_before_ca": bool(settled[r] and np.isfinite(first_entry[r])),
                 "unsettled_by": unsettled_by,
+                "formation_time_s": _json_num(formation[r]),
+                "formed_before_ca": bool(formed[r] and np.isfinite(first_entry[r])),
                 "ca_occupancy": occ,
                 "ca_conflicts": int(conflicts[r]),
                 "crossing_order": crossing,
@@ -271,6 +293,7 @@ def summarise_monte_carlo(metrics: Sequence[Mapping[str, Any]]) -> dict[str, Any
     runs = len(metrics)
     st = np.array([m["settling_time_s"] for m in metrics if m["settling_time_s"] is not None], dtype=float)
     settled = sum(bool(m["settled_before_ca"]) for m in metrics)
+    formed = sum(bool(m.get("formed_before_ca")) for m in metrics)
     gaps = np.array([m["min_gap_m"] for m in metrics if m["min_gap_m"] is not None], dtype=float)
 
     gaps_entry = [m["min_gap_at_ca_entry_m"] for m in metrics if m.get("min_gap_at_ca_entry_m") is not None]
@@ -308,6 +331,7 @@ def summarise_monte_carlo(metrics: Sequence[Mapping[str, Any]]) -> dict[str, Any
         "conflict_rate": runs and with_conflict / runs,
         "conflict_probability_upper_95": binomial_upper_bound(with_conflict, runs),
         "settled_before_ca_rate": runs and settled / runs,
+        "formed_before_ca_rate": runs and formed / runs,
         "runs_not_all_crossed": not_crossed,
         "runs_crossed_out_of_platoon_order": reordered,
         "settling_time_s": {

@@ -61,25 +61,31 @@ def test_the_conflict_bound_is_clopper_pearsons() -> None:
 
 
 def _two_vehicles(
-    *, follower_off_m: float = 0.0, follower_dv: float = 0.0, order: tuple[int, int] = (0, 1), ca_entry: float = -5.0
+    *,
+    follower_off_m: float = 0.0,
+    follower_dv: float = 0.0,
+    order: tuple[int, int] = (0, 1),
+    ca_entry: float = -5.0,
+    accel: float = 0.0,
 ) -> SimResult:
-    """A leader at 10 m/s and a follower at its gap (r + h v + L) behind, ``follower_off_m`` nearer and
-    ``follower_dv`` faster (level with its gap at 19 s), on one axis for 30 s; the conflict area starts at
-    ``ca_entry``."""
+    """A leader from 10 m/s at ``accel`` and a follower at its gap (r + h v + L, v its own speed) behind,
+    ``follower_off_m`` nearer and ``follower_dv`` faster (level with its gap at 19 s), on one axis for 30 s;
+    the conflict area starts at ``ca_entry``."""
     cfg = LawConfig()
     t = np.arange(0.0, 30.0, 0.1)
     length = np.array([4.0, 4.0])
-    v_lead = np.full_like(t, 10.0)
-    p_lead = -200.0 + 10.0 * t
-    gap = cfg.r + cfg.h * 10.0 + length[0]
-    p_fol = p_lead - gap + follower_off_m + follower_dv * (t - 19.0)  # the leader enters at 19.5 s
+    v_lead = 10.0 + accel * t
+    p_lead = -200.0 + 10.0 * t + 0.5 * accel * t**2
+    v_fol = v_lead - cfg.h * accel + follower_dv  # in formation the gap follows the speed: dv = -h a
+    gap = cfg.r + cfg.h * v_fol + length[0]
+    p_fol = p_lead - gap + follower_off_m + follower_dv * (t - 19.0)  # the leader enters at 19.5 s (a = 0)
     p = np.stack([p_lead, p_fol], axis=1)[:, None, :]
-    v = np.stack([v_lead, v_lead + follower_dv], axis=1)[:, None, :]
+    v = np.stack([v_lead, v_fol], axis=1)[:, None, :]
     return SimResult(
         t=t,
         p=p,
         v=v,
-        a=np.zeros_like(v),
+        a=np.full_like(v, accel),
         u=np.zeros_like(v),
         order=np.array([order], dtype=np.intp),
         names=["lead", "follow"],
@@ -110,3 +116,19 @@ def test_an_unsettled_run_says_what_held_it_back(kwargs: dict[str, Any], why: st
     assert m["settled_before_ca"] is (why is None)
     s = summarise_monte_carlo([m, compute_metrics(_two_vehicles())[0]])
     assert sum(s["unsettled_by"].values()) == (why is not None) and set(s["unsettled_by"]) == set(UNSETTLED_BY)
+
+
+def test_a_formation_that_follows_a_change_of_speed_is_formed_though_its_speeds_differ() -> None:
+    """Both slowing at 0.15 m/s^2 in formation: the follower is h a = 0.12 m/s slower all along (its gap
+    shrinks with its speed), the spacing error stays 0: formed, not settled.  A follower 0.15 m/s faster at
+    a constant speed is neither: its spacing error changes at 0.15 m/s."""
+    m = compute_metrics(_two_vehicles(accel=-0.15))[0]
+    assert m["speed_difference_at_ca_entry_mps"][0] == pytest.approx(0.12, abs=1e-6)
+    assert not m["settled_before_ca"] and m["unsettled_by"] == "speed"
+    assert m["formed_before_ca"] and m["formation_time_s"] == 0.0
+    m = compute_metrics(_two_vehicles(follower_dv=0.15))[0]
+    assert not m["settled_before_ca"] and not m["formed_before_ca"] and m["formation_time_s"] is None
+    m = compute_metrics(_two_vehicles())[0]
+    assert m["settled_before_ca"] and m["formed_before_ca"]
+    s = summarise_monte_carlo([compute_metrics(_two_vehicles(accel=-0.15))[0], m])
+    assert s["settled_before_ca_rate"] == 0.5 and s["formed_before_ca_rate"] == 1.0
