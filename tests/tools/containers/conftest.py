@@ -164,3 +164,18 @@ def fleet_running(
         print(f"cic fleet down: {time.monotonic() - t1:.0f} s")
         left = project_leftovers(docker_client, project)
         assert r.returncode == 0 and not left, f"teardown left {left}: {r.stderr[-2000:]}"
+
+
+def unhealthy_containers(docker_client: Any, project: str, expected: int) -> list[Any]:
+    """The project's containers that are not running, not healthy or ever restarted (and asserts there are
+    ``expected`` of them in all)."""
+    from tools.containers.engine import find_containers, health_of
+
+    containers = find_containers(docker_client, project=project)
+    assert len(containers) == expected, [c.name for c in containers]
+    bad = []
+    for c in containers:
+        c.reload()
+        if c.status != "running" or health_of(c.attrs) != "healthy" or c.attrs["RestartCount"]:
+            bad.append((c.name, c.status, health_of(c.attrs), c.attrs["RestartCount"]))
+    return bad

@@ -27,7 +27,7 @@ from tools.analysis.recordings import crossing_metrics, load_track
 from tools.containers.engine import find_containers, health_of, read_health_record
 from tools.net import free_port
 
-from .conftest import CIC, REPO, fleet_running
+from .conftest import CIC, REPO, fleet_running, unhealthy_containers
 from .monitor import watch
 
 pytestmark = [pytest.mark.docker, pytest.mark.timeout(900)]
@@ -90,13 +90,7 @@ def test_the_fleet_crosses_in_order_and_every_container_is_healthy(fleet: Fleet,
         assert tr.by_type.get("cic.ControllerState", 0) > 100 and tr.by_type.get("cic.NeighbourState", 0) > 100
 
     # every container: running, healthy, never restarted
-    containers = find_containers(docker_client, project=fleet.project)
-    assert len(containers) == 1 + 7 * len(EXPECTED)
-    bad = []
-    for c in containers:
-        c.reload()
-        if c.status != "running" or health_of(c.attrs) != "healthy" or c.attrs["RestartCount"]:
-            bad.append((c.name, c.status, health_of(c.attrs), c.attrs["RestartCount"]))
+    bad = unhealthy_containers(docker_client, fleet.project, 1 + 7 * len(EXPECTED))
     assert not bad, bad
 
     # the networks: g5 (internal) joins Hermes and the comm_5g containers only; a LAN holds one vehicle
@@ -114,6 +108,7 @@ def test_the_fleet_crosses_in_order_and_every_container_is_healthy(fleet: Fleet,
         lan.reload()
         names = [c["Name"] for c in lan.attrs["Containers"].values()]
         assert len(names) == 7 and all(n.startswith(f"{fleet.project}-{w.lower()}-") for n in names), names
+    containers = find_containers(docker_client, project=fleet.project)
     hermes = next(c for c in containers if c.labels.get("cic.service") == "hermes")
     bindings = [b for bs in hermes.attrs["NetworkSettings"]["Ports"].values() if bs for b in bs]
     assert bindings and all(b["HostIp"] == "127.0.0.1" for b in bindings)

@@ -26,10 +26,9 @@ from odvd import default_message_set
 from odvd.rec import read_recording
 from services.common.scenario import Scenario
 from tools.analysis.recordings import Track, crossing_metrics, load_track
-from tools.containers.engine import find_containers, health_of
 from tools.net import free_port, port_free
 
-from .conftest import REPO, fleet_running
+from .conftest import REPO, fleet_running, unhealthy_containers
 
 pytestmark = [pytest.mark.docker, pytest.mark.timeout(600)]
 
@@ -175,14 +174,9 @@ def test_vehicles_at_three_sites_get_one_traffic_update_and_cross_in_order(
     )
     assert len(full) >= MIN_SHARED_UPDATES
 
-    # every container running, healthy, never restarted (a Hermes that lost NATS would have)
-    containers = find_containers(docker_client, project=PROJECT)
-    assert len(containers) == 1 + len(SITES) + 7 * len(SITES)  # nats, the Hermes sites, the vehicles
-    bad = []
-    for c in containers:
-        c.reload()
-        if c.status != "running" or health_of(c.attrs) != "healthy" or c.attrs["RestartCount"]:
-            bad.append((c.name, c.status, health_of(c.attrs), c.attrs["RestartCount"]))
+    # every container running, healthy, never restarted (a Hermes that lost NATS would have): nats, the Hermes
+    # sites, the vehicles
+    bad = unhealthy_containers(docker_client, PROJECT, 1 + len(SITES) + 7 * len(SITES))
     assert not bad, bad
 
     # the networks: each site's g5 holds its Hermes and its vehicle's comm_5g; backhaul NATS and the Hermes sites
