@@ -715,20 +715,35 @@ def test_cli_refuses_a_half_configured_site(args: list[str], message: str) -> No
 COMM_CIDS = (180, 181, 182)
 
 
-async def test_comm_5g_with_a_link_to_each_site_rides_through_the_owner_going_away(nats: NatsServer) -> None:
+@pytest.mark.parametrize("how", ["close", "kill -9"])
+async def test_comm_5g_with_a_link_to_each_site_rides_through_the_owner_going_away(nats: NatsServer, how: str) -> None:
     """The real comm_5g, each vehicle with one link to each of two sites (one subscription across them,
-    by its linkSession): the owner site goes away, the other takes over with a new epoch, and every
-    vehicle's LAN has the others' states of the new epoch within 2 s; no update reaches a LAN twice or out
-    of order, and no epoch goes back."""
+    by its linkSession): the owner site goes away (it closes, or its process is killed with -9), the other
+    takes over with a new epoch, and every vehicle's LAN has the others' states of the new epoch within 2 s;
+    from the LAN recordings, no update reaches a LAN twice or out of order, and no epoch goes back."""
     from tests.services.comm_5g.helpers import INTERSECTION, fleet, vehicles_url, wait_until
 
-    async with sites([nats.url], "A", "B") as (a, b):
+    a: HermesServer | None = None  # site A in this process ("close"), or None: A is a process of its own
+    async with contextlib.AsyncExitStack() as stack:
+        if how == "close":
+            a, b = await stack.enter_async_context(sites([nats.url], "A", "B"))
+            a_url, stop_a = a.url, a.close
+        else:
+            proc = await asyncio.to_thread(SiteProcess, [nats.url], "A")
+            stack.callback(lambda: proc.proc.poll() is None and proc.kill())
+            (b,) = await stack.enter_async_context(sites([nats.url], "B"))
+            a_url = proc.url
+
+            async def kill_a() -> None:
+                proc.kill()
+
+            stop_a = kill_a
         specs = [
             ("FH16", COMM_CIDS[0], "west_east", -220.0),
             ("XC90", COMM_CIDS[1], "south_north", -235.0),
             ("S90", COMM_CIDS[2], "north_south", -250.0),
         ]
-        urls = (vehicles_url(a.url), vehicles_url(b.url))
+        urls = (vehicles_url(a_url), vehicles_url(b.url))
         async with fleet(specs, urls, failover_after_s=0.5) as vs:
             names = {v.whoami for v in vs}
 
@@ -739,15 +754,16 @@ async def test_comm_5g_with_a_link_to_each_site_rides_through_the_owner_going_aw
             await wait_until(lambda: all(v.comm.active_links() == 2 for v in vs), 5)
             t0 = time.monotonic()
             await wait_until(lambda: all(hears_all(v, t0) for v in vs), 5)
-            assert len(a.hub.vehicles) == len(b.hub.vehicles) == 3
-            for w in names:  # one nodeId per vehicle, whichever site its link is at
-                assert a.hub.vehicles[w].node_id == b.hub.vehicles[w].node_id
+            assert len(b.hub.vehicles) == 3 and INTERSECTION.name not in b.cluster_info()["owned"]
+            if a is not None:
+                for w in names:  # one nodeId per vehicle, whichever site its link is at
+                    assert a.hub.vehicles[w].node_id == b.hub.vehicles[w].node_id
             followed = vs[0].lan.updates()[-1].msg.serverEpoch
             t_stop = time.monotonic()
-            await a.close()  # the owner site goes away
+            await stop_a()  # the owner site goes away
             took = await wait_until(lambda: all(hears_all(v, t_stop, followed) for v in vs), 3)
             assert took < 2.0, f"back after {took:.2f} s"
-            print(f"comm_5g: every LAN hears the others in the new epoch {1000 * took:.0f} ms after the owner left")
+            print(f"comm_5g ({how}): every LAN hears the others in the new epoch {1000 * took:.0f} ms after")
             assert INTERSECTION.name in b.cluster_info()["owned"]
             for v in vs:
                 assert_lan_in_order(v)
@@ -764,6 +780,49 @@ def assert_lan_in_order(v: Any) -> None:
     for e in set(epochs):
         seqs = [g for ee, g in ups if ee == e]
         assert seqs == sorted(seqs), f"{v.whoami}: an update reached the LAN out of order in epoch {e}"
+
+
+async def test_comm_5g_rides_through_a_nats_node_killed(tmp_path: Path) -> None:
+    """The real comm_5g, FH16 at site A and XC90, S90 at site B, on a 3-node NATS cluster: kill -9 of the
+    node A is connected to.  From the LAN recordings: every vehicle goes on hearing the other two active,
+    with no gap of 0.5 s, and no update comes twice, no epoch goes back, no globalSequence goes back."""
+    from tests.services.comm_5g.helpers import fleet, vehicles_url, wait_until
+
+    nodes = await asyncio.to_thread(nats_cluster, tmp_path / "nats", 3)
+    try:
+        async with sites([n.url for n in nodes], "A", "B", nats_replicas=3) as (a, b):
+            assert a.cluster is not None
+            specs = [
+                ("FH16", COMM_CIDS[0], "west_east", -220.0),
+                ("XC90", COMM_CIDS[1], "south_north", -235.0),
+                ("S90", COMM_CIDS[2], "north_south", -250.0),
+            ]
+            urls = (vehicles_url(a.url), vehicles_url(b.url), vehicles_url(b.url))
+            async with fleet(specs, lambda i: (urls[i],)) as vs:
+                names = {v.whoami for v in vs}
+
+                def heard(v: Any, since: float) -> list[Any]:
+                    return [n for n in v.lan.neighbours(since) if n.msg.active]
+
+                t0 = time.monotonic()
+                await wait_until(
+                    lambda: all({n.msg.status.whoami for n in heard(v, t0)} == names - {v.whoami} for v in vs), 10
+                )
+                port = a.cluster.nc.connected_url.port
+                (victim,) = [n for n in nodes if n.port == port]
+                t_kill = time.monotonic()
+                victim.kill()
+                await asyncio.sleep(3.0)
+                assert a.cluster.connected and a.cluster.nc.connected_url.port != port
+                for v in vs:
+                    for other in names - {v.whoami}:
+                        times = [t_kill] + [n.t for n in heard(v, t_kill) if n.msg.status.whoami == other]
+                        gaps = [y - x for x, y in zip(times, times[1:], strict=False)]
+                        assert len(times) > 40 and max(gaps) < 0.5, (v.whoami, other, len(times), max(gaps))
+                    assert_lan_in_order(v)
+    finally:
+        for n in nodes:
+            n.stop()
 
 
 async def test_comm_5g_at_a_site_cut_off_from_nats_never_sees_a_stale_state_as_fresh(nats: NatsServer) -> None:
