@@ -713,6 +713,23 @@ def test_cli_refuses_a_half_configured_site(args: list[str], message: str) -> No
 
 #: OD4 CIDs of this file's vehicle LANs (the comm_5g suite has 120-139, the controller's 140-159)
 COMM_CIDS = (180, 181, 182)
+#: the vehicles of this file's comm_5g tests: (whoami, CID, path, p0)
+COMM_SPECS = [
+    ("FH16", COMM_CIDS[0], "west_east", -220.0),
+    ("XC90", COMM_CIDS[1], "south_north", -235.0),
+    ("S90", COMM_CIDS[2], "north_south", -250.0),
+]
+
+
+def active_states(v: Any, since: float) -> list[Any]:
+    """The NeighbourStates on ``v``'s LAN since ``since`` that say the vehicle is active."""
+    return [n for n in v.lan.neighbours(since) if n.msg.active]
+
+
+def hear_the_others_active(vs: list[Any], since: float) -> bool:
+    """Every vehicle's LAN has had, since ``since``, an active state of each of the others."""
+    names = {v.whoami for v in vs}
+    return all({n.msg.status.whoami for n in active_states(v, since)} == names - {v.whoami} for v in vs)
 
 
 @pytest.mark.parametrize("how", ["close", "kill -9"])
@@ -738,13 +755,8 @@ async def test_comm_5g_with_a_link_to_each_site_rides_through_the_owner_going_aw
                 proc.kill()
 
             stop_a = kill_a
-        specs = [
-            ("FH16", COMM_CIDS[0], "west_east", -220.0),
-            ("XC90", COMM_CIDS[1], "south_north", -235.0),
-            ("S90", COMM_CIDS[2], "north_south", -250.0),
-        ]
         urls = (vehicles_url(a_url), vehicles_url(b.url))
-        async with fleet(specs, urls, failover_after_s=0.5) as vs:
+        async with fleet(COMM_SPECS, urls, failover_after_s=0.5) as vs:
             names = {v.whoami for v in vs}
 
             def hears_all(v: Any, since: float, newer_than: int = 0) -> bool:
@@ -792,22 +804,11 @@ async def test_comm_5g_rides_through_a_nats_node_killed(tmp_path: Path) -> None:
     try:
         async with sites([n.url for n in nodes], "A", "B", nats_replicas=3) as (a, b):
             assert a.cluster is not None
-            specs = [
-                ("FH16", COMM_CIDS[0], "west_east", -220.0),
-                ("XC90", COMM_CIDS[1], "south_north", -235.0),
-                ("S90", COMM_CIDS[2], "north_south", -250.0),
-            ]
             urls = (vehicles_url(a.url), vehicles_url(b.url), vehicles_url(b.url))
-            async with fleet(specs, lambda i: (urls[i],)) as vs:
+            async with fleet(COMM_SPECS, lambda i: (urls[i],)) as vs:
                 names = {v.whoami for v in vs}
-
-                def heard(v: Any, since: float) -> list[Any]:
-                    return [n for n in v.lan.neighbours(since) if n.msg.active]
-
                 t0 = time.monotonic()
-                await wait_until(
-                    lambda: all({n.msg.status.whoami for n in heard(v, t0)} == names - {v.whoami} for v in vs), 10
-                )
+                await wait_until(lambda: hear_the_others_active(vs, t0), 10)
                 port = a.cluster.nc.connected_url.port
                 (victim,) = [n for n in nodes if n.port == port]
                 t_kill = time.monotonic()
@@ -816,7 +817,7 @@ async def test_comm_5g_rides_through_a_nats_node_killed(tmp_path: Path) -> None:
                 assert a.cluster.connected and a.cluster.nc.connected_url.port != port
                 for v in vs:
                     for other in names - {v.whoami}:
-                        times = [t_kill] + [n.t for n in heard(v, t_kill) if n.msg.status.whoami == other]
+                        times = [t_kill] + [n.t for n in active_states(v, t_kill) if n.msg.status.whoami == other]
                         gaps = [y - x for x, y in zip(times, times[1:], strict=False)]
                         assert len(times) > 40 and max(gaps) < 0.5, (v.whoami, other, len(times), max(gaps))
                     assert_lan_in_order(v)
@@ -837,20 +838,11 @@ async def test_comm_5g_at_a_site_cut_off_from_nats_never_sees_a_stale_state_as_f
     proxy = await TcpProxy(nats.port).start()
     try:
         async with sites([nats.url], "A") as (a,), sites([proxy.url], "B") as (b,):
-            specs = [
-                ("FH16", COMM_CIDS[0], "west_east", -220.0),
-                ("XC90", COMM_CIDS[1], "south_north", -235.0),
-                ("S90", COMM_CIDS[2], "north_south", -250.0),
-            ]
             urls = (vehicles_url(a.url), vehicles_url(b.url), vehicles_url(b.url))
-            async with fleet(specs, lambda i: (urls[i],)) as vs:
+            async with fleet(COMM_SPECS, lambda i: (urls[i],)) as vs:
                 names = {v.whoami for v in vs}
-
-                def active_heard(v: Any, since: float) -> set[str]:
-                    return {n.msg.status.whoami for n in v.lan.neighbours(since) if n.msg.active}
-
                 t0 = time.monotonic()
-                await wait_until(lambda: all(active_heard(v, t0) == names - {v.whoami} for v in vs), 5)
+                await wait_until(lambda: hear_the_others_active(vs, t0), 5)
                 t_cut = time.monotonic()
                 await proxy.cut()
                 # known at B at once (its own epoch, every vehicle inactive); at A once B's statuses are stale
@@ -860,14 +852,14 @@ async def test_comm_5g_at_a_site_cut_off_from_nats_never_sees_a_stale_state_as_f
                 await asyncio.sleep(1.0)
                 for v in vs:
                     across = {"FH16"} if v.whoami != "FH16" else {"XC90", "S90"}
-                    fresh = active_heard(v, t_known) & across
+                    fresh = {n.msg.status.whoami for n in active_states(v, t_known)} & across
                     assert not fresh, f"{v.whoami}'s LAN got {fresh} as active across the cut"
                     if v.whoami != "FH16":  # B's own updates still list every vehicle, all inactive
                         heard = {n.msg.status.whoami for n in v.lan.neighbours(t_known)}
                         assert heard == names - {v.whoami}, f"{v.whoami}'s LAN heard only {heard} while cut off"
                 await proxy.restore()
                 t_back = time.monotonic()
-                took = await wait_until(lambda: all(active_heard(v, t_back) == names - {v.whoami} for v in vs), 5)
+                took = await wait_until(lambda: hear_the_others_active(vs, t_back), 5)
                 print(f"comm_5g: cut {1000 * (t_known - t_cut):.0f} ms before checking; all active {took:.2f} s after")
                 for v in vs:
                     assert_lan_in_order(v)
